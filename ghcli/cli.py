@@ -1,0 +1,186 @@
+"""The ``ghcli`` command line: one thin command per pipeline stage.
+
+Every stage command accepts ``--config`` (TOML overrides), ``--cache-dir`` (or the
+GHCLI_CACHE_DIR environment variable) and ``--json`` (one JSON object on stdout, nothing
+else there).  Bad input prints one line ``ghcli: error: ...`` on stderr and exits with 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ghcli.config import describe, load_config
+from ghcli.context import RunContext, StageResult
+from ghcli.errors import GhcliError
+from ghcli.store import ENV_VAR, Store
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode="rich",
+                  help="Two-level optimal greenhouse control (economic day plan -> tracking NMPC -> imitating network).")
+cache_app = typer.Typer(no_args_is_help=True, help="Inspect and tidy the artifact store.")
+config_app = typer.Typer(no_args_is_help=True, help="The effective configuration.")
+app.add_typer(cache_app, name="cache")
+app.add_typer(config_app, name="config")
+
+ConfigOpt = Annotated[Path | None, typer.Option("--config", help="TOML file overriding any parameter, price, bound or solver setting.")]
+CacheOpt = Annotated[Path | None, typer.Option("--cache-dir", envvar=ENV_VAR, help="Artifact store [default: ./cache].")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object {stage, key, cached, artifacts, metrics} on stdout.")]
+WeatherOpt = Annotated[str | None, typer.Option("--weather", help="Bundled record (greensboro, bleiswijk) or a .epw / TMY3 .csv / schema .csv file [default: config weather.source].")]
+DateOpt = Annotated[str, typer.Option("--date", help="Day to plan, YYYY-MM-DD (typical-year records use month and day).")]
+UncOpt = Annotated[str, typer.Option("--uncertainty", help="Forecast error level(s) as fractions, e.g. 0.1 or 0.01,0.1,0.2,0.3.")]
+SeedOpt = Annotated[int | None, typer.Option("--seed", help="Root seed [default: config seed].")]
+PlotOpt = Annotated[Path | None, typer.Option("--plot", help="Write a PNG figure here.")]
+
+err_console = Console(stderr=True)
+
+
+def _context(config: Path | None, cache_dir: Path | None, seed: int | None = None, quiet: bool = False) -> RunContext:
+    cfg = load_config(config)
+    if seed is not None:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, seed=seed)
+    return RunContext(config=cfg, store=Store(cache_dir), console=err_console, quiet=quiet)
+
+
+def _guard(fn: Callable[[], Any]) -> Any:
+    """Run ``fn``; user errors become one line on stderr and exit code 2."""
+    try:
+        return fn()
+    except GhcliError as exc:
+        err_console.print(f"[bold red]ghcli: error:[/] {exc}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        err_console.print("ghcli: interrupted; finished artifacts are kept, rerun to resume")
+        raise typer.Exit(130) from None
+
+
+def _emit(result: StageResult, as_json: bool, title: str, keys: list[str] | None = None) -> None:
+    if as_json:
+        sys.stdout.write(json.dumps(result.as_json(), default=float) + "\n")
+        return
+    out = Console()
+    table = Table(title=f"{title}  [dim]{result.stage}/{result.key[:12]}{' (cached)' if result.cached else ''}[/]")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k in keys or list(result.metrics):
+        if k in result.metrics:
+            v = result.metrics[k]
+            table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
+    out.print(table)
+    for a in result.artifacts:
+        out.print(f"[dim]artifact:[/] {a}")
+
+
+@app.command()
+def weather(
+    weather: WeatherOpt = None,
+    step: Annotated[float, typer.Option("--step", help="Sampling step of the table [s], e.g. 300 or 60.")] = 300.0,
+    config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
+) -> None:
+    """Load, validate and normalise a weather record into the canonical table.
+
+    Columns: time, T_out [degC], C_out [ppm], H_out [g m-3], Q_rad [W m-2], RH_out [%].
+    """
+    from stages import weather as stage
+
+    res = _guard(lambda: stage.run(_context(config, cache_dir), weather, step))
+    _emit(res, as_json, "weather")
+
+
+@config_app.command("show")
+def config_show(config: ConfigOpt = None,
+                as_json: Annotated[bool, typer.Option("--json", help="Print the configuration as JSON.")] = False) -> None:
+    """Print the effective configuration with units and sources."""
+    cfg = _guard(lambda: load_config(config))
+    if as_json:
+        sys.stdout.write(json.dumps(cfg.to_dict()) + "\n")
+        return
+    table = Table(title="effective configuration")
+    for col in ("key", "value", "unit", "source [confidence]"):
+        table.add_column(col, overflow="fold")
+    for row in describe(cfg):
+        table.add_row(*row)
+    Console().print(table)
+
+
+def _stage_versions() -> dict[str, int]:
+    import importlib
+
+    out = {}
+    for name in ("weather", "plan", "nmpc", "generate", "shard", "train", "evaluate"):
+        try:
+            mod = importlib.import_module(f"stages.{name}")
+        except ImportError:
+            continue
+        out[mod.STAGE] = mod.VERSION
+    return out
+
+
+@cache_app.command("ls")
+def cache_ls(cache_dir: CacheOpt = None, as_json: JsonOpt = False) -> None:
+    """List artifacts with stage, key, size and age."""
+    rows = Store(cache_dir).entries()
+    if as_json:
+        sys.stdout.write(json.dumps(rows) + "\n")
+        return
+    table = Table(title=f"artifacts in {Store(cache_dir).root}")
+    for col in ("stage", "key", "size", "age", "status"):
+        table.add_column(col)
+    for r in rows:
+        table.add_row(r["stage"], r["key"][:16], _size(r["bytes"]), _age(r["age_s"]), "ok" if r["ok"] else r["problem"])
+    Console().print(table)
+
+
+@cache_app.command("verify")
+def cache_verify(cache_dir: CacheOpt = None, as_json: JsonOpt = False) -> None:
+    """Check every artifact's files against the hashes in its meta.json; exit 1 if any fails."""
+    rows = Store(cache_dir).entries()
+    bad = [r for r in rows if not r["ok"]]
+    if as_json:
+        sys.stdout.write(json.dumps({"checked": len(rows), "bad": bad}) + "\n")
+    else:
+        for r in bad:
+            err_console.print(f"[red]bad[/] {r['stage']}/{r['key'][:16]}: {r['problem']}")
+        Console().print(f"{len(rows)} artifacts checked, {len(bad)} bad")
+    if bad:
+        raise typer.Exit(1)
+
+
+@cache_app.command("gc")
+def cache_gc(cache_dir: CacheOpt = None, as_json: JsonOpt = False) -> None:
+    """Remove corrupt artifacts, temporary leftovers and artifacts of outdated stage versions."""
+    removed = Store(cache_dir).gc(_stage_versions())
+    if as_json:
+        sys.stdout.write(json.dumps({"removed": removed}) + "\n")
+        return
+    for r in removed:
+        Console().print(f"removed {r['stage']}/{r['key'][:16]} ({r['reason']}, {_size(r['bytes'])})")
+    Console().print(f"{len(removed)} removed")
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000:
+            return f"{n:.0f} {unit}"
+        n /= 1000
+    return f"{n:.1f} TB"
+
+
+def _age(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.0f} min" if s < 7200 else f"{s / 3600:.1f} h" if s < 172800 else f"{s / 86400:.0f} d"
+
+
+def main() -> None:
+    """Console-script entry point."""
+    t0 = time.perf_counter()
+    del t0
+    app()

@@ -1,0 +1,309 @@
+"""Weather records: reading, validation, canonical units and day slices.
+
+Canonical columns (one name and unit each, used everywhere):
+
+=========  ==========  ===============================================
+time       -           timestamp, local standard time (naive)
+T_out      degC        outdoor air temperature
+C_out      ppm         outdoor CO2 concentration
+H_out      g m-3       outdoor absolute humidity
+Q_rad      W m-2       outdoor global horizontal radiation
+RH_out     %           outdoor relative humidity (derived, <= 100)
+=========  ==========  ===============================================
+
+Sources: the bundled records (``greensboro``: NREL TMY3, a typical year, hourly;
+``bleiswijk``: measured, 5 min, 2009-10-20 to 2010-02-07), a user's EnergyPlus ``.epw`` or
+TMY3 ``.csv`` (read with ``pvlib.iotools``), or a CSV in the documented schema (README).
+Typical-year records are indexed by month and day; dated records by the full date.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ghcli.errors import GhcliError
+from ghcli.model import h_sat_exact, p_sat
+
+CANONICAL = ("T_out", "C_out", "H_out", "Q_rad")
+NOMINAL_YEAR = 2001  # typical-year records are placed in this (non-leap) year
+BUNDLED = {"greensboro": "greensboro_tmy3.parquet", "bleiswijk": "bleiswijk_2009.parquet"}
+RANGES = {"T_out": (-60.0, 60.0), "C_out": (150.0, 5000.0), "H_out": (0.0, 100.0), "Q_rad": (-10.0, 1500.0)}
+
+
+@dataclass(frozen=True)
+class WeatherRecord:
+    """A validated weather record at its native step, in canonical units."""
+
+    name: str
+    data: pd.DataFrame
+    typical_year: bool
+    digest: str
+
+    @property
+    def first_day(self) -> dt.date:
+        return self.data["time"].iloc[0].date()
+
+    @property
+    def last_day(self) -> dt.date:
+        return (self.data["time"].iloc[-1] - pd.Timedelta(seconds=1)).date()
+
+    def covered(self) -> str:
+        return f"{self.first_day.isoformat()} to {self.last_day.isoformat()}"
+
+
+def rh_from_h(H: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Relative humidity [%] from absolute humidity [g m-3] and temperature [degC]."""
+    return 100 * np.asarray(H) / np.asarray(h_sat_exact(np.asarray(T)))
+
+
+def h_from_rh(RH: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Absolute humidity [g m-3] from relative humidity [%] and temperature [degC]."""
+    return np.asarray(RH) / 100 * np.asarray(h_sat_exact(np.asarray(T)))
+
+
+def h_from_vp(vp: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Absolute humidity [g m-3] from vapour pressure [Pa]."""
+    return 2.1668 * np.asarray(vp) / (np.asarray(T) + 273.15)
+
+
+def ppm_from_mgm3(C: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """CO2 ppm from mg m-3 at temperature T [degC]."""
+    return np.asarray(C) * 1e-3 * (np.asarray(T) + 273.15) / 0.53637
+
+
+def _digest(df: pd.DataFrame) -> str:
+    h = hashlib.sha256()
+    h.update(df["time"].to_numpy().astype("datetime64[s]").astype(np.int64).tobytes())
+    for col in CANONICAL:
+        h.update(np.ascontiguousarray(df[col].to_numpy(np.float64)).tobytes())
+    return h.hexdigest()
+
+
+def canonicalise(df: pd.DataFrame, name: str, typical_year: bool, max_gap_s: float) -> WeatherRecord:
+    """Validate ``df`` (time + canonical columns), fill short gaps, clip, derive RH_out."""
+    missing = [c for c in ("time", *CANONICAL) if c not in df.columns]
+    if missing:
+        raise GhcliError(f"weather {name}: missing column(s) {', '.join(missing)}")
+    df = df[["time", *CANONICAL]].copy()
+    df["time"] = pd.to_datetime(df["time"]).dt.tz_localize(None) if hasattr(df["time"], "dt") else df["time"]
+    df = df.sort_values("time").reset_index(drop=True)
+    if len(df) < 2:
+        raise GhcliError(f"weather {name}: fewer than two rows")
+    secs = df["time"].to_numpy().astype("datetime64[s]").astype(np.int64)
+    steps = np.diff(secs)
+    if np.any(steps <= 0):
+        raise GhcliError(f"weather {name}: duplicate timestamp at {df['time'].iloc[int(np.argmin(steps)) + 1]}")
+    worst = int(np.argmax(steps))
+    if steps[worst] > max_gap_s + np.median(steps):
+        raise GhcliError(f"weather {name}: gap of {steps[worst] / 3600:.1f} h after {df['time'].iloc[worst]} "
+                         f"(longest fillable gap {max_gap_s / 3600:.1f} h)")
+    for col in CANONICAL:
+        values = pd.to_numeric(df[col], errors="coerce").to_numpy(np.float64)
+        bad = ~np.isfinite(values)
+        if bad.all():
+            raise GhcliError(f"weather {name}: column {col} has no numeric values")
+        if bad.any():
+            run = _longest_run(bad, secs)
+            if run > max_gap_s:
+                first = df["time"].iloc[int(np.argmax(bad))]
+                raise GhcliError(f"weather {name}: {col} is missing for {run / 3600:.1f} h near {first} "
+                                 f"(longest fillable gap {max_gap_s / 3600:.1f} h)")
+            values[bad] = np.interp(secs[bad], secs[~bad], values[~bad])
+        lo, hi = RANGES[col]
+        if values.min() < lo or values.max() > hi:
+            i = int(np.argmin(values)) if values.min() < lo else int(np.argmax(values))
+            raise GhcliError(f"weather {name}: {col} = {values[i]:g} at {df['time'].iloc[i]} is outside "
+                             f"the physical range [{lo:g}, {hi:g}]")
+        df[col] = values
+    df["Q_rad"] = df["Q_rad"].clip(lower=0.0)
+    df["H_out"] = np.minimum(df["H_out"], h_sat_exact(df["T_out"].to_numpy()))
+    df["RH_out"] = rh_from_h(df["H_out"].to_numpy(), df["T_out"].to_numpy())
+    return WeatherRecord(name=name, data=df, typical_year=typical_year, digest=_digest(df))
+
+
+def _longest_run(mask: np.ndarray, secs: np.ndarray) -> float:
+    """Longest duration [s] of consecutive True entries, measured between valid neighbours."""
+    longest, start = 0.0, None
+    for i, m in enumerate(mask):
+        if m and start is None:
+            start = i
+        if (not m or i == len(mask) - 1) and start is not None:
+            end = i if not m else i + 1
+            left = secs[start - 1] if start > 0 else secs[start]
+            right = secs[end] if end < len(secs) else secs[-1]
+            longest = max(longest, float(right - left))
+            start = None
+    return longest
+
+
+def _typical(df: pd.DataFrame) -> pd.DataFrame:
+    """Place a typical-year table in NOMINAL_YEAR; hour-ending values move to mid-interval."""
+    t = pd.to_datetime(df["time"]).dt.tz_localize(None) - pd.Timedelta(minutes=30)
+    df = df.copy()
+    df["time"] = [x.replace(year=NOMINAL_YEAR) for x in t]
+    return df
+
+
+def read_tmy3(path: Path, co2_ppm: float) -> pd.DataFrame:
+    """A TMY3 file through ``pvlib.iotools.read_tmy3`` as a canonical (unvalidated) table."""
+    import pvlib
+
+    try:
+        data, _meta = pvlib.iotools.read_tmy3(str(path), coerce_year=NOMINAL_YEAR)
+    except Exception as exc:  # pvlib raises many kinds on malformed files
+        raise GhcliError(f"weather {path}: not a readable TMY3 file ({exc})") from None
+    return _from_pvlib(data, co2_ppm, path)
+
+
+def read_epw(path: Path, co2_ppm: float) -> pd.DataFrame:
+    """An EnergyPlus EPW file through ``pvlib.iotools.read_epw``."""
+    import pvlib
+
+    try:
+        data, _meta = pvlib.iotools.read_epw(str(path), coerce_year=NOMINAL_YEAR)
+    except Exception as exc:
+        raise GhcliError(f"weather {path}: not a readable EPW file ({exc})") from None
+    return _from_pvlib(data, co2_ppm, path)
+
+
+def _from_pvlib(data: pd.DataFrame, co2_ppm: float, path: Path) -> pd.DataFrame:
+    need = {"temp_air": "dry-bulb temperature", "relative_humidity": "relative humidity", "ghi": "GHI"}
+    missing = [v for k, v in need.items() if k not in data.columns]
+    if missing:
+        raise GhcliError(f"weather {path}: missing {', '.join(missing)}")
+    T = data["temp_air"].to_numpy(np.float64)
+    df = pd.DataFrame({
+        "time": data.index.tz_localize(None) if data.index.tz is not None else data.index,
+        "T_out": T,
+        "C_out": co2_ppm,
+        "H_out": h_from_rh(data["relative_humidity"].to_numpy(np.float64).clip(0, 100), T),
+        "Q_rad": data["ghi"].to_numpy(np.float64),
+    })
+    return _typical(df)
+
+
+def read_schema_csv(path: Path, co2_ppm: float) -> pd.DataFrame:
+    """A CSV in the documented schema: time, T_out [degC], RH_out [%] or H_out [g m-3],
+    Q_rad [W m-2], optional C_out [ppm]."""
+    try:
+        df = pd.read_csv(path)
+    except Exception as exc:
+        raise GhcliError(f"weather {path}: not a readable CSV ({exc})") from None
+    if "time" not in df.columns:
+        raise GhcliError(f"weather {path}: missing column time (schema: time,T_out,RH_out|H_out,Q_rad[,C_out])")
+    try:
+        df["time"] = pd.to_datetime(df["time"])
+    except Exception:
+        raise GhcliError(f"weather {path}: column time is not ISO 8601 timestamps") from None
+    if "H_out" not in df.columns:
+        if "RH_out" not in df.columns:
+            raise GhcliError(f"weather {path}: missing column RH_out or H_out")
+        df["H_out"] = h_from_rh(pd.to_numeric(df["RH_out"], errors="coerce").clip(0, 100),
+                                pd.to_numeric(df["T_out"], errors="coerce") if "T_out" in df else np.nan)
+    if "C_out" not in df.columns:
+        df["C_out"] = co2_ppm
+    return df
+
+
+def _is_tmy3(path: Path) -> bool:
+    with open(path, errors="replace") as fh:
+        fh.readline()
+        return "Date (MM/DD/YYYY)" in fh.readline()
+
+
+def load_weather(source: str, co2_ppm: float = 415.0, max_gap_s: float = 3600.0) -> WeatherRecord:
+    """A validated record from a bundled name or a file path (.epw, TMY3 .csv, schema .csv)."""
+    if source in BUNDLED:
+        ref = resources.files("ghcli") / "data" / "weather" / BUNDLED[source]
+        with resources.as_file(ref) as fp:
+            df = pd.read_parquet(fp)
+        return WeatherRecord(source, df, typical_year=source == "greensboro", digest=_digest(df))
+    path = Path(source)
+    if not path.is_file():
+        raise GhcliError(f"weather: no bundled record or file named {source!r} "
+                         f"(bundled: {', '.join(BUNDLED)})")
+    suffix = path.suffix.lower()
+    if suffix == ".epw":
+        return canonicalise(read_epw(path, co2_ppm), path.name, True, max_gap_s)
+    if suffix == ".csv" and _is_tmy3(path):
+        return canonicalise(read_tmy3(path, co2_ppm), path.name, True, max_gap_s)
+    if suffix == ".csv":
+        return canonicalise(read_schema_csv(path, co2_ppm), path.name, False, max_gap_s)
+    raise GhcliError(f"weather {path}: unknown format {suffix!r} (use .epw, TMY3 .csv or schema .csv)")
+
+
+def _seconds(times: pd.Series | np.ndarray) -> np.ndarray:
+    return np.asarray(times).astype("datetime64[s]").astype(np.int64).astype(np.float64)
+
+
+def sample(record: WeatherRecord, times: np.ndarray) -> np.ndarray:
+    """Weather (n, 4) [T_out, C_out, H_out, Q_rad] at ``times`` (datetime64), linear in time.
+
+    Typical-year records wrap around the year end; dated records hold their end values.
+    """
+    t_rec = _seconds(record.data["time"])
+    t = _seconds(times)
+    out = np.empty((len(t), len(CANONICAL)))
+    if record.typical_year:
+        period = 365 * 86400.0
+        origin = _seconds(np.array([np.datetime64(f"{NOMINAL_YEAR}-01-01T00:00:00")]))[0]
+        t = origin + np.mod(t - origin, period)
+        t_rec = np.concatenate([t_rec[-1:] - period, t_rec, t_rec[:1] + period])
+    for j, col in enumerate(CANONICAL):
+        v = record.data[col].to_numpy(np.float64)
+        if record.typical_year:
+            v = np.concatenate([v[-1:], v, v[:1]])
+        out[:, j] = np.interp(t, t_rec, v)
+    out[:, 2] = np.minimum(out[:, 2], h_sat_exact(out[:, 0]))
+    return out
+
+
+def resolve_day(record: WeatherRecord, date: dt.date) -> np.datetime64:
+    """Midnight of ``date`` on the record's time axis; an error names the covered range."""
+    if record.typical_year:
+        if (date.month, date.day) == (2, 29):
+            raise GhcliError(f"weather {record.name}: a typical year has no 29 February")
+        return np.datetime64(dt.datetime(NOMINAL_YEAR, date.month, date.day), "s")
+    if not record.first_day <= date <= record.last_day:
+        raise GhcliError(f"weather {record.name}: {date.isoformat()} is outside the record, "
+                         f"which covers {record.covered()}")
+    return np.datetime64(dt.datetime(date.year, date.month, date.day), "s")
+
+
+def day_weather(record: WeatherRecord, date: dt.date, step: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` samples from midnight of ``date`` every ``step`` [s]: (times, d (n, 4))."""
+    t0 = resolve_day(record, date)
+    times = t0 + (np.arange(n) * step).astype("timedelta64[s]")
+    return times, sample(record, times)
+
+
+def table(record: WeatherRecord, step: float) -> pd.DataFrame:
+    """The whole record resampled every ``step`` [s], canonical columns plus RH_out."""
+    t0 = np.datetime64(dt.datetime.combine(record.first_day, dt.time()), "s")
+    t1 = np.datetime64(dt.datetime.combine(record.last_day, dt.time()), "s") + np.timedelta64(86400, "s")
+    times = np.arange(t0, t1, np.timedelta64(int(step), "s"))
+    d = sample(record, times)
+    df = pd.DataFrame(d, columns=list(CANONICAL))
+    df.insert(0, "time", times)
+    df["RH_out"] = np.minimum(rh_from_h(df["H_out"].to_numpy(), df["T_out"].to_numpy()), 100.0)
+    return df
+
+
+def parse_date(text: str) -> dt.date:
+    """A date from YYYY-MM-DD (or MM-DD, placed in the nominal year)."""
+    try:
+        if len(text) == 5:
+            return dt.date.fromisoformat(f"{NOMINAL_YEAR}-{text}")
+        return dt.date.fromisoformat(text)
+    except ValueError:
+        raise GhcliError(f"date {text!r} is not YYYY-MM-DD") from None
+
+
+__all__ = ["WeatherRecord", "day_weather", "load_weather", "p_sat", "parse_date", "sample", "table"]
