@@ -62,8 +62,9 @@ class Economics:
     p_C: float = par(0.15, "EUR kg-1", "industrial CO2 price", "A")
     p_y: float = par(0.90, "EUR kg-1", "tomato selling price (fresh weight)", "A")
     k_B_fruit: float = par(0.65, "-", "fruit fraction of fresh biomass", "A")
-    COP_h: float = par(1.0, "-", "heating efficiency (1 = power priced directly, as printed)", "A")
-    COP_c: float = par(1.0, "-", "cooling efficiency (1 = power priced directly, as printed)", "A")
+    COP_h: float = par(3.5, "-", "heat-pump COP of the semi-closed solar greenhouse (1 = power priced as printed; "
+                       "with 1, heating alone exceeds V on most days)", "A")
+    COP_c: float = par(4.0, "-", "cooling COP (heat pump / aquifer), as COP_h", "A")
     c_T: float = par(0.05, "EUR m-2 K-1 h-1", "temperature soft-bound penalty", "A")
     c_C: float = par(1e-4, "EUR m-2 ppm-1 h-1", "CO2 soft-bound penalty", "A")
     c_RH: float = par(2e-3, "EUR m-2 %-1 h-1", "RH soft-bound penalty", "A")
@@ -98,9 +99,13 @@ class PlanConfig:
     dt: float = par(300.0, "s", "Delta t_o")
     n_steps: int = par(288, "-", "N_o")
     x0: tuple[float, ...] = par((20.0, 600.0, 75.0, 1.0), "[degC, ppm, %, kg m-2]", "documented default initial state")
-    n_substeps: int = par(3, "-", "RK4 sub-steps per interval (explicit Euler at 300 s diverges, F7)")
+    discretisation: str = par("collocation", "-", "collocation (Radau, paper) or rk4 (explicit Euler at 300 s diverges, F7)")
+    collocation_degree: int = par(4, "-", "collocation degree (paper: 4)")
+    n_substeps: int = par(3, "-", "RK4 sub-steps per interval when discretisation = rk4")
     max_iter: int = par(500, "-", "IPOPT iterations")
     tol: float = par(1e-6, "-", "IPOPT tolerance")
+    acceptable_tol: float = par(1e-4, "-", "IPOPT acceptable tolerance (3 consecutive iterations)")
+    homotopy: bool = par(False, "-", "first solve with smoothing 1e-2, then warm-start at model.gamma")
 
 
 @dataclass(frozen=True)
@@ -178,7 +183,7 @@ class Config:
         return self.to_dict()[name]
 
 
-_CHOICES = {("nmpc", "solver"): {"sqp", "ipopt"}, ("train", "activation"): {"relu", "tanh", "gelu"}}
+_CHOICES = {("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("train", "activation"): {"relu", "tanh", "gelu"}}
 
 
 def _coerce(section: str, name: str, default: Any, value: Any) -> Any:

@@ -205,3 +205,24 @@ def build_rk4(p: GreenhouseParams, dt: float, n_sub: int) -> ca.Function:
         k4 = f(xk + h * k3, u, d)
         xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return ca.Function("F", [x, u, d], [xk], ["x", "u", "d"], ["x_next"])
+
+
+def build_collocation(p: GreenhouseParams, dt: float, degree: int = 4) -> tuple[ca.Function, int]:
+    """Radau collocation residuals over one interval of ``dt`` [s] (paper: orthogonal collocation).
+
+    Returns G(x0, xc, u, d) -> (residuals (NX*degree), x_end (NX)), where xc stacks the
+    ``degree`` collocation states, and the degree.  Residuals are scaled by 1/dt.
+    """
+    tau = ca.collocation_points(degree, "radau")
+    C, D, _B = ca.collocation_coeff(tau)
+    f = build_rhs(p)
+    x0, u, d = ca.SX.sym("x0", NX), ca.SX.sym("u", NU), ca.SX.sym("d", ND)
+    xc = ca.SX.sym("xc", NX, degree)
+    Z = ca.horzcat(x0, xc)
+    res = []
+    for j in range(degree):
+        xp = Z @ C[:, j]
+        res.append(xp / dt - f(xc[:, j], u, d))
+    x_end = Z @ D
+    G = ca.Function("G", [x0, ca.vec(xc), u, d], [ca.vertcat(*res), x_end], ["x0", "xc", "u", "d"], ["res", "x_end"])
+    return G, degree

@@ -1,0 +1,120 @@
+"""The closed loop: a controller every 60 s on the CVODES plant under the actual weather.
+
+Information pattern (README, "What the controller knows"): at step k the controller
+measures the plant state x_k and the current actual weather d_k; predictions beyond the
+current step use the forecast.  The policy input is w_k = [x_k, x_ref,k, u_ref,k, d_k].
+References: u_ref is the plan's input held over each 300 s plan step (it is piecewise
+constant in the plan); x_ref is the plan's state trajectory interpolated linearly to 60 s.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from ghcli.config import Config
+from ghcli.model import DIST_NAMES, INPUT_NAMES, NX, STATE_NAMES
+from ghcli.plant import Plant
+from ghcli.uncertainty import actual_weather, noise
+
+W_NAMES = (*STATE_NAMES, *(f"{n}_ref" for n in STATE_NAMES), *(f"{n}_ref" for n in INPUT_NAMES), *DIST_NAMES)
+
+
+class Controller(Protocol):
+    """What the loop needs of a controller."""
+
+    def reset(self) -> None: ...
+
+    def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> Any: ...
+
+
+@dataclass
+class References:
+    """The plan resampled to the control step: x_ref (n+1, 4), u_ref (n, 4), forecast d (n, 4)."""
+
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+    d_forecast: np.ndarray
+
+
+def references(plan_x: np.ndarray, plan_u: np.ndarray, d_forecast: np.ndarray, plan_dt: float, dt_c: float,
+               n: int) -> References:
+    """Resample the plan (x (No+1, 4), u (No, 4) every ``plan_dt``) to ``n`` steps of ``dt_c`` [s]."""
+    t_plan = np.arange(len(plan_x)) * plan_dt
+    t = np.minimum(np.arange(n + 1) * dt_c, t_plan[-1])
+    x_ref = np.column_stack([np.interp(t, t_plan, plan_x[:, j]) for j in range(NX)])
+    idx = np.minimum((np.arange(n) * dt_c // plan_dt).astype(int), len(plan_u) - 1)
+    return References(x_ref=x_ref, u_ref=plan_u[idx], d_forecast=d_forecast[:n])
+
+
+@dataclass
+class LoopResult:
+    """Trajectory and per-step facts of one closed loop."""
+
+    x: np.ndarray  # (n+1, 4)
+    u: np.ndarray  # (n, 4)
+    w: np.ndarray  # (n, 16) policy inputs
+    d_actual: np.ndarray  # (n, 4)
+    info: dict[str, np.ndarray] = field(default_factory=dict)
+    origin: np.ndarray | None = None
+
+
+def day_noise(cfg: Config, date: dt.date, draw: int, n: int, step: float) -> np.ndarray:
+    """The forecast-error noise of one day and draw (independent of level and controller)."""
+    return noise(cfg.seed, date.toordinal(), draw, n, step, cfg.weather.error_tau_s)
+
+
+def run_loop(cfg: Config, plant: Plant, controller: Controller, refs: References, d_forecast_ext: np.ndarray,
+             d_actual_ext: np.ndarray, x0: np.ndarray, n: int,
+             kick: Callable[[int, np.ndarray], np.ndarray] | None = None,
+             on_step: Callable[[int], None] | None = None) -> LoopResult:
+    """Simulate ``n`` control steps from ``x0``.
+
+    ``d_forecast_ext`` and ``d_actual_ext`` hold n + N rows (the horizon reaches past the
+    last step).  ``kick(k, x)`` may return a perturbed plant state (dataset coverage).
+    """
+    N = cfg.nmpc.n_horizon
+    x = np.empty((n + 1, NX))
+    u = np.empty((n, 4))
+    w = np.empty((n, 16))
+    x[0] = x0
+    info: dict[str, list[Any]] = {}
+    controller.reset()
+    u_ext = np.vstack([refs.u_ref, np.repeat(refs.u_ref[-1:], N, axis=0)])
+    xr_ext = np.vstack([refs.x_ref, np.repeat(refs.x_ref[-1:], N, axis=0)])
+    for k in range(n):
+        if kick is not None:
+            x[k] = kick(k, x[k])
+        d_h = d_forecast_ext[k:k + N].copy()
+        d_h[0] = d_actual_ext[k]  # the current weather is measured
+        w[k] = np.concatenate([x[k], xr_ext[k], u_ext[k], d_actual_ext[k]])
+        res = controller.step(x[k], xr_ext[k:k + N + 1], u_ext[k:k + N], d_h)
+        u[k] = res.u
+        for name, value in vars(res).items():
+            if name != "u":
+                info.setdefault(name, []).append(value)
+        x[k + 1] = plant.step(x[k], u[k], d_actual_ext[k])
+        if on_step is not None:
+            on_step(k)
+    return LoopResult(x=x, u=u, w=w, d_actual=d_actual_ext[:n], info={k: np.asarray(v) for k, v in info.items()})
+
+
+def tracking_rmse(x: np.ndarray, x_ref: np.ndarray) -> dict[str, float]:
+    """RMSE per state of x (n+1, 4) against x_ref (n+1, 4) [degC, ppm, %, kg m-2]."""
+    e = x - x_ref
+    return {f"rmse_{name}": float(np.sqrt(np.mean(e[1:, j] ** 2))) for j, name in enumerate(STATE_NAMES)}
+
+
+def timing_stats(ms: np.ndarray, prefix: str) -> dict[str, float]:
+    """mean, SD, median, p95, max [ms] of per-step times."""
+    ms = np.asarray(ms, float)
+    return {f"{prefix}_mean": float(ms.mean()), f"{prefix}_sd": float(ms.std(ddof=1)) if len(ms) > 1 else 0.0,
+            f"{prefix}_median": float(np.median(ms)), f"{prefix}_p95": float(np.percentile(ms, 95)),
+            f"{prefix}_max": float(ms.max())}
+
+
+

@@ -1,0 +1,158 @@
+"""Lower level: the tracking NMPC (paper Sec. III-B, eq. 10), built once per process.
+
+min  sum_{j<N} ||(x_j - xref_j)/s||^2_Q + ||u_j - uref_j||^2_R + ||(x_N - xref_N)/s||^2_P + c ||slack||_1
+s.t. x_0 = x,  x_{j+1} = F(x_j, u_j, d_j) (one RK4 step of 60 s, stable there, flag F7),
+     0 <= u <= 1,  x_j in X relaxed by slacks (exact penalty) for j >= 1.
+
+States are scaled by ``nmpc.x_scale`` (soft-band widths) before Q = q I applies, since with C
+in ppm the CO2 term would swamp the rest.  Solvers: casadi ``sqpmethod`` with ``qrqp``
+(default, fastest measured) or IPOPT; both on expanded SX graphs and warm-started from the
+previous solution (primal and dual).  A failed solve returns the shifted previous input
+sequence, clipped, and is flagged; it never raises.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ghcli.config import Config
+from ghcli.model import ND, NU, NX, build_rk4
+
+
+@dataclass
+class NmpcStep:
+    """One NMPC call: the applied input and the solver facts."""
+
+    u: np.ndarray
+    success: bool
+    status: str
+    iterations: int
+    solver_ms: float
+    wall_ms: float
+    fallback: bool
+
+
+class TrackingNmpc:
+    """The NMPC of eq. (10) as one parametric NLP, solved every ``nmpc.dt`` seconds."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        c, b = cfg.nmpc, cfg.bounds
+        N = c.n_horizon
+        self.N = N
+        F = build_rk4(cfg.model, c.dt, 1)
+        sc = np.array(c.x_scale)
+        Xs = ca.SX.sym("Xs", NX, N + 1)
+        U = ca.SX.sym("U", NU, N)
+        S = ca.SX.sym("S", 3, N)
+        x0 = ca.SX.sym("x0", NX)
+        Xref = ca.SX.sym("Xref", NX, N + 1)
+        Uref = ca.SX.sym("Uref", NU, N)
+        D = ca.SX.sym("D", ND, N)
+        scm = ca.DM(sc)
+        X = Xs * ca.repmat(scm, 1, N + 1)
+        E = Xs - Xref / ca.repmat(scm, 1, N + 1)
+        J = c.q * ca.sumsqr(E) + c.r * ca.sumsqr(U - Uref) + c.c_hard * ca.sum1(ca.sum2(S))
+        g = [Xs[:, 0] - x0 / scm]
+        for j in range(N):
+            g.append(F(X[:, j], U[:, j], D[:, j]) / scm - Xs[:, j + 1])
+        band = ca.DM(np.array(b.x_soft_max) - np.array(b.x_soft_min))
+        lo = ca.DM(b.x_hard_min[:3])
+        hi = ca.DM(b.x_hard_max[:3])
+        for j in range(N):
+            g.append((X[:3, j + 1] - lo) / band + S[:, j])
+            g.append((hi - X[:3, j + 1]) / band + S[:, j])
+        w = ca.vertcat(ca.vec(Xs), ca.vec(U), ca.vec(S))
+        p = ca.vertcat(x0, ca.vec(Xref), ca.vec(Uref), ca.vec(D))
+        nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
+        if c.solver == "sqp":
+            # Gauss-Newton Hessian of the tracking cost (constant, positive definite): the QPs stay
+            # convex without regularisation and the SQP converges like a tracking problem should.
+            nw = w.numel()
+            diag = np.concatenate([np.full(NX * (N + 1), 2 * c.q), np.full(NU * N, 2 * c.r), np.full(3 * N, 1e-6)])
+            lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", nlp["g"].numel())
+            wsym, psym = ca.SX.sym("x", nw), ca.SX.sym("p", p.numel())
+            hess = ca.Function("nlp_hess_l", [wsym, psym, lam_f, lam_g],
+                               [ca.triu(lam_f * ca.diag(ca.DM(diag)))], ["x", "p", "lam_f", "lam_g"],
+                               ["hess_gamma_x_x"])
+            opts = {"hess_lag": hess,"qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False,
+                                                      "error_on_fail": False},
+                    "print_header": False, "print_iteration": False, "print_status": False,
+                    "print_time": False, "max_iter": c.max_iter,
+                    "error_on_fail": False}
+            self.solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
+        else:
+            opts = {"print_time": False, "error_on_fail": False,
+                    "ipopt": {"print_level": 0, "sb": "yes", "max_iter": c.max_iter, "tol": 1e-8,
+                              "warm_start_init_point": "yes", "mu_init": 1e-3}}
+            self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        n_eq, n_in = NX * (N + 1), 2 * 3 * N
+        self._lbg = np.zeros(n_eq + n_in)
+        self._ubg = np.concatenate([np.zeros(n_eq), np.full(n_in, np.inf)])
+        self._lbx = np.concatenate([np.full(NX * (N + 1), -np.inf), np.zeros(NU * N), np.zeros(3 * N)])
+        self._ubx = np.concatenate([np.full(NX * (N + 1), np.inf), np.ones(NU * N), np.full(3 * N, np.inf)])
+        self._sc = sc
+        self._w: np.ndarray | None = None
+        self._lam_x: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the warm start (start of a new closed loop)."""
+        self._w = self._lam_x = self._lam_g = None
+
+    def _shifted(self, x: np.ndarray, uref: np.ndarray) -> np.ndarray:
+        """Initial guess: previous solution shifted one step, or x tiled and u_ref when cold."""
+        N = self.N
+        if self._w is None:
+            xs = np.tile(x / self._sc, N + 1)
+            return np.concatenate([xs, uref.ravel(), np.zeros(3 * N)])
+        w = self._w
+        nx = NX * (N + 1)
+        xs = w[:nx].reshape(N + 1, NX)
+        us = w[nx:nx + NU * N].reshape(N, NU)
+        xs = np.vstack([xs[1:], xs[-1:]])
+        xs[0] = x / self._sc
+        us = np.vstack([us[1:], us[-1:]])
+        return np.concatenate([xs.ravel(), us.ravel(), np.zeros(3 * N)])
+
+    def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> NmpcStep:
+        """Solve for state x (4,), references xref (N+1, 4), uref (N, 4), weather d (N, 4)."""
+        N = self.N
+        w0 = self._shifted(x, uref)
+        p = np.concatenate([x, xref.ravel(), uref.ravel(), d.ravel()])
+        kw = {}
+        if self._lam_x is not None:
+            kw = {"lam_x0": self._lam_x, "lam_g0": self._lam_g}
+        t0 = time.perf_counter()
+        sol = self.solver(x0=w0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg, **kw)
+        wall_ms = (time.perf_counter() - t0) * 1e3
+        st = self.solver.stats()
+        wopt = np.asarray(sol["x"]).ravel()
+        ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(wopt)))
+        nx = NX * (N + 1)
+        if ok:
+            self._w, self._lam_x = wopt, np.asarray(sol["lam_x"]).ravel()
+            self._lam_g = np.asarray(sol["lam_g"]).ravel()
+            u = np.clip(wopt[nx:nx + NU], 0.0, 1.0)
+        else:
+            u = np.clip(self._fallback(uref), 0.0, 1.0)
+        if "t_wall_total" in st:
+            solver_ms = 1e3 * float(st["t_wall_total"])
+        else:  # sqpmethod reports its parts
+            solver_ms = 1e3 * sum(float(v) for k, v in st.items() if k.startswith("t_wall_"))
+        return NmpcStep(u=u, success=ok, status=str(st.get("return_status", "unknown")),
+                        iterations=int(st.get("iter_count", -1)), solver_ms=solver_ms, wall_ms=wall_ms,
+                        fallback=not ok)
+
+    def _fallback(self, uref: np.ndarray) -> np.ndarray:
+        """The previous solution's second input (shifted), or u_ref without one; warm start dropped."""
+        if self._w is None:
+            return uref[0]
+        nx = NX * (self.N + 1)
+        u = self._w[nx + NU:nx + 2 * NU].copy()
+        self.reset()
+        return u
