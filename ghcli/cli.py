@@ -184,3 +184,73 @@ def main() -> None:
     t0 = time.perf_counter()
     del t0
     app()
+
+
+@app.command()
+def plan(
+    date: DateOpt,
+    weather: WeatherOpt = None,
+    x0: Annotated[str | None, typer.Option("--x0", help="Initial state T,C,RH,B [degC, ppm, %, kg m-2] [default: config plan.x0].")] = None,
+    plot: PlotOpt = None,
+    config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
+) -> None:
+    """Solve the day-ahead economic OCP (288 steps of 300 s): references x_ref, u_ref.
+
+    Reports L (operating cost incl. soft-bound penalties), V (fruit value of the day's biomass)
+    and S = V - L in EUR, energy [kWh], CO2 [kg], minutes outside soft/hard bounds, solver facts.
+    """
+    from stages import plan as stage
+    from ghcli.weather import parse_date
+
+    res = _guard(lambda: stage.run(_context(config, cache_dir, quiet=as_json), parse_date(date), weather, x0, plot))
+    _emit(res, as_json, "plan", ["date", "status", "iterations", "solve_s", "S_eur", "L_eur", "V_eur", "L_heat",
+                                 "L_cool", "L_co2", "L_vent", "L_penalty", "heat_kWh", "cool_kWh", "co2_kg",
+                                 "B_start", "B_end", "soft_violation_min", "hard_violation_min", "steps"])
+
+
+@app.command()
+def nmpc(
+    date: DateOpt,
+    uncertainty: Annotated[float, typer.Option("--uncertainty", help="Forecast error level as a fraction (0.1 = 10 %).")] = 0.0,
+    seed: SeedOpt = None, weather: WeatherOpt = None, plot: PlotOpt = None,
+    config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
+) -> None:
+    """Run one day of the closed loop: tracking NMPC every 60 s (N = 5) on the CVODES plant.
+
+    Prints tracking RMSE per state [degC, ppm, %, kg m-2], L, V, S [EUR], violation minutes and
+    solve-time statistics [ms] (wall time around each solver call).
+    """
+    from stages import nmpc as stage
+    from stages.nmpc import parse_levels
+    from ghcli.weather import parse_date
+
+    def go() -> StageResult:
+        level = parse_levels(str(uncertainty))[0]
+        return stage.run(_context(config, cache_dir, seed, quiet=as_json), parse_date(date), level, weather, plot)
+
+    res = _guard(go)
+    _emit(res, as_json, "nmpc", ["date", "uncertainty", "steps", "failures", "fallbacks", "rmse_T", "rmse_C", "rmse_RH",
+                                 "S_eur", "L_eur", "V_eur", "soft_violation_min", "hard_violation_min",
+                                 "solve_ms_mean", "solve_ms_sd", "solve_ms_median", "solve_ms_p95", "solve_ms_max",
+                                 "solver_ms_median"])
+
+
+@app.command()
+def generate(
+    months: Annotated[float | None, typer.Option("--months", help="Months of days to label (30.44 d each) [default: config dataset.months = 8].")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", help="Worker processes (one solver each).")] = 1,
+    start: Annotated[str | None, typer.Option("--start", help="First day, YYYY-MM-DD or MM-DD [default: config dataset.start].")] = None,
+    backend: Annotated[str, typer.Option("--backend", help="loky (local processes) or dask (a cluster, with --address).")] = "loky",
+    address: Annotated[str | None, typer.Option("--address", help="Dask scheduler, tcp://host:port.")] = None,
+    weather: WeatherOpt = None, seed: SeedOpt = None,
+    config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
+) -> None:
+    """Label months of NMPC closed loops as pairs w = [x, x_ref, u_ref, d] -> u (one row per 60 s).
+
+    Resumable: finished days are kept as shards; the same command again computes only what is missing.
+    """
+    from stages import generate as stage
+
+    res = _guard(lambda: stage.run(_context(config, cache_dir, seed, quiet=as_json), months, jobs, start, weather,
+                                   backend, address))
+    _emit(res, as_json, "generate")

@@ -118,3 +118,31 @@ def timing_stats(ms: np.ndarray, prefix: str) -> dict[str, float]:
 
 
 
+
+
+def day_inputs(cfg: Config, rec: Any, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray, level: float,
+               draw: int, n: int) -> tuple[References, np.ndarray, np.ndarray]:
+    """References, forecast and actual weather (n + N rows each) of one day at the control step."""
+    from ghcli.weather import day_weather
+
+    c = cfg.nmpc
+    _, d_fc = day_weather(rec, date, c.dt, n + c.n_horizon)
+    e = day_noise(cfg, date, draw, n + c.n_horizon, c.dt)
+    d_act = actual_weather(d_fc, level, e, cfg.weather.error_T_floor)
+    refs = references(plan_x, plan_u, d_fc, cfg.plan.dt, c.dt, n)
+    return refs, d_fc, d_act
+
+
+def loop_table(res: LoopResult, refs: References, times: np.ndarray) -> dict[str, np.ndarray]:
+    """Columns of a closed-loop trajectory: time, w (16 named), applied u, next state, step facts."""
+    n = len(res.u)
+    cols: dict[str, np.ndarray] = {"time": times[:n]}
+    for j, name in enumerate(W_NAMES):
+        cols[name] = res.w[:, j]
+    for j, name in enumerate(INPUT_NAMES):
+        cols[name] = res.u[:, j]
+    for j, name in enumerate(STATE_NAMES):
+        cols[f"{name}_next"] = res.x[1:, j]
+    for name, v in res.info.items():
+        cols[name] = v
+    return cols

@@ -1,0 +1,218 @@
+"""Stage ``generate``: months of NMPC closed loops as labelled pairs w -> u, parallel and resumable.
+
+Work unit = one day.  Each day is independent: its plan starts from the configured x0, and
+its closed loop starts from that x0 plus a seeded perturbation, so results depend neither
+on scheduling nor on resumption.  Per day (all seeded by (root seed, day)):
+
+* forecast-error level drawn from ``dataset.uncertainty_levels`` (the paper's 1-30 %);
+* initial state perturbed uniformly by ``dataset.x0_spread``;
+* every ``dataset.kick_every_s`` the plant state is kicked by up to ``dataset.kick_spread``,
+  so that the data show recovery from deviations, not only the nominal trajectory.
+
+Each sample's ``origin`` is ``warmup`` (first ``warmup_s``), ``kick`` (30 min after a kick)
+or ``nominal``.  A finished day is one shard ``cache/shard/<key>/`` written atomically by
+the worker; the dataset artifact is a manifest of shard keys.  A rerun skips finished shards.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import functools
+import time
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+
+from ghcli.closed_loop import day_inputs, loop_table, run_loop
+from ghcli.config import Config
+from ghcli.context import RunContext, StageResult
+from ghcli.errors import GhcliError
+from ghcli.store import Store, make_key
+from ghcli.weather import NOMINAL_YEAR, WeatherRecord, load_weather, parse_date, resolve_day
+from stages import nmpc as nmpc_stage
+from stages import plan as plan_stage
+from stages import weather as weather_stage
+
+STAGE = "generate"
+VERSION = 1
+SHARD_STAGE = "shard"
+SHARD_SECTIONS = ("model", "economics", "bounds", "plan", "nmpc", "weather", "dataset")
+TIMING_COLUMNS = ("solver_ms", "wall_ms")  # measured, so not reproducible run to run
+
+
+def days(rec: WeatherRecord, start: str, months: float) -> list[dt.date]:
+    """The consecutive days to label (typical years wrap around the year end)."""
+    first = parse_date(start) if len(start) > 5 else dt.date(NOMINAL_YEAR, *map(int, start.split("-")))
+    n = max(1, round(months * 30.44))
+    out = []
+    for i in range(n):
+        d = first + dt.timedelta(days=i)
+        if rec.typical_year:
+            d = dt.date(NOMINAL_YEAR, d.month, d.day) if (d.month, d.day) != (2, 29) else None
+            if d is None:
+                continue
+        out.append(d)
+    resolve_day(rec, out[0])
+    resolve_day(rec, out[-1])  # a dated record must cover the whole span; the error names its range
+    return out
+
+
+def shard_key(ctx: RunContext, rec: WeatherRecord, date: dt.date) -> str:
+    cfg = ctx.config
+    conf = {s: cfg.section(s) for s in SHARD_SECTIONS} | {"seed": cfg.seed, "date": date.isoformat()}
+    conf["dataset"] = {k: v for k, v in conf["dataset"].items() if k not in ("months", "start")}
+    return make_key(SHARD_STAGE, VERSION, conf, {"weather": weather_stage.key(ctx, rec, cfg.plan.dt)})
+
+
+@functools.lru_cache(maxsize=4)
+def _record(source: str, co2: float, gap: float) -> WeatherRecord:
+    return load_weather(source, co2, gap)
+
+
+def _perturbations(cfg: Config, date: dt.date, x0: np.ndarray, n: int) -> tuple[float, np.ndarray, dict[int, np.ndarray]]:
+    ds, b = cfg.dataset, cfg.bounds
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, date.toordinal(), 0x6461]))
+    level = float(rng.choice(ds.uncertainty_levels))
+    lo, hi = np.array(b.x_hard_min), np.array(b.x_hard_max)
+    x_start = np.clip(x0 + rng.uniform(-1, 1, 4) * np.array(ds.x0_spread), lo, hi)
+    every = max(1, int(ds.kick_every_s // cfg.nmpc.dt))
+    kicks = {k: rng.uniform(-1, 1, 4) * np.array(ds.kick_spread) for k in range(every, n, every)}
+    return level, x_start, kicks
+
+
+def label_day(cfg: Config, source: str, store_root: str, date_iso: str, key: str) -> dict[str, Any]:
+    """Worker: plan (store or compute), closed loop, shard.  Returns the shard's summary."""
+    ctx = RunContext(config=cfg, store=Store(store_root), quiet=True)
+    art = ctx.store.get(SHARD_STAGE, key)
+    if art is not None:
+        return {**art.meta["metrics"], "cached": True}
+    t_start = time.perf_counter()
+    rec = _record(source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    date = dt.date.fromisoformat(date_iso)
+    n = cfg.dataset.steps_per_day
+    plan, _ = plan_stage.get(ctx, rec, date)
+    level, x_start, kicks = _perturbations(cfg, date, plan.x[0], n)
+    refs, d_fc, d_act = day_inputs(cfg, rec, date, plan.x, plan.u, level, 0, n)
+    lo, hi = np.array(cfg.bounds.x_hard_min), np.array(cfg.bounds.x_hard_max)
+
+    def kick(k: int, x: np.ndarray) -> np.ndarray:
+        return np.clip(x + kicks[k], lo, hi) if k in kicks else x
+
+    res = run_loop(cfg, nmpc_stage.plant(cfg), nmpc_stage.controller(cfg), refs, d_fc, d_act, x_start, n, kick=kick)
+    times = resolve_day(rec, date) + (np.arange(n) * cfg.nmpc.dt).astype("timedelta64[s]")
+    cols = loop_table(res, refs, times)
+    t_s = np.arange(n) * cfg.nmpc.dt
+    origin = np.full(n, "nominal", dtype=object)
+    for k in kicks:
+        origin[(t_s >= k * cfg.nmpc.dt) & (t_s < k * cfg.nmpc.dt + 1800)] = "kick"
+    origin[t_s < cfg.dataset.warmup_s] = "warmup"
+    df = pd.DataFrame(cols)
+    df.insert(1, "day", date.isoformat())
+    df["origin"] = origin
+    df["uncertainty"] = level
+    df["seed"] = cfg.seed
+    metrics = {"date": date_iso, "rows": n, "failed_solves": int((~res.info["success"]).sum()),
+               "uncertainty": level, "plan_status": plan.metrics["status"],
+               "wall_s": time.perf_counter() - t_start}
+    payload = {"version": VERSION, "date": date_iso, "seed": cfg.seed}
+    ctx.store.put(SHARD_STAGE, key, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
+                  metrics=metrics)
+    return {**metrics, "cached": False}
+
+
+def dataset_key(ctx: RunContext, shard_keys: list[str]) -> str:
+    return make_key(STAGE, VERSION, {"seed": ctx.config.seed}, {"shards": ",".join(shard_keys)})
+
+
+def run(ctx: RunContext, months: float | None = None, jobs: int = 1, start: str | None = None,
+        source: str | None = None, backend: str = "loky", address: str | None = None) -> StageResult:
+    """Label ``months`` of days from ``start`` with ``jobs`` worker processes."""
+    import dataclasses
+
+    from joblib import Parallel, delayed, parallel_config
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    cfg = ctx.config
+    if months is not None or start is not None:
+        cfg = dataclasses.replace(cfg, dataset=dataclasses.replace(
+            cfg.dataset, months=cfg.dataset.months if months is None else months,
+            start=cfg.dataset.start if start is None else start))
+        ctx = dataclasses.replace(ctx, config=cfg)
+    if cfg.dataset.months <= 0:
+        raise GhcliError("--months must be positive")
+    if jobs < 1:
+        raise GhcliError("--jobs must be at least 1")
+    if backend not in ("loky", "dask"):
+        raise GhcliError(f"--backend {backend!r}: use loky or dask")
+    src = source or cfg.weather.source
+    rec = weather_stage.record(ctx, src)
+    src = src if src in ("greensboro", "bleiswijk") else str(__import__("pathlib").Path(src).resolve())
+    todo_days = days(rec, cfg.dataset.start, cfg.dataset.months)
+    keys = [shard_key(ctx, rec, d) for d in todo_days]
+    dkey = dataset_key(ctx, keys)
+    t0 = time.perf_counter()
+    missing = [(d, k) for d, k in zip(todo_days, keys, strict=True) if ctx.store.get(SHARD_STAGE, k) is None]
+    results: list[dict[str, Any]] = []
+    if missing:
+        steps = cfg.dataset.steps_per_day
+        columns = [TextColumn("[bold]labelling"), BarColumn(), MofNCompleteColumn(), TextColumn("days"),
+                   TextColumn("{task.fields[steps]:,} steps"), TimeElapsedColumn(), TextColumn("ETA"),
+                   TimeRemainingColumn()]
+        client = None
+        if backend == "dask":
+            from dask.distributed import Client
+
+            if not address:
+                raise GhcliError("--backend dask needs --address tcp://host:port")
+            try:
+                client = Client(address, timeout="10s")
+            except Exception as exc:  # connection errors come in many types
+                raise GhcliError(f"--address {address}: cannot reach the Dask scheduler ({exc})") from None
+        try:
+            with Progress(*columns, console=ctx.console, disable=ctx.quiet) as prog, \
+                    parallel_config(backend=backend, n_jobs=jobs if backend == "loky" else -1):
+                task = prog.add_task("days", total=len(missing), steps=0)
+                par = Parallel(return_as="generator_unordered")
+                for out in par(delayed(label_day)(cfg, src, str(ctx.store.root.resolve()), d.isoformat(), k)
+                               for d, k in missing):
+                    results.append(out)
+                    prog.update(task, advance=1, steps=len(results) * steps)
+        finally:
+            if client is not None:
+                client.close()
+    arts = [ctx.store.get(SHARD_STAGE, k) for k in keys]
+    if any(a is None for a in arts):
+        raise GhcliError("some shards are missing after the run; rerun to resume")
+    manifest = pd.DataFrame({"day": [d.isoformat() for d in todo_days], "shard": keys,
+                             "rows": [a.meta["metrics"]["rows"] for a in arts],
+                             "failed_solves": [a.meta["metrics"]["failed_solves"] for a in arts],
+                             "uncertainty": [a.meta["metrics"]["uncertainty"] for a in arts]})
+    art = ctx.store.get(STAGE, dkey)
+    cached = art is not None and not results
+    if art is None:
+        payload = {"version": VERSION, "weather": rec.name, "start": cfg.dataset.start, "months": cfg.dataset.months}
+        art = ctx.store.put(STAGE, dkey, payload, tables={"manifest.parquet": pa.Table.from_pandas(manifest, preserve_index=False)},
+                            metrics={"days": len(todo_days), "rows": int(manifest["rows"].sum()),
+                                     "failed_solves": int(manifest["failed_solves"].sum())})
+    metrics = {"days": len(todo_days), "rows": int(manifest["rows"].sum()),
+               "failed_solves": int(manifest["failed_solves"].sum()), "wall_s": time.perf_counter() - t0,
+               "shards_computed": sum(1 for r in results if not r.get("cached")),
+               "shards_cached": len(todo_days) - sum(1 for r in results if not r.get("cached")),
+               "first_day": todo_days[0].isoformat(), "last_day": todo_days[-1].isoformat()}
+    return StageResult(STAGE, dkey, cached, [str(art.file("manifest.parquet"))], metrics)
+
+
+def load_rows(store: Store, dataset_key_: str) -> pd.DataFrame:
+    """All rows of a dataset, shards in manifest order."""
+    art = store.get(STAGE, dataset_key_)
+    if art is None:
+        raise GhcliError(f"dataset {dataset_key_[:12]} is not in the store; run ghcli generate")
+    frames = []
+    for k in art.table("manifest.parquet").column("shard").to_pylist():
+        shard = store.get(SHARD_STAGE, k)
+        if shard is None:
+            raise GhcliError(f"shard {k[:12]} of dataset {dataset_key_[:12]} is missing or corrupt; rerun ghcli generate")
+        frames.append(shard.table().to_pandas())
+    return pd.concat(frames, ignore_index=True)

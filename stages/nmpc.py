@@ -1,0 +1,104 @@
+"""Stage ``nmpc``: one day of the closed loop, tracking NMPC on the CVODES plant."""
+
+from __future__ import annotations
+
+import datetime as dt
+import functools
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+
+from ghcli.closed_loop import day_inputs, loop_table, run_loop, timing_stats, tracking_rmse
+from ghcli.config import Config
+from ghcli.context import RunContext, StageResult
+from ghcli.economics import score
+from ghcli.errors import GhcliError
+from ghcli.nmpc import TrackingNmpc
+from ghcli.plant import Plant
+from ghcli.store import make_key
+from ghcli.weather import resolve_day
+from stages import plan as plan_stage
+from stages import weather as weather_stage
+
+STAGE = "nmpc"
+VERSION = 1
+SECTIONS = ("model", "bounds", "nmpc", "weather", "seed")
+
+
+@functools.lru_cache(maxsize=2)
+def controller(cfg: Config) -> TrackingNmpc:
+    """One NMPC per process and configuration."""
+    return TrackingNmpc(cfg)
+
+
+@functools.lru_cache(maxsize=2)
+def plant(cfg: Config) -> Plant:
+    return Plant(cfg.model, cfg.nmpc.dt)
+
+
+def parse_levels(text: str) -> list[float]:
+    """'0.01,0.1' -> [0.01, 0.1]; each a fraction in [0, 1]."""
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise GhcliError(f"--uncertainty {text!r}: expected fractions like 0.1 or 0.01,0.1") from None
+    if not vals or any(not 0 <= v <= 1 for v in vals):
+        raise GhcliError(f"--uncertainty {text!r}: each level must be a fraction in [0, 1] (0.1 = 10 %)")
+    return vals
+
+
+def summarise(cfg: Config, x: np.ndarray, u: np.ndarray, x_ref: np.ndarray, info: dict, ms_key: str) -> dict:
+    """Economics, tracking and timing of a closed loop."""
+    m = score(x, u, cfg.nmpc.dt, cfg)
+    m.update(tracking_rmse(x, x_ref))
+    m["steps"] = len(u)
+    if "success" in info:
+        m["failures"] = int((~info["success"].astype(bool)).sum())
+    if ms_key in info:
+        m.update(timing_stats(info[ms_key], "solve_ms"))
+    return m
+
+
+def run(ctx: RunContext, date: dt.date, level: float, source: str | None = None,
+        plot: Path | None = None) -> StageResult:
+    """Simulate the 1440-step closed loop of ``date`` at forecast-error ``level``."""
+    cfg = ctx.config
+    rec = weather_stage.record(ctx, source)
+    resolve_day(rec, date)
+    n = cfg.dataset.steps_per_day
+    plan, _ = plan_stage.get(ctx, rec, date)
+    conf = {s: ctx.config.section(s) if s != "seed" else cfg.seed for s in SECTIONS} | {"level": level, "steps": n}
+    k = make_key(STAGE, VERSION, conf, {"plan": plan.key})
+    art = ctx.store.get(STAGE, k)
+    cached = art is not None
+    if art is None:
+        refs, d_fc, d_act = day_inputs(cfg, rec, date, plan.x, plan.u, level, 0, n)
+        from rich.progress import Progress
+
+        with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog:
+            task = prog.add_task(f"NMPC {date}", total=n)
+            res = run_loop(cfg, plant(cfg), controller(cfg), refs, d_fc, d_act, plan.x[0], n,
+                           on_step=lambda _k: prog.advance(task))
+        t0 = resolve_day(rec, date)
+        times = t0 + (np.arange(n) * cfg.nmpc.dt).astype("timedelta64[s]")
+        df = pd.DataFrame(loop_table(res, refs, times))
+        m = summarise(cfg, res.x, res.u, refs.x_ref, res.info, "wall_ms")
+        m.update(timing_stats(res.info["solver_ms"], "solver_ms"))
+        m.update({"date": date.isoformat(), "uncertainty": level, "fallbacks": int(res.info["fallback"].sum())})
+        payload = {"version": VERSION, "date": date.isoformat(), "level": level, "seed": cfg.seed}
+        art = ctx.store.put(STAGE, k, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
+                            metrics=m)
+    artifacts = [str(art.file("data.parquet"))]
+    if plot is not None:
+        from ghcli.plots import plot_day
+
+        df = art.table().to_pandas()
+        x = np.vstack([df[["T", "C", "RH", "B"]].to_numpy(), df[["T_next", "C_next", "RH_next", "B_next"]].to_numpy()[-1:]])
+        u = df[["u_V", "u_C", "u_Qh", "u_Qc"]].to_numpy()
+        hours = np.arange(len(x)) * cfg.nmpc.dt / 3600
+        hp = np.arange(len(plan.x)) * cfg.plan.dt / 3600
+        plot_day(plot, cfg, hours, {"NMPC": (x, u)}, plan.x, hp, f"NMPC {date}, uncertainty {level:g}")
+        artifacts.append(str(plot))
+    return StageResult(STAGE, k, cached, artifacts, art.meta["metrics"])
