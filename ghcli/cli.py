@@ -254,3 +254,63 @@ def generate(
     res = _guard(lambda: stage.run(_context(config, cache_dir, seed, quiet=as_json), months, jobs, start, weather,
                                    backend, address))
     _emit(res, as_json, "generate")
+
+
+@app.command()
+def train(
+    dataset: Annotated[str | None, typer.Option("--dataset", help="Dataset key (or a unique prefix) [default: the configured dataset, generated if missing].")] = None,
+    search: Annotated[int, typer.Option("--search", help="Random-search candidates (depth, width, activation) under train.max_bytes.")] = 0,
+    jobs: Annotated[int, typer.Option("--jobs", help="Worker processes if the dataset must be generated.")] = 1,
+    seed: SeedOpt = None, config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
+) -> None:
+    """Train the policy network u = pi_NN(w) (16 -> 5 x 26 -> 4 by default, 3,358 params, 13.4 kB fp32).
+
+    Reports parameters, bytes (fp32), validation and test MSE (per output, inputs in [0,1]), epochs, wall time [s].
+    """
+    from stages import train as stage
+
+    res = _guard(lambda: stage.run(_context(config, cache_dir, seed, quiet=as_json), dataset, search, jobs))
+    if not as_json and search:
+        from ghcli.store import Store as _S
+
+        art = _S(cache_dir).get("train", res.key)
+        if art is not None:
+            t = Table(title="random search")
+            df = art.table("search.parquet").to_pandas()
+            for col in df.columns:
+                t.add_column(col)
+            for _, r in df.iterrows():
+                t.add_row(*[f"{v:.3e}" if isinstance(v, float) else str(v) for v in r])
+            Console().print(t)
+    _emit(res, as_json, "train")
+
+
+@app.command()
+def export(
+    fmt: Annotated[str, typer.Option("--format", help="onnx or c.")] = "onnx",
+    out: Annotated[Path, typer.Option("--out", help="Output directory.")] = Path("export"),
+    model: Annotated[str | None, typer.Option("--model", help="Train artifact key [default: the configured pipeline's, trained if missing].")] = None,
+    config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
+) -> None:
+    """Export the trained policy: ONNX file, or a dependency-free C source and header (no allocation)."""
+    from stages import train as stage
+    from ghcli import export as ex
+
+    def go() -> StageResult:
+        if fmt not in ("onnx", "c"):
+            raise GhcliError(f"--format {fmt!r}: use onnx or c")
+        ctx = _context(config, cache_dir, quiet=as_json)
+        if model is None:
+            art, _ = stage.get(ctx, stage.default_dataset(ctx))
+        else:
+            art = ctx.store.get("train", model)
+            if art is None:
+                raise GhcliError(f"--model {model}: no train artifact with that key in {ctx.store.root}")
+        weights = stage.load_weights(art)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = [ex.to_onnx(weights, out / "ghcli_policy.onnx")] if fmt == "onnx" else list(ex.to_c(weights, out))
+        metrics = {"params": art.meta["metrics"]["params"], "bytes_fp32": art.meta["metrics"]["bytes"],
+                   "files": {p.name: p.stat().st_size for p in paths}}
+        return StageResult("export", art.key, True, [str(p) for p in paths], metrics)
+
+    _emit(_guard(go), as_json, "export")

@@ -82,7 +82,7 @@ class TrackingNmpc:
             opts = {"hess_lag": hess,"qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False,
                                                       "error_on_fail": False},
                     "print_header": False, "print_iteration": False, "print_status": False,
-                    "print_time": False, "max_iter": c.max_iter,
+                    "print_time": False, "max_iter": c.max_iter, "show_eval_warnings": False,
                     "error_on_fail": False}
             self.solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
         else:

@@ -1,0 +1,139 @@
+"""The policy network u = pi_NN(w; Theta) (paper Sec. IV), its safe storage and fast inference.
+
+Architecture: 16 inputs w = [x, x_ref, u_ref, d] normalised with the training split's mean
+and SD, hidden layers h^l = beta(b^l + W^l h^(l-1)), a linear output layer, and clipping of
+the output to [0, 1] at inference (the labels sit on the bounds often, which a sigmoid
+could only approach).  Memory as the paper counts it: N_Theta = sum n_l (n_(l-1) + 1).
+
+Weights and normalisation are stored with safetensors (no code runs on load) and their
+SHA-256 is checked before use.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.numpy import load_file, save_file
+
+from ghcli.errors import GhcliError
+from ghcli.store import file_sha256
+
+N_IN, N_OUT = 16, 4
+ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "gelu": torch.nn.GELU}
+
+
+def param_count(hidden: tuple[int, ...], n_in: int = N_IN, n_out: int = N_OUT) -> int:
+    """N_Theta = sum_l n_l (n_(l-1) + 1)."""
+    sizes = (n_in, *hidden, n_out)
+    return sum(sizes[i + 1] * (sizes[i] + 1) for i in range(len(sizes) - 1))
+
+
+class PolicyNet(torch.nn.Module):
+    """MLP 16 -> hidden -> 4 with normalisation buffers; forward returns the unclipped output."""
+
+    def __init__(self, hidden: tuple[int, ...], activation: str = "relu") -> None:
+        super().__init__()
+        layers: list[torch.nn.Module] = []
+        prev = N_IN
+        for h in hidden:
+            layers += [torch.nn.Linear(prev, h), ACTIVATIONS[activation]()]
+            prev = h
+        layers.append(torch.nn.Linear(prev, N_OUT))
+        self.body = torch.nn.Sequential(*layers)
+        self.register_buffer("mean", torch.zeros(N_IN))
+        self.register_buffer("std", torch.ones(N_IN))
+        self.hidden, self.activation = tuple(hidden), activation
+
+    def forward(self, w: torch.Tensor) -> torch.Tensor:
+        return self.body((w - self.mean) / self.std)
+
+    def linears(self) -> list[torch.nn.Linear]:
+        return [m for m in self.body if isinstance(m, torch.nn.Linear)]
+
+
+@dataclass
+class PolicyWeights:
+    """Plain arrays: per layer (W (n_l, n_(l-1)), b (n_l,)), mean, std, activation."""
+
+    layers: list[tuple[np.ndarray, np.ndarray]]
+    mean: np.ndarray
+    std: np.ndarray
+    activation: str
+
+    @property
+    def hidden(self) -> tuple[int, ...]:
+        return tuple(W.shape[0] for W, _ in self.layers[:-1])
+
+    @classmethod
+    def from_net(cls, net: PolicyNet) -> PolicyWeights:
+        layers = [(m.weight.detach().numpy().astype(np.float32), m.bias.detach().numpy().astype(np.float32))
+                  for m in net.linears()]
+        return cls(layers, net.mean.numpy().astype(np.float32), net.std.numpy().astype(np.float32), net.activation)
+
+    def to_net(self) -> PolicyNet:
+        net = PolicyNet(self.hidden, self.activation)
+        with torch.no_grad():
+            for m, (W, b) in zip(net.linears(), self.layers, strict=True):
+                m.weight.copy_(torch.from_numpy(W))
+                m.bias.copy_(torch.from_numpy(b))
+            net.mean.copy_(torch.from_numpy(self.mean))
+            net.std.copy_(torch.from_numpy(self.std))
+        return net.eval()
+
+    def save(self, path: Path) -> None:
+        tensors = {"mean": self.mean, "std": self.std}
+        for i, (W, b) in enumerate(self.layers):
+            tensors[f"W{i}"], tensors[f"b{i}"] = W, b
+        save_file(tensors, str(path), metadata={"activation": self.activation,
+                                                "hidden": json.dumps(list(self.hidden))})
+
+    @classmethod
+    def load(cls, path: Path, sha256: str | None = None) -> PolicyWeights:
+        """Load from safetensors; with ``sha256``, a file that does not match is rejected."""
+        path = Path(path)
+        if sha256 is not None and file_sha256(path) != sha256:
+            raise GhcliError(f"policy {path}: does not match its recorded SHA-256 (tampered or corrupt); "
+                             "retrain with ghcli train")
+        try:
+            from safetensors import safe_open
+
+            with safe_open(str(path), framework="numpy") as fh:
+                meta = fh.metadata() or {}
+            t = load_file(str(path))
+            n = len(json.loads(meta["hidden"])) + 1
+            layers = [(t[f"W{i}"], t[f"b{i}"]) for i in range(n)]
+            return cls(layers, t["mean"], t["std"], meta["activation"])
+        except GhcliError:
+            raise
+        except Exception as exc:
+            raise GhcliError(f"policy {path}: not a readable policy file ({exc})") from None
+
+    def nbytes(self, bytes_per_param: int = 4) -> int:
+        return param_count(self.hidden) * bytes_per_param
+
+
+class NumpyPolicy:
+    """One-sample inference without torch: float64 matrix-vector products, output clipped."""
+
+    def __init__(self, weights: PolicyWeights) -> None:
+        self.layers = [(W.astype(np.float64), b.astype(np.float64)) for W, b in weights.layers]
+        self.mean = weights.mean.astype(np.float64)
+        self.inv_std = 1.0 / weights.std.astype(np.float64)
+        act = weights.activation
+        self.act = {"relu": lambda h: np.maximum(h, 0.0, out=h), "tanh": np.tanh,
+                    "gelu": lambda h: 0.5 * h * (1 + np.tanh(0.7978845608 * (h + 0.044715 * h**3)))}[act]
+
+    def raw(self, w: np.ndarray) -> np.ndarray:
+        """Unclipped output for w (16,) or (n, 16)."""
+        h = (np.asarray(w, float) - self.mean) * self.inv_std
+        for W, b in self.layers[:-1]:
+            h = self.act(h @ W.T + b)
+        W, b = self.layers[-1]
+        return h @ W.T + b
+
+    def __call__(self, w: np.ndarray) -> np.ndarray:
+        return np.clip(self.raw(w), 0.0, 1.0)

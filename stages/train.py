@@ -1,0 +1,199 @@
+"""Stage ``train``: the network that imitates the NMPC, trained on the dataset from the store.
+
+Split by day (never by row, which would leak neighbouring minutes): 20 % of days are the
+test set, 10 % of the remaining days the validation set for early stopping.  Rows whose
+NMPC solve failed (fallback inputs) are excluded and counted.  Deterministic on CPU: one
+thread, seeded generators, deterministic algorithms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import torch
+
+from ghcli.closed_loop import W_NAMES
+from ghcli.config import Config, TrainConfig
+from ghcli.context import RunContext, StageResult
+from ghcli.errors import GhcliError
+from ghcli.model import INPUT_NAMES
+from ghcli.policy import PolicyNet, PolicyWeights, param_count
+from ghcli.store import Artifact, make_key
+from stages import generate as generate_stage
+
+STAGE = "train"
+VERSION = 1
+POLICY_FILE = "policy.safetensors"
+
+
+def split_days(days: np.ndarray, seed: int, test_fraction: float) -> tuple[set[str], set[str], set[str]]:
+    """(train, validation, test) day sets; validation is 10 % of the non-test days (at least one)."""
+    uniq = np.array(sorted(set(days)))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x7472]))
+    perm = rng.permutation(len(uniq))
+    n_test = max(1, round(test_fraction * len(uniq))) if len(uniq) >= 3 else 0
+    n_val = max(1, round(0.1 * (len(uniq) - n_test)))
+    test = set(uniq[perm[:n_test]])
+    val = set(uniq[perm[n_test:n_test + n_val]])
+    train = set(uniq[perm[n_test + n_val:]])
+    if not train:
+        raise GhcliError(f"dataset has {len(uniq)} day(s): too few to split into train/validation/test")
+    return train, val, test or val
+
+
+def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, tc: TrainConfig, seed: int,
+        hidden: tuple[int, ...], activation: str, progress: Any = None) -> tuple[PolicyNet, list[dict[str, float]]]:
+    """Adam on MSE with early stopping on the validation MSE; returns the best network and history."""
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True)
+    net = PolicyNet(hidden, activation)
+    mean = x_tr.mean(0)
+    std = np.maximum(x_tr.std(0), 1e-6)
+    net.mean.copy_(torch.from_numpy(mean.astype(np.float32)))
+    net.std.copy_(torch.from_numpy(std.astype(np.float32)))
+    opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
+    X, Y = torch.from_numpy(x_tr.astype(np.float32)), torch.from_numpy(y_tr.astype(np.float32))
+    Xv, Yv = torch.from_numpy(x_va.astype(np.float32)), torch.from_numpy(y_va.astype(np.float32))
+    gen = torch.Generator().manual_seed(seed)
+    best, best_state, bad, history = np.inf, None, 0, []
+    for epoch in range(tc.max_epochs):
+        net.train()
+        perm = torch.randperm(len(X), generator=gen)
+        total = 0.0
+        for i in range(0, len(X), tc.batch_size):
+            idx = perm[i:i + tc.batch_size]
+            opt.zero_grad()
+            loss = torch.nn.functional.mse_loss(net(X[idx]), Y[idx])
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        val = evaluate_mse(net, Xv, Yv)
+        history.append({"epoch": epoch + 1, "train_mse": total / len(X), "val_mse": val})
+        if progress is not None:
+            progress(epoch + 1, val)
+        if val < best - 1e-9:
+            best, bad = val, 0
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+        else:
+            bad += 1
+            if bad >= tc.patience:
+                break
+    net.load_state_dict(best_state)
+    return net.eval(), history
+
+
+@torch.no_grad()
+def evaluate_mse(net: PolicyNet, X: torch.Tensor, Y: torch.Tensor, per_output: bool = False) -> Any:
+    """MSE of the clipped output (the one applied), averaged per sample."""
+    net.eval()
+    err = (net(X).clamp(0, 1) - Y) ** 2
+    net.train()
+    return err.mean(0).tolist() if per_output else float(err.mean())
+
+
+def _search_space(tc: TrainConfig, rng: np.random.Generator) -> tuple[tuple[int, ...], str]:
+    while True:
+        depth = int(rng.integers(2, 7))
+        width = int(rng.integers(8, 49))
+        act = str(rng.choice(["relu", "tanh", "gelu"]))
+        hidden = (width,) * depth
+        if param_count(hidden) * 4 <= tc.max_bytes:
+            return hidden, act
+
+
+def key(ctx: RunContext, dataset_key: str, search: int) -> str:
+    conf = {"train": ctx.config.section("train"), "seed": ctx.config.seed, "search": search}
+    return make_key(STAGE, VERSION, conf, {"dataset": dataset_key})
+
+
+def get(ctx: RunContext, dataset_key: str, search: int = 0) -> tuple[Artifact, bool]:
+    """The trained policy for ``dataset_key`` from the store, trained if missing."""
+    k = key(ctx, dataset_key, search)
+    art = ctx.store.get(STAGE, k)
+    if art is not None:
+        return art, True
+    return _train(ctx, dataset_key, search, k), False
+
+
+def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
+    from rich.progress import Progress
+
+    cfg: Config = ctx.config
+    tc = cfg.train
+    t0 = time.perf_counter()
+    torch.set_num_threads(1)
+    rows = generate_stage.load_rows(ctx.store, dataset_key)
+    ok = rows["success"].astype(bool).to_numpy()
+    rows = rows[ok]
+    train_d, val_d, test_d = split_days(rows["day"].to_numpy(), cfg.seed, tc.val_fraction)
+    part = {n: rows[rows["day"].isin(s)] for n, s in (("train", train_d), ("val", val_d), ("test", test_d))}
+    xy = {n: (p[list(W_NAMES)].to_numpy(), p[list(INPUT_NAMES)].to_numpy()) for n, p in part.items()}
+    candidates = [(tuple(tc.hidden), tc.activation)]
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EA]))
+    candidates += [_search_space(tc, rng) for _ in range(search)]
+    results = []
+    best = None
+    with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog:
+        for i, (hidden, act) in enumerate(candidates):
+            task = prog.add_task(f"training {i + 1}/{len(candidates)} {list(hidden)} {act}", total=tc.max_epochs)
+            net, hist = fit(*xy["train"], *xy["val"], tc, cfg.seed, hidden, act,
+                            lambda e, v, t=task: prog.update(t, completed=e, description=f"epoch {e} val {v:.2e}"))
+            prog.update(task, completed=tc.max_epochs)
+            val = min(h["val_mse"] for h in hist)
+            results.append({"hidden": str(list(hidden)), "activation": act, "params": param_count(hidden),
+                            "bytes": param_count(hidden) * 4, "val_mse": val, "epochs": len(hist)})
+            if best is None or val < best[0]:
+                best = (val, net, hist)
+    val, net, hist = best
+    Xt, Yt = (torch.from_numpy(a.astype(np.float32)) for a in xy["test"])
+    per = evaluate_mse(net, Xt, Yt, per_output=True)
+    weights = PolicyWeights.from_net(net)
+    tmp = ctx.store.root / STAGE / f".w-{k[:12]}.safetensors"
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    weights.save(tmp)
+    blob = tmp.read_bytes()
+    tmp.unlink()
+    metrics = {"params": param_count(weights.hidden), "bytes": weights.nbytes(), "hidden": list(weights.hidden),
+               "activation": weights.activation, "val_mse": val, "test_mse": float(np.mean(per)),
+               **{f"test_mse_{n}": v for n, v in zip(INPUT_NAMES, per, strict=True)},
+               "epochs": len(hist), "wall_s": time.perf_counter() - t0, "rows_train": len(xy["train"][0]),
+               "rows_val": len(xy["val"][0]), "rows_test": len(xy["test"][0]), "rows_excluded_failed": int((~ok).sum()),
+               "days_train": len(train_d), "days_val": len(val_d), "days_test": len(test_d),
+               "test_days": sorted(test_d)}
+    tables = {"history.parquet": pa.Table.from_pandas(pd.DataFrame(hist), preserve_index=False),
+              "search.parquet": pa.Table.from_pandas(pd.DataFrame(results), preserve_index=False)}
+    payload = {"version": VERSION, "dataset": dataset_key, "seed": cfg.seed}
+    return ctx.store.put(STAGE, k, payload, tables=tables, files={POLICY_FILE: blob}, metrics=metrics)
+
+
+def load_weights(art: Artifact) -> PolicyWeights:
+    """The policy of a train artifact, its SHA-256 checked against meta.json."""
+    return PolicyWeights.load(art.file(POLICY_FILE), sha256=art.meta["files"][POLICY_FILE]["sha256"])
+
+
+def default_dataset(ctx: RunContext, jobs: int = 1) -> str:
+    """Key of the configured dataset, generated (resumably) if missing."""
+    return generate_stage.run(ctx, jobs=jobs).key
+
+
+def run(ctx: RunContext, dataset_key: str | None = None, search: int = 0, jobs: int = 1) -> StageResult:
+    if search < 0:
+        raise GhcliError("--search must be 0 or more")
+    if dataset_key is None:
+        dataset_key = default_dataset(ctx, jobs)
+    elif ctx.store.get(generate_stage.STAGE, dataset_key) is None:
+        matches = [d for d in (ctx.store.root / generate_stage.STAGE).glob(f"{dataset_key}*") if d.is_dir()]
+        if len(matches) != 1:
+            raise GhcliError(f"--dataset {dataset_key}: no unique dataset with that key in {ctx.store.root}")
+        dataset_key = matches[0].name
+    art, cached = get(ctx, dataset_key, search)
+    m = {k: v for k, v in art.meta["metrics"].items() if k != "test_days"}
+    return StageResult(STAGE, art.key, cached, [str(art.file(POLICY_FILE))], m)
+
+
+__all__ = ["dataclasses", "get", "load_weights", "run"]
