@@ -314,3 +314,53 @@ def export(
         return StageResult("export", art.key, True, [str(p) for p in paths], metrics)
 
     _emit(_guard(go), as_json, "export")
+
+
+@app.command()
+def evaluate(
+    uncertainty: UncOpt = "0.1",
+    days: Annotated[int | None, typer.Option("--days", help="Held-out test days to evaluate [default: config evaluate.days = 10].")] = None,
+    date: Annotated[str | None, typer.Option("--date", help="Evaluate this one day instead (YYYY-MM-DD).")] = None,
+    seeds: Annotated[int | None, typer.Option("--seeds", help="Noise draws per day [default: config evaluate.seeds].")] = None,
+    safety: Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC [default: on].")] = None,
+    plot: Annotated[Path | None, typer.Option("--plot", help="Directory for PNG figures (NMPC and network side by side).")] = None,
+    jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes if the dataset must be generated [default: all cores].")] = None,
+    weather: WeatherOpt = None, seed: SeedOpt = None,
+    config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
+) -> None:
+    """Compare NMPC and the network in closed loop (the paper's Tables I and II).
+
+    Finds or computes plan, dataset and network through the store. Reports per level and controller
+    S, L, V [EUR], violation minutes, tracking RMSE, time per control step [ms], fallbacks, clipped outputs,
+    with 95 % confidence intervals and the paired difference network - NMPC.
+    """
+    from stages import evaluate as stage
+    from stages.nmpc import parse_levels
+
+    def go() -> StageResult:
+        ctx = _context(config, cache_dir, seed, quiet=as_json)
+        return stage.run(ctx, parse_levels(uncertainty), days, date, seeds, plot, weather, jobs, safety)
+
+    res = _guard(go)
+    if as_json:
+        _emit(res, True, "evaluate")
+        return
+    from stages.evaluate import CONTROLLERS
+
+    t = Table(title=f"NMPC vs network  [dim]evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}[/]")
+    for col in ("uncertainty", "controller", "S [EUR]", "L [EUR]", "V [EUR]", "soft [min]", "hard [min]",
+                "step mean [ms]", "step SD [ms]", "fallbacks", "clipped"):
+        t.add_column(col, justify="right")
+    for level, entry in res.metrics.items():
+        if not isinstance(entry, dict):
+            continue
+        for name in CONTROLLERS:
+            s = entry[name]
+            t.add_row(f"{float(level) * 100:g} %", name, f"{s['S_eur']:.2f} ± {s['S_eur_ci95']:.2f}", f"{s['L_eur']:.2f}",
+                      f"{s['V_eur']:.2f}", f"{s['soft_violation_min']:.1f}", f"{s['hard_violation_min']:.1f}",
+                      f"{s['step_ms_mean']:.4f}", f"{s['step_ms_sd']:.4f}", f"{s['fallbacks']:.1f}", f"{s['clipped_steps']:.0f}")
+        t.add_row("", "network - NMPC", f"{entry['paired_S_diff_eur']:.2f} ± {entry['paired_S_diff_ci95']:.2f}",
+                  "", "", "", "", f"{entry['speedup']:.0f}x faster", "", "", "")
+    Console().print(t)
+    for a in res.artifacts:
+        Console().print(f"[dim]artifact:[/] {a}")

@@ -78,6 +78,9 @@ class DayPlanner:
         hi_h = ca.repmat(ca.DM(b.x_hard_max[:3]), 1, N + 1)
         hard = [ca.vec(X[:3, :] - lo_h + S * band), ca.vec(hi_h - X[:3, :] + S * band)]  # both >= 0
         J = J + e.c_hard * cfg.model.k_A_gh * dt / 3600 * ca.sum1(ca.sum2(S))
+        # input-move regularisation: removes the degenerate chattering between heating, cooling and
+        # venting of near-equal cost, which otherwise costs IPOPT hundreds of iterations
+        J = J + pc.du_weight * ca.sumsqr(U[:, 1:] - U[:, :-1])
         J = J - terminal_value(X[3, N], X[3, 0], cfg, p_y=prices[2])
         w = ca.vertcat(ca.vec(Xs), *extra, ca.vec(U), ca.vec(S))
         n_eq = sum(int(gi.numel()) for gi in g)
@@ -108,7 +111,7 @@ class DayPlanner:
         N, e = self.N, self.cfg.economics
         if prices is None:
             prices = (e.p_E, e.p_C, e.p_y)
-        x_guess = np.tile(np.asarray(x0) / X_SCALE, N + 1)
+        x_guess = np.tile(np.asarray(x0) / X_SCALE, N + 1)  # x0 tiled: measured better than a simulated guess
         xc_guess = np.tile(np.asarray(x0) / X_SCALE, self._deg * N)
         w0 = np.concatenate([x_guess, xc_guess, np.full(NU * N, 0.05), np.zeros(3 * (N + 1))])
         p = np.concatenate([x0, np.asarray(d, float).ravel(), prices])  # vec(D) stacks d_0, d_1, ...

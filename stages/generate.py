@@ -61,7 +61,8 @@ def days(rec: WeatherRecord, start: str, months: float) -> list[dt.date]:
 
 def shard_key(ctx: RunContext, rec: WeatherRecord, date: dt.date) -> str:
     cfg = ctx.config
-    conf = {s: cfg.section(s) for s in SHARD_SECTIONS} | {"seed": cfg.seed, "date": date.isoformat()}
+    conf = {s: cfg.section(s) for s in SHARD_SECTIONS} | {"seed": cfg.seed, "date": date.isoformat(),
+                                                          "plan_version": plan_stage.VERSION}
     conf["dataset"] = {k: v for k, v in conf["dataset"].items() if k not in ("months", "start")}
     return make_key(SHARD_STAGE, VERSION, conf, {"weather": weather_stage.key(ctx, rec, cfg.plan.dt)})
 

@@ -1,0 +1,69 @@
+"""The network as a closed-loop controller, with the safety layer of the evaluation.
+
+Safety layer (on by default): before u is applied, one RK4 step of the model predicts the
+next state; if that prediction leaves the hard box X while the current state is inside it,
+the step falls back to the NMPC (counted as a fallback).  The time per step reported for
+the network is the policy call alone (compiled C through ctypes when a compiler exists,
+else numpy); the safety check's time is reported separately.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ghcli.config import Config
+from ghcli.model import build_rk4
+from ghcli.nmpc import TrackingNmpc
+from ghcli.policy import NumpyPolicy
+
+
+@dataclass
+class NetworkStep:
+    """One network step: applied u, timing [ms], whether the raw output was clipped, fallback."""
+
+    u: np.ndarray
+    wall_ms: float
+    safety_ms: float
+    clipped: bool
+    fallback: bool
+    success: bool = True
+
+
+class NetworkController:
+    """pi_NN(w) with output clipping and an optional one-step safety check."""
+
+    def __init__(self, cfg: Config, policy: Callable[[np.ndarray], np.ndarray], reference: NumpyPolicy,
+                 safety: bool, fallback: TrackingNmpc | None) -> None:
+        self.policy, self.reference = policy, reference
+        self.safety, self.fallback = safety, fallback
+        self.F = build_rk4(cfg.model, cfg.nmpc.dt, 1)
+        self.lo = np.array(cfg.bounds.x_hard_min[:3])
+        self.hi = np.array(cfg.bounds.x_hard_max[:3])
+
+    def reset(self) -> None:
+        if self.fallback is not None:
+            self.fallback.reset()
+
+    def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> NetworkStep:
+        w = np.concatenate([x, xref[0], uref[0], d[0]])
+        t0 = time.perf_counter()
+        u = self.policy(w)
+        wall_ms = (time.perf_counter() - t0) * 1e3
+        raw = self.reference.raw(w)
+        clipped = bool(np.any((raw < 0) | (raw > 1)))
+        safety_ms, fallback = 0.0, False
+        if self.safety:
+            t1 = time.perf_counter()
+            x_next = np.asarray(self.F(x, u, d[0])).ravel()[:3]
+            inside_now = np.all((x[:3] >= self.lo) & (x[:3] <= self.hi))
+            leaves = bool(np.any((x_next < self.lo) | (x_next > self.hi)) or not np.all(np.isfinite(x_next)))
+            safety_ms = (time.perf_counter() - t1) * 1e3
+            if leaves and inside_now and self.fallback is not None:
+                u = self.fallback.step(x, xref, uref, d).u
+                fallback = True
+        return NetworkStep(u=np.asarray(u, float), wall_ms=wall_ms, safety_ms=safety_ms, clipped=clipped,
+                           fallback=fallback)

@@ -1,0 +1,88 @@
+"""Shared fixtures: a small configuration and one small pipeline (plan -> dataset -> network) per session."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from ghcli.config import Config, load_config
+from ghcli.context import RunContext
+from ghcli.store import Store
+
+SMALL_TOML = """
+[dataset]
+steps_per_day = 60
+months = 0.1
+start = "07-10"
+
+[train]
+max_epochs = 40
+patience = 8
+
+[evaluate]
+days = 1
+"""
+
+
+@pytest.fixture(scope="session")
+def small_toml(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    p = tmp_path_factory.mktemp("cfg") / "small.toml"
+    p.write_text(SMALL_TOML)
+    return p
+
+
+@pytest.fixture(scope="session")
+def small_cfg(small_toml: Path) -> Config:
+    return load_config(small_toml)
+
+
+@pytest.fixture(scope="session")
+def shared_store(tmp_path_factory: pytest.TempPathFactory) -> Store:
+    """One store for the session, so plans and the small dataset are computed once."""
+    return Store(tmp_path_factory.mktemp("store"))
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Store:
+    return Store(tmp_path / "cache")
+
+
+@pytest.fixture(scope="session")
+def small_ctx(small_cfg: Config, shared_store: Store) -> RunContext:
+    return RunContext(config=small_cfg, store=shared_store, quiet=True)
+
+
+@pytest.fixture(scope="session")
+def small_dataset(small_ctx: RunContext) -> str:
+    from stages import generate
+
+    return generate.run(small_ctx, jobs=2).key
+
+
+@pytest.fixture(scope="session")
+def small_policy(small_ctx: RunContext, small_dataset: str):
+    from stages import train
+
+    art, _ = train.get(small_ctx, small_dataset)
+    return art
+
+
+@pytest.fixture
+def runner() -> CliRunner:
+    return CliRunner()
+
+
+def invoke_json(runner: CliRunner, args: list[str]) -> dict:
+    from ghcli.cli import app
+
+    res = runner.invoke(app, [*args, "--json"])
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout)
+
+
+def replace(cfg: Config, section: str, **changes) -> Config:
+    return dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **changes)})
