@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
@@ -181,8 +180,6 @@ def _age(s: float) -> str:
 
 def main() -> None:
     """Console-script entry point."""
-    t0 = time.perf_counter()
-    del t0
     app()
 
 
@@ -364,3 +361,42 @@ def evaluate(
     Console().print(t)
     for a in res.artifacts:
         Console().print(f"[dim]artifact:[/] {a}")
+
+
+@app.command()
+def bench(
+    steps: Annotated[int, typer.Option("--steps", help="Closed-loop NMPC steps per solver (1440 = one day).")] = 300,
+    config: ConfigOpt = None, as_json: JsonOpt = False,
+) -> None:
+    """Time the planner [s], the NMPC solvers [ms per solve] and the policy [us per call] on this machine."""
+    from ghcli import bench as b
+
+    def go() -> dict[str, Any]:
+        cfg = _context(config, None).config
+        with err_console.status("benchmarking the planner (3 days)"):
+            plan = b.bench_planner(cfg)
+        with err_console.status(f"benchmarking the NMPC ({steps} steps per solver)"):
+            nmpc_ = b.bench_nmpc(cfg, plan["sols"][-1], b.DATES[-1], steps)
+        pol = b.bench_policy(cfg)
+        plan.pop("sols")
+        return {"planner": plan, "nmpc": nmpc_, "policy": pol}
+
+    out = _guard(go)
+    if as_json:
+        sys.stdout.write(json.dumps(out) + "\n")
+        return
+    t = Table(title="ghcli bench")
+    for col in ("component", "measure", "value"):
+        t.add_column(col)
+    p = out["planner"]
+    t.add_row("planner (IPOPT)", "build [s]", f"{p['build_s']:.2f}")
+    t.add_row("", "solve per day, median / max [s]", f"{p['solve_s_median']:.2f} / {p['solve_s_max']:.2f}")
+    for solver, s in out["nmpc"].items():
+        t.add_row(f"NMPC ({solver})", "solve median / p95 / max [ms]", f"{s['ms_median']:.2f} / {s['ms_p95']:.2f} / {s['ms_max']:.2f}")
+    for name, s in out["policy"].items():
+        t.add_row(f"policy ({name})", "call median / p95 [us]", f"{s['us_median']:.2f} / {s['us_p95']:.2f}")
+    Console().print(t)
+
+
+if __name__ == "__main__":
+    main()

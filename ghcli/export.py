@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -18,6 +19,18 @@ import numpy as np
 
 from ghcli.errors import GhcliError
 from ghcli.policy import N_IN, N_OUT, PolicyWeights
+
+
+CFLAGS = ("-O3", "-march=native", "-ffast-math")  # built where it runs; fast-math vectorises the dot products
+F64_WRAPPER = """/* Host-side convenience for ctypes: double in/out around the float32 policy. */
+#include "ghcli_policy.h"
+void ghcli_policy_f64(const double *w, double *u) {
+    float wf[GHCLI_POLICY_N_IN], uf[GHCLI_POLICY_N_OUT];
+    for (int i = 0; i < GHCLI_POLICY_N_IN; ++i) wf[i] = (float)w[i];
+    ghcli_policy(wf, uf);
+    for (int j = 0; j < GHCLI_POLICY_N_OUT; ++j) u[j] = uf[j];
+}
+"""
 
 
 def to_onnx(weights: PolicyWeights, path: Path) -> Path:
@@ -104,11 +117,13 @@ def compile_c(weights: PolicyWeights, build_dir: Path) -> Path:
         raise GhcliError("no C compiler found (install gcc) for the compiled policy")
     build_dir = Path(build_dir)
     _, c_path = to_c(weights, build_dir)
-    digest = hashlib.sha256(c_path.read_bytes()).hexdigest()[:16]
+    wrapper = build_dir / "ghcli_policy_f64.c"
+    wrapper.write_text(F64_WRAPPER)
+    digest = hashlib.sha256(c_path.read_bytes() + wrapper.read_bytes()).hexdigest()[:16]
     lib = build_dir / f"libghcli_policy_{digest}.so"
     if not lib.exists():
-        tmp = lib.with_suffix(f".{digest}.tmp.so")
-        cmd = [cc, "-O3", "-shared", "-fPIC", "-o", str(tmp), str(c_path), "-lm"]
+        tmp = lib.with_suffix(f".{digest}.{os.getpid()}.tmp.so")
+        cmd = [cc, *CFLAGS, "-shared", "-fPIC", "-o", str(tmp), str(c_path), str(wrapper), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             raise GhcliError(f"compiling the C policy failed: {proc.stderr.strip()[:300]}")
@@ -117,22 +132,25 @@ def compile_c(weights: PolicyWeights, build_dir: Path) -> Path:
 
 
 class CPolicy:
-    """The compiled C policy called through ctypes, one sample per call."""
+    """The compiled C policy called through ctypes on preallocated float64 buffers.
+
+    ``input`` is the 16-vector buffer; ``run()`` evaluates it into ``output`` (a view, 4 values).
+    """
 
     def __init__(self, lib_path: Path) -> None:
         self._lib = ctypes.CDLL(str(lib_path))
-        self._fn = self._lib.ghcli_policy
+        self._fn = self._lib.ghcli_policy_f64
         self._fn.restype = None
         self._fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
-        self._w = np.zeros(N_IN, np.float32)
-        self._u = np.zeros(N_OUT, np.float32)
-        self._wp, self._up = self._w.ctypes.data, self._u.ctypes.data
+        self.input = np.zeros(N_IN, np.float64)
+        self.output = np.zeros(N_OUT, np.float64)
+        self._wp, self._up = self.input.ctypes.data, self.output.ctypes.data
+
+    def run(self) -> np.ndarray:
+        self._fn(self._wp, self._up)
+        return self.output
 
     def __call__(self, w: np.ndarray) -> np.ndarray:
-        self._w[:] = w
+        self.input[:] = w
         self._fn(self._wp, self._up)
-        return self._u.astype(np.float64)
-
-    def call_raw(self) -> None:
-        """Evaluate on the internal input buffer (for timing the call itself)."""
-        self._fn(self._wp, self._up)
+        return self.output.copy()

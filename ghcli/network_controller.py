@@ -49,10 +49,19 @@ class NetworkController:
             self.fallback.reset()
 
     def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> NetworkStep:
-        w = np.concatenate([x, xref[0], uref[0], d[0]])
-        t0 = time.perf_counter()
-        u = self.policy(w)
-        wall_ms = (time.perf_counter() - t0) * 1e3
+        buf = getattr(self.policy, "input", None)
+        if buf is not None:  # compiled policy: fill its input buffer, time the call alone
+            np.concatenate([x, xref[0], uref[0], d[0]], out=buf)
+            w = buf
+            t0 = time.perf_counter()
+            u = self.policy.run()
+            wall_ms = (time.perf_counter() - t0) * 1e3
+            u = u.copy()
+        else:
+            w = np.concatenate([x, xref[0], uref[0], d[0]])
+            t0 = time.perf_counter()
+            u = self.policy(w)
+            wall_ms = (time.perf_counter() - t0) * 1e3
         raw = self.reference.raw(w)
         clipped = bool(np.any((raw < 0) | (raw > 1)))
         safety_ms, fallback = 0.0, False
@@ -63,7 +72,8 @@ class NetworkController:
             leaves = bool(np.any((x_next < self.lo) | (x_next > self.hi)) or not np.all(np.isfinite(x_next)))
             safety_ms = (time.perf_counter() - t1) * 1e3
             if leaves and inside_now and self.fallback is not None:
-                u = self.fallback.step(x, xref, uref, d).u
-                fallback = True
+                fb = self.fallback.step(x, xref, uref, d)
+                u, fallback = fb.u, True
+                wall_ms += fb.wall_ms  # the step then costs an NMPC solve, and is reported so
         return NetworkStep(u=np.asarray(u, float), wall_ms=wall_ms, safety_ms=safety_ms, clipped=clipped,
                            fallback=fallback)

@@ -133,7 +133,7 @@ class Store:
         if not self.root.is_dir():
             return rows
         now = time.time()
-        for stage_dir in sorted(p for p in self.root.iterdir() if p.is_dir()):
+        for stage_dir in sorted(p for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".")):
             for d in sorted(p for p in stage_dir.iterdir() if p.is_dir()):
                 size = sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
                 tmp = d.name.startswith(".tmp-")

@@ -61,9 +61,9 @@ def mean_ci(v: np.ndarray) -> tuple[float, float]:
     return float(v.mean()), float(t975(len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
 
 
-def _policy(ctx: RunContext, weights: PolicyWeights, art_path: Path) -> tuple[Any, str]:
+def _policy(ctx: RunContext, weights: PolicyWeights, key: str) -> tuple[Any, str]:
     if compiler() is not None:
-        return CPolicy(compile_c(weights, art_path / "c-build")), "c"
+        return CPolicy(compile_c(weights, ctx.store.root / ".build" / key[:16])), "c"
     return NumpyPolicy(weights), "numpy"
 
 
@@ -87,7 +87,8 @@ def run(ctx: RunContext, levels: list[float], days: int | None = None, date: str
         resolve_day(rec, dates[0])
     else:
         test_days = [dt.date.fromisoformat(d) for d in train_art.meta["metrics"]["test_days"]]
-        dates = test_days[:days]
+        pick = np.unique(np.linspace(0, len(test_days) - 1, min(days, len(test_days))).round().astype(int))
+        dates = [test_days[i] for i in pick]  # spread over the season
         if source is not None and source != cfg.weather.source:
             raise GhcliError("--weather differs from the training weather; pass --date to evaluate a day of it")
     conf = {s: cfg.section(s) for s in ("model", "economics", "bounds", "plan", "nmpc", "weather")} | {
@@ -113,7 +114,7 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
     nmpc = nmpc_stage.controller(cfg)
     fallback = TrackingNmpc(cfg) if safety else None
     ref = NumpyPolicy(weights)
-    policy, path = (policy_override, "override") if policy_override is not None else _policy(ctx, weights, train_art.path)
+    policy, path = (policy_override, "override") if policy_override is not None else _policy(ctx, weights, train_art.key)
     net = NetworkController(cfg, policy, ref, safety, fallback)
     plant = nmpc_stage.plant(cfg)
     runs, trajs = [], []

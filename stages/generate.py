@@ -19,6 +19,7 @@ from __future__ import annotations
 import datetime as dt
 import functools
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,7 +31,7 @@ from ghcli.config import Config
 from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
 from ghcli.store import Store, make_key
-from ghcli.weather import NOMINAL_YEAR, WeatherRecord, load_weather, parse_date, resolve_day
+from ghcli.weather import BUNDLED, NOMINAL_YEAR, WeatherRecord, load_weather, parse_date, resolve_day
 from stages import nmpc as nmpc_stage
 from stages import plan as plan_stage
 from stages import weather as weather_stage
@@ -149,7 +150,7 @@ def run(ctx: RunContext, months: float | None = None, jobs: int = 1, start: str 
         raise GhcliError(f"--backend {backend!r}: use loky or dask")
     src = source or cfg.weather.source
     rec = weather_stage.record(ctx, src)
-    src = src if src in ("greensboro", "bleiswijk") else str(__import__("pathlib").Path(src).resolve())
+    src = src if src in BUNDLED else str(Path(src).resolve())  # workers may run elsewhere
     todo_days = days(rec, cfg.dataset.start, cfg.dataset.months)
     keys = [shard_key(ctx, rec, d) for d in todo_days]
     dkey = dataset_key(ctx, keys)

@@ -27,15 +27,24 @@ VERSION = 1
 SECTIONS = ("model", "bounds", "nmpc", "weather", "seed")
 
 
-@functools.lru_cache(maxsize=2)
 def controller(cfg: Config) -> TrackingNmpc:
-    """One NMPC per process and configuration."""
-    return TrackingNmpc(cfg)
+    """One NMPC per process and model/bounds/nmpc settings."""
+    return _controller(cfg.model, cfg.bounds, cfg.nmpc)
 
 
 @functools.lru_cache(maxsize=2)
+def _controller(model, bounds, nmpc) -> TrackingNmpc:  # noqa: ANN001 - frozen config sections
+    return TrackingNmpc(Config(model=model, bounds=bounds, nmpc=nmpc))
+
+
 def plant(cfg: Config) -> Plant:
-    return Plant(cfg.model, cfg.nmpc.dt)
+    """One CVODES plant per process and model/step."""
+    return _plant(cfg.model, cfg.nmpc.dt)
+
+
+@functools.lru_cache(maxsize=2)
+def _plant(model, dt_s: float) -> Plant:  # noqa: ANN001
+    return Plant(model, dt_s)
 
 
 def parse_levels(text: str) -> list[float]:

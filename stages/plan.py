@@ -37,10 +37,14 @@ class Plan:
     metrics: dict
 
 
-@functools.lru_cache(maxsize=2)
 def planner(cfg: Config) -> DayPlanner:
-    """One planner per process and configuration (building costs seconds, solving reuses it)."""
-    return DayPlanner(cfg)
+    """One planner per process and model/economics/bounds/plan settings (building costs seconds)."""
+    return _planner(cfg.model, cfg.economics, cfg.bounds, cfg.plan)
+
+
+@functools.lru_cache(maxsize=2)
+def _planner(model, economics, bounds, plan) -> DayPlanner:  # noqa: ANN001 - frozen config sections
+    return DayPlanner(Config(model=model, economics=economics, bounds=bounds, plan=plan))
 
 
 def parse_x0(text: str | None, cfg: Config) -> tuple[float, ...]:

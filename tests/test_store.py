@@ -5,8 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 
-import pyarrow as pa
-
 from ghcli.config import Config
 from ghcli.context import RunContext
 from ghcli.store import Store, make_key
@@ -54,9 +52,6 @@ def test_hit_miss_and_corruption(store):
 
 
 def test_atomic_put_leaves_nothing_on_failure(store):
-    class Boom(pa.Table):
-        pass
-
     try:
         store.put("x", "k" * 64, {"v": 1}, tables={"a.parquet": "not a table"})  # type: ignore[dict-item]
     except Exception:

@@ -1,0 +1,77 @@
+"""A small built-in benchmark: planner, NMPC (both solvers) and policy inference on fixed inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ghcli.closed_loop import day_inputs, run_loop, timing_stats
+from ghcli.config import Config
+from ghcli.export import CPolicy, compile_c, compiler
+from ghcli.nmpc import TrackingNmpc
+from ghcli.ocp import DayPlanner
+from ghcli.plant import Plant
+from ghcli.policy import NumpyPolicy, PolicyNet, PolicyWeights
+from ghcli.weather import day_weather, load_weather
+
+DATES = (dt.date(2001, 3, 20), dt.date(2001, 5, 2), dt.date(2001, 7, 15))
+
+
+def bench_planner(cfg: Config, dates: tuple[dt.date, ...] = DATES) -> dict[str, Any]:
+    """Build time [s] and per-day solve times [s] of the day planner."""
+    rec = load_weather(cfg.weather.source)
+    t0 = time.perf_counter()
+    planner = DayPlanner(cfg)
+    build = time.perf_counter() - t0
+    sols = [planner.solve(np.asarray(cfg.plan.x0, float), day_weather(rec, d, cfg.plan.dt, cfg.plan.n_steps)[1])
+            for d in dates]
+    times = np.array([s.solve_s for s in sols])
+    return {"build_s": build, "solve_s_median": float(np.median(times)), "solve_s_max": float(times.max()),
+            "iterations_mean": float(np.mean([s.iterations for s in sols])), "sols": sols}
+
+
+def bench_nmpc(cfg: Config, sol: Any, date: dt.date, steps: int, level: float = 0.1) -> dict[str, dict[str, float]]:
+    """Per-solve wall times [ms] of each NMPC solver over ``steps`` closed-loop steps."""
+    rec = load_weather(cfg.weather.source)
+    refs, d_fc, d_act = day_inputs(cfg, rec, date, sol.x, sol.u, level, 0, steps)
+    out = {}
+    for solver in ("sqp", "ipopt"):
+        c = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, solver=solver))
+        res = run_loop(c, Plant(c.model, c.nmpc.dt), TrackingNmpc(c), refs, d_fc, d_act, sol.x[0], steps)
+        stats = timing_stats(res.info["wall_ms"], "ms")
+        stats["iterations_mean"] = float(np.mean(res.info["iterations"]))
+        stats["failures"] = int(np.sum(~res.info["success"]))
+        out[solver] = stats
+    return out
+
+
+def bench_policy(cfg: Config, calls: int = 20000) -> dict[str, dict[str, float]]:
+    """Single-call latency [us] of the numpy and compiled C paths (default architecture, random weights)."""
+    import torch
+
+    torch.manual_seed(0)
+    w = PolicyWeights.from_net(PolicyNet(tuple(cfg.train.hidden), cfg.train.activation))
+    x = np.random.default_rng(0).normal(size=16)
+    paths = {"numpy": NumpyPolicy(w)}
+    if compiler() is not None:
+        paths["c (ctypes)"] = CPolicy(compile_c(w, Path(tempfile.mkdtemp()) / "c"))
+    out = {}
+    if "c (ctypes)" in paths:
+        c = paths["c (ctypes)"]
+        c.input[:] = x
+        paths["c (ctypes, preallocated buffers)"] = lambda _x: c.run()
+    for name, fn in paths.items():
+        ts = np.empty(calls)
+        for i in range(calls):
+            t0 = time.perf_counter_ns()
+            fn(x)
+            ts[i] = time.perf_counter_ns() - t0
+        out[name] = {"us_median": float(np.median(ts) / 1e3), "us_mean": float(ts.mean() / 1e3),
+                     "us_p95": float(np.percentile(ts, 95) / 1e3)}
+    return out

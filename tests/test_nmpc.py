@@ -1,0 +1,81 @@
+"""The tracking NMPC and the closed loop."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+from numpy.testing import assert_allclose
+
+from ghcli.closed_loop import day_inputs, run_loop
+from ghcli.config import Config
+from ghcli.nmpc import TrackingNmpc
+from ghcli.plant import Plant
+from ghcli.weather import load_weather
+from stages.plan import planner
+from tests.regen_golden import DATE, GOLDEN, golden_loop
+
+
+def test_golden_closed_loop():
+    """40 steps against tests/data/nmpc_golden.parquet (regenerate: python -m tests.regen_golden)."""
+    got, want = golden_loop(), pd.read_parquet(GOLDEN)
+    assert_allclose(got[["T", "C", "RH", "B"]].to_numpy(), want[["T", "C", "RH", "B"]].to_numpy(), rtol=0, atol=1e-5)
+    assert_allclose(got[["u_V", "u_C", "u_Qh", "u_Qc"]].to_numpy(), want[["u_V", "u_C", "u_Qh", "u_Qc"]].to_numpy(),
+                    rtol=0, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def day():
+    cfg = Config()
+    rec = load_weather("greensboro")
+    from ghcli.weather import day_weather
+
+    _, d = day_weather(rec, DATE, cfg.plan.dt, cfg.plan.n_steps)
+    sol = planner(cfg).solve(np.asarray(cfg.plan.x0, float), d)
+    return cfg, rec, sol
+
+
+def test_forced_failure_takes_fallback(day):
+    cfg, rec, sol = day
+    refs, d_fc, d_act = day_inputs(cfg, rec, DATE, sol.x, sol.u, 0.0, 0, 20)
+    d_fc = d_fc.copy()
+    d_fc[8] = np.nan  # a broken forecast sample inside the horizon of steps 4..7 (step 8 measures d)
+    res = run_loop(cfg, Plant(cfg.model, 60), TrackingNmpc(cfg), refs, d_fc, d_act, sol.x[0], 20)
+    failed = ~res.info["success"]
+    assert failed[4:8].all() and not failed[:4].any() and not failed[8:].any()
+    assert res.info["fallback"][4:8].all() and not res.info["fallback"][8:].any()
+    assert np.all((res.u >= 0) & (res.u <= 1)) and np.all(np.isfinite(res.x))
+
+
+def test_ipopt_and_sqp_agree(day):
+    cfg, rec, sol = day
+    refs, d_fc, d_act = day_inputs(cfg, rec, DATE, sol.x, sol.u, 0.1, 0, 15)
+    runs = {}
+    for solver in ("sqp", "ipopt"):
+        c = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, solver=solver))
+        runs[solver] = run_loop(c, Plant(c.model, 60), TrackingNmpc(c), refs, d_fc, d_act, sol.x[0], 15)
+    assert_allclose(runs["sqp"].u, runs["ipopt"].u, atol=2e-3)
+
+
+def test_nmpc_stage_tracks_and_is_reproducible(runner, tmp_path):
+    from tests.conftest import invoke_json
+
+    toml = tmp_path / "c.toml"
+    toml.write_text("[dataset]\nsteps_per_day = 180\n")
+    args = ["nmpc", "--date", "2001-07-15", "--uncertainty", "0", "--config", str(toml)]
+    a = invoke_json(runner, [*args, "--cache-dir", str(tmp_path / "a")])
+    b = invoke_json(runner, [*args, "--cache-dir", str(tmp_path / "b")])
+    m = a["metrics"]
+    assert m["steps"] == 180 and m["failures"] == 0
+    assert m["rmse_T"] < 0.5 and m["rmse_C"] < 30 and m["rmse_RH"] < 3
+    assert {"solve_ms_mean", "solve_ms_sd", "solve_ms_median", "solve_ms_p95", "S_eur", "L_eur", "V_eur",
+            "hard_violation_min"} <= set(m)
+    assert a["key"] == b["key"]
+    ta, tb = pd.read_parquet(a["artifacts"][0]), pd.read_parquet(b["artifacts"][0])
+    cols = [c for c in ta.columns if c not in ("solver_ms", "wall_ms")]
+    pd.testing.assert_frame_equal(ta[cols], tb[cols])
+    c = invoke_json(runner, ["nmpc", "--date", "2001-07-15", "--uncertainty", "0.2", "--seed", "3",
+                             "--config", str(toml), "--cache-dir", str(tmp_path / "a")])
+    assert c["key"] != a["key"]

@@ -1,0 +1,99 @@
+"""The day-ahead economic OCP."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+import numpy as np
+import pytest
+
+from ghcli.config import Config
+from ghcli.economics import score
+from stages.plan import planner
+from tests.conftest import invoke_json
+
+CFG = Config()
+N = CFG.plan.n_steps
+HOURS = np.arange(N) * CFG.plan.dt / 3600
+
+
+def _forecast(T_out: float, Q_peak: float, H_out: float = 5.0) -> np.ndarray:
+    sun = np.clip(np.sin(np.pi * (HOURS - 6) / 12), 0, None) * Q_peak
+    return np.column_stack([np.full(N, T_out), np.full(N, 415.0), np.full(N, H_out), sun])
+
+
+@pytest.fixture(scope="module")
+def solve():
+    p = planner(CFG)
+    return lambda d: p.solve(np.asarray(CFG.plan.x0, float), d)
+
+
+@pytest.mark.parametrize(("source", "dates"), [
+    ("greensboro", ["2001-01-10", "2001-04-05", "2001-06-21", "2001-08-08", "2001-11-28"]),
+    ("bleiswijk", ["2009-10-20", "2009-12-24", "2010-02-07"]),
+])
+def test_plans_succeed_on_sample_days(solve, source, dates):
+    """A sample of days of both records (benchmarks/bench_plan.py plans every day)."""
+    from ghcli.weather import day_weather, load_weather
+
+    rec = load_weather(source)
+    for d in dates:
+        _, w = day_weather(rec, dt.date.fromisoformat(d), CFG.plan.dt, N)
+        sol = solve(w)
+        assert sol.success, (d, sol.status)
+        lo, hi = np.array(CFG.bounds.x_hard_min), np.array(CFG.bounds.x_hard_max)
+        assert np.all(sol.x >= lo - 0.5) and np.all(sol.x <= hi + 0.5), d
+
+
+def test_dark_cold_day_heats_rather_than_vents(solve):
+    sol = solve(_forecast(T_out=2.0, Q_peak=0.0, H_out=4.0))
+    assert sol.success, sol.status
+    assert sol.u[:, 2].mean() > 0.2  # heating carries the day
+    assert sol.u[:, 0].mean() < 0.1 * sol.u[:, 2].mean()  # hardly any venting
+    assert sol.x[1:, 0].min() > CFG.bounds.x_soft_min[0] - 0.3  # held at the soft minimum
+    assert np.abs(sol.x[-1, 3] - sol.x[0, 3]) < 0.02  # no light, no growth
+
+
+def test_bright_day_doses_co2_with_closed_vents(solve):
+    sol = solve(_forecast(T_out=12.0, Q_peak=650.0, H_out=6.0))
+    assert sol.success, sol.status
+    bright = (HOURS > 9) & (HOURS < 15)
+    closed = bright & (sol.u[:, 0] < 0.05)
+    assert closed.sum() >= 12
+    assert sol.u[closed, 1].mean() > 0.2  # CO2 valve open while the vents are shut
+    assert sol.x[1:][bright, 1].mean() > 700  # CO2 raised towards the soft maximum
+    assert sol.x[-1, 3] > sol.x[0, 3]  # the crop grew
+
+
+def test_s_equals_v_minus_l_and_cache(runner, tmp_path):
+    cache = str(tmp_path / "c")
+    out = invoke_json(runner, ["plan", "--date", "2001-04-20", "--cache-dir", cache])
+    m = out["metrics"]
+    assert m["S_eur"] == m["V_eur"] - m["L_eur"]
+    assert m["L_eur"] == pytest.approx(sum(m[k] for k in ("L_vent", "L_co2", "L_heat", "L_cool", "L_penalty")), rel=1e-12)
+    assert m["steps"] == 288 and m["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert m["hard_violation_min"] == 0 and m["B_end"] > m["B_start"]
+    assert {"solve_s", "status", "L_eur", "V_eur", "S_eur", "soft_violation_min", "hard_violation_min"} <= set(m)
+    again = invoke_json(runner, ["plan", "--date", "2001-04-20", "--cache-dir", cache])
+    assert again["cached"] and again["key"] == out["key"] and again["metrics"] == m
+    price = tmp_path / "price.toml"
+    price.write_text("[economics]\np_E = 0.30\n")
+    dear = invoke_json(runner, ["plan", "--date", "2001-04-20", "--cache-dir", cache, "--config", str(price)])
+    assert not dear["cached"] and dear["key"] != out["key"]
+    assert dear["metrics"]["heat_kWh"] <= m["heat_kWh"] + 1e-6  # dearer power: no more heating
+
+
+def test_score_matches_planner_objective(solve):
+    d = _forecast(T_out=10.0, Q_peak=400.0)
+    sol = solve(d)
+    s = score(sol.x, sol.u, CFG.plan.dt, CFG)
+    assert s["S_eur"] == pytest.approx(-sol.objective, abs=0.05 * abs(sol.objective) + 2.0)
+
+
+def test_plot(runner, tmp_path):
+    from ghcli.cli import app
+
+    png = tmp_path / "plan.png"
+    res = runner.invoke(app, ["plan", "--date", "2001-04-20", "--plot", str(png), "--cache-dir", str(tmp_path)])
+    assert res.exit_code == 0 and png.stat().st_size > 20000
+    assert dt.date(2001, 4, 20).isoformat() in res.stdout

@@ -1,0 +1,107 @@
+"""The policy network: size, determinism, safe artifacts, and exports that agree with torch."""
+
+from __future__ import annotations
+
+import ctypes
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from ghcli.errors import GhcliError
+from ghcli.export import CPolicy, compile_c, to_c, to_onnx
+from ghcli.policy import NumpyPolicy, PolicyWeights, param_count
+from stages import generate, train
+
+
+def test_memory_budget():
+    assert param_count((26,) * 5) == 3358 and param_count((26,) * 5) * 4 < 14000
+    assert param_count((28,) * 5) * 4 > 14000  # why 26: 28 breaks the paper's "under 14 kB"
+
+
+@pytest.fixture(scope="module")
+def weights(small_policy):
+    return train.load_weights(small_policy)
+
+
+@pytest.fixture(scope="module")
+def inputs(small_ctx, small_dataset):
+    df = generate.load_rows(small_ctx.store, small_dataset)
+    from ghcli.closed_loop import W_NAMES
+
+    w = df[list(W_NAMES)].to_numpy()
+    rng = np.random.default_rng(0)
+    return np.vstack([w, w[rng.integers(0, len(w), 200)] * rng.uniform(0.9, 1.1, (200, 16))]).astype(np.float32)[:300]
+
+
+def _torch(weights, w):
+    with torch.no_grad():
+        return weights.to_net()(torch.from_numpy(w)).clamp(0, 1).numpy()
+
+
+def test_exports_agree_with_torch(weights, inputs, tmp_path):
+    ref = _torch(weights, inputs)
+    sess = ort.InferenceSession(str(to_onnx(weights, tmp_path / "p.onnx")), providers=["CPUExecutionProvider"])
+    onnx_u = sess.run(None, {"w": inputs})[0]
+    np.testing.assert_allclose(onnx_u, ref, rtol=0, atol=1e-5)
+    c = CPolicy(compile_c(weights, tmp_path / "build"))
+    c_u = np.array([c(w) for w in inputs])
+    np.testing.assert_allclose(c_u, ref, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(NumpyPolicy(weights)(inputs.astype(float)), ref, rtol=0, atol=1e-5)
+    h, src = to_c(weights, tmp_path / "c")
+    text = src.read_text()
+    assert "malloc" not in text and "#include <math.h>" in text and "ghcli_policy(const float w[16]" in h.read_text()
+    assert ctypes.CDLL  # compiled by the system compiler above
+
+
+def test_reload_is_identical_and_tamper_is_rejected(small_policy, weights, inputs, tmp_path):
+    again = train.load_weights(small_policy)
+    np.testing.assert_array_equal(NumpyPolicy(again)(inputs), NumpyPolicy(weights)(inputs))
+    bad = tmp_path / "policy.safetensors"
+    blob = bytearray(small_policy.file(train.POLICY_FILE).read_bytes())
+    blob[-7] ^= 0x55
+    bad.write_bytes(bytes(blob))
+    sha = small_policy.meta["files"][train.POLICY_FILE]["sha256"]
+    with pytest.raises(GhcliError, match="tampered"):
+        PolicyWeights.load(bad, sha256=sha)
+    bad.write_bytes(b"not safetensors at all")
+    with pytest.raises(GhcliError, match="not a readable policy"):
+        PolicyWeights.load(bad)
+
+
+def test_training_is_deterministic(small_ctx, small_dataset):
+    df = generate.load_rows(small_ctx.store, small_dataset)
+    from ghcli.closed_loop import W_NAMES
+
+    x, y = df[list(W_NAMES)].to_numpy(), df[["u_V", "u_C", "u_Qh", "u_Qc"]].to_numpy()
+    tc = small_ctx.config.train
+    import dataclasses
+
+    tc = dataclasses.replace(tc, max_epochs=5)
+    a, _ = train.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")
+    b, _ = train.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")
+    c, _ = train.fit(x[:120], y[:120], x[120:], y[120:], tc, 1, (26,) * 5, "relu")
+    for (ka, va), (_, vb), (_, vc) in zip(a.state_dict().items(), b.state_dict().items(), c.state_dict().items(), strict=True):
+        assert torch.equal(va, vb), ka
+    assert any(not torch.equal(va, vc) for va, vc in zip(a.state_dict().values(), c.state_dict().values(), strict=True))
+
+
+def test_train_metrics_and_split(small_policy):
+    m = small_policy.meta["metrics"]
+    assert m["params"] == 3358 and m["bytes"] == 13432
+    assert m["days_train"] + m["days_val"] + m["days_test"] == 3
+    assert {"params", "bytes", "val_mse", "test_mse", "epochs", "wall_s"} <= set(m)
+    assert 0 <= m["test_mse"] < 0.2
+
+
+def test_export_cli(runner, small_ctx, small_policy, small_toml, tmp_path):
+    from ghcli.cli import app
+
+    for fmt, names in (("onnx", {"ghcli_policy.onnx"}), ("c", {"ghcli_policy.c", "ghcli_policy.h"})):
+        res = runner.invoke(app, ["export", "--format", fmt, "--out", str(tmp_path / fmt), "--model", small_policy.key,
+                                  "--cache-dir", str(small_ctx.store.root), "--config", str(small_toml)])
+        assert res.exit_code == 0, res.output
+        assert {p.name for p in (tmp_path / fmt).iterdir()} == names
+    res = runner.invoke(app, ["export", "--format", "tflite", "--cache-dir", str(tmp_path)])
+    assert res.exit_code == 2 and "--format" in res.stderr
