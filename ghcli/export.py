@@ -66,7 +66,7 @@ def to_onnx(weights: PolicyWeights, path: Path) -> Path:
 
 
 def _arr(name: str, a: np.ndarray) -> str:
-    vals = ", ".join(f"{float(v):.9g}f" for v in np.asarray(a, np.float32).ravel())
+    vals = ", ".join(f"{float(v):.9e}f" for v in np.asarray(a, np.float32).ravel())
     return f"static const float {name}[{a.size}] = {{{vals}}};\n"
 
 

@@ -226,3 +226,15 @@ def build_collocation(p: GreenhouseParams, dt: float, degree: int = 4) -> tuple[
     x_end = Z @ D
     G = ca.Function("G", [x0, ca.vec(xc), u, d], [ca.vertcat(*res), x_end], ["x0", "xc", "u", "d"], ["res", "x_end"])
     return G, degree
+
+
+def build_collocation_step(p: GreenhouseParams, dt: float, degree: int = 4) -> ca.Function:
+    """The planner's discretisation as a simulator: x+ = Phi(x, u, d), collocation equations solved by Newton."""
+    G, deg = build_collocation(p, dt, degree)
+    x0, u, d = ca.MX.sym("x0", NX), ca.MX.sym("u", NU), ca.MX.sym("d", ND)
+    xc = ca.MX.sym("xc", NX * deg)
+    res, x_end = G(x0, xc, u, d)
+    rf = ca.rootfinder("rf", "newton", ca.Function("g", [xc, ca.vertcat(x0, u, d)], [res]), {"abstol": 1e-10})
+    xc_sol = rf(ca.repmat(x0, deg, 1), ca.vertcat(x0, u, d))
+    _, x_next = G(x0, xc_sol, u, d)
+    return ca.Function("Phi", [x0, u, d], [x_next], ["x", "u", "d"], ["x_next"])

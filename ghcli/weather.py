@@ -143,9 +143,9 @@ def _longest_run(mask: np.ndarray, secs: np.ndarray) -> float:
     return longest
 
 
-def _typical(df: pd.DataFrame) -> pd.DataFrame:
-    """Place a typical-year table in NOMINAL_YEAR; hour-ending values move to mid-interval."""
-    t = pd.to_datetime(df["time"]).dt.tz_localize(None) - pd.Timedelta(minutes=30)
+def _typical(df: pd.DataFrame, shift_min: float) -> pd.DataFrame:
+    """Place a typical-year table in NOMINAL_YEAR, its stamps moved by ``shift_min`` to mid-interval."""
+    t = pd.to_datetime(df["time"]).dt.tz_localize(None) + pd.Timedelta(minutes=shift_min)
     df = df.copy()
     df["time"] = [x.replace(year=NOMINAL_YEAR) for x in t]
     return df
@@ -159,7 +159,7 @@ def read_tmy3(path: Path, co2_ppm: float) -> pd.DataFrame:
         data, _meta = pvlib.iotools.read_tmy3(str(path), coerce_year=NOMINAL_YEAR)
     except Exception as exc:  # pvlib raises many kinds on malformed files
         raise GhcliError(f"weather {path}: not a readable TMY3 file ({exc})") from None
-    return _from_pvlib(data, co2_ppm, path)
+    return _from_pvlib(data, co2_ppm, path, shift_min=-30)  # pvlib stamps TMY3 hours at their end
 
 
 def read_epw(path: Path, co2_ppm: float) -> pd.DataFrame:
@@ -170,10 +170,10 @@ def read_epw(path: Path, co2_ppm: float) -> pd.DataFrame:
         data, _meta = pvlib.iotools.read_epw(str(path), coerce_year=NOMINAL_YEAR)
     except Exception as exc:
         raise GhcliError(f"weather {path}: not a readable EPW file ({exc})") from None
-    return _from_pvlib(data, co2_ppm, path)
+    return _from_pvlib(data, co2_ppm, path, shift_min=30)  # pvlib stamps EPW hours at their start
 
 
-def _from_pvlib(data: pd.DataFrame, co2_ppm: float, path: Path) -> pd.DataFrame:
+def _from_pvlib(data: pd.DataFrame, co2_ppm: float, path: Path, shift_min: float) -> pd.DataFrame:
     need = {"temp_air": "dry-bulb temperature", "relative_humidity": "relative humidity", "ghi": "GHI"}
     missing = [v for k, v in need.items() if k not in data.columns]
     if missing:
@@ -186,7 +186,7 @@ def _from_pvlib(data: pd.DataFrame, co2_ppm: float, path: Path) -> pd.DataFrame:
         "H_out": h_from_rh(data["relative_humidity"].to_numpy(np.float64).clip(0, 100), T),
         "Q_rad": data["ghi"].to_numpy(np.float64),
     })
-    return _typical(df)
+    return _typical(df, shift_min)
 
 
 def read_schema_csv(path: Path, co2_ppm: float) -> pd.DataFrame:

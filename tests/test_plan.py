@@ -51,11 +51,11 @@ def test_dark_cold_day_heats_rather_than_vents(solve):
     assert sol.u[:, 2].mean() > 0.2  # heating carries the day
     assert sol.u[:, 0].mean() < 0.1 * sol.u[:, 2].mean()  # hardly any venting
     assert sol.x[1:, 0].min() > CFG.bounds.x_soft_min[0] - 0.3  # held at the soft minimum
-    assert np.abs(sol.x[-1, 3] - sol.x[0, 3]) < 0.02  # no light, no growth
+    assert sol.x[-1, 3] < sol.x[0, 3]  # no light: respiration only, the crop loses weight
 
 
 def test_bright_day_doses_co2_with_closed_vents(solve):
-    sol = solve(_forecast(T_out=12.0, Q_peak=650.0, H_out=6.0))
+    sol = solve(_forecast(T_out=2.0, Q_peak=450.0, H_out=4.0))  # cold and bright: no need to vent for heat
     assert sol.success, sol.status
     bright = (HOURS > 9) & (HOURS < 15)
     closed = bright & (sol.u[:, 0] < 0.05)
@@ -84,10 +84,18 @@ def test_s_equals_v_minus_l_and_cache(runner, tmp_path):
 
 
 def test_score_matches_planner_objective(solve):
+    """The planner minimises -S (smoothed penalties) plus the move regularisation and hard slack."""
     d = _forecast(T_out=10.0, Q_peak=400.0)
     sol = solve(d)
-    s = score(sol.x, sol.u, CFG.plan.dt, CFG)
-    assert s["S_eur"] == pytest.approx(-sol.objective, abs=0.05 * abs(sol.objective) + 2.0)
+    from ghcli.economics import cost_parts, terminal_value
+
+    L = sum(np.sum(v) for v in cost_parts(sol.x[1:], sol.u, CFG.plan.dt, CFG, gamma=CFG.model.gamma).values())
+    extra = CFG.plan.du_weight * np.sum(np.diff(sol.u, axis=0) ** 2)
+    extra += CFG.economics.c_hard * CFG.model.k_A_gh * CFG.plan.dt / 3600 * sol.slack.sum()
+    V = terminal_value(sol.x[-1, 3], sol.x[0, 3], CFG)
+    assert L - V + extra == pytest.approx(sol.objective, rel=1e-6, abs=1e-6)
+    s = score(sol.x, sol.u, CFG.plan.dt, CFG)  # exact penalties: no smoothing offset, so never above
+    assert s["L_penalty"] <= np.sum(cost_parts(sol.x[1:], sol.u, CFG.plan.dt, CFG, gamma=CFG.model.gamma)["L_penalty"])
 
 
 def test_plot(runner, tmp_path):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ghcli.config import Config
-from ghcli.model import build_rk4, build_rhs
+from ghcli.model import build_collocation_step, build_rhs, build_rk4
 from ghcli.plant import Plant
 from ghcli.weather import day_weather, load_weather
 
@@ -27,15 +27,16 @@ def _inputs(n: int, dt_s: float) -> np.ndarray:
 def day():
     cfg = Config()
     rec = load_weather("greensboro")
-    _, d60 = day_weather(rec, dt.date(2001, 5, 20), 60, 1440)
-    u60 = _inputs(1440, 60)
+    _, d300 = day_weather(rec, dt.date(2001, 5, 20), 300, 288)
+    d60 = np.repeat(d300, 5, axis=0)  # inputs and weather held over 300 s blocks, so that every
+    u60 = np.repeat(_inputs(288, 300), 5, axis=0)  # discretisation sees exactly what the plant sees
     x0 = np.array([20.0, 600.0, 75.0, 1.0])
     truth = Plant(cfg.model, 60).simulate(x0, u60, d60)
     return cfg, d60, u60, x0, truth
 
 
 def _discrete(cfg, dt_s, n_sub, d60, u60, x0):
-    F = build_rk4(cfg.model, dt_s, n_sub)
+    F = build_collocation_step(cfg.model, dt_s, 4) if n_sub == 0 else build_rk4(cfg.model, dt_s, n_sub)
     k = int(dt_s // 60)
     xs = [x0]
     for i in range(0, 1440, k):
@@ -43,13 +44,19 @@ def _discrete(cfg, dt_s, n_sub, d60, u60, x0):
     return np.array(xs), k
 
 
-@pytest.mark.parametrize(("dt_s", "n_sub", "limit"), [(60, 1, (0.05, 2.0, 0.5)), (300, 3, (0.2, 10.0, 2.0))])
-def test_rk4_one_day_error(day, dt_s, n_sub, limit):
+@pytest.mark.parametrize(("dt_s", "n_sub", "limit"), [
+    (60, 1, (1e-3, 0.02, 5e-3)),  # the NMPC's prediction model: one RK4 step of 60 s
+    (300, 0, (2e-3, 0.05, 0.02)),  # the planner's: Radau collocation, degree 4, 300 s
+    (300, 3, (2e-3, 0.05, 0.02)),  # RK4 with 3 sub-steps at 300 s, the alternative plan.discretisation
+])
+def test_discretisation_one_day_error(day, dt_s, n_sub, limit):
+    """One-day error against CVODES; the weather is held over each step (sampled every 300 s for 300 s)."""
     cfg, d60, u60, x0, truth = day
     xs, k = _discrete(cfg, dt_s, n_sub, d60, u60, x0)
     err = np.abs(xs - truth[::k])
     worst = err.max(axis=0)
-    print(f"\nRK4 dt={dt_s:.0f}s x{n_sub}: max |error| T {worst[0]:.4f} K, C {worst[1]:.3f} ppm, "
+    name = "collocation deg 4" if n_sub == 0 else f"RK4 x{n_sub}"
+    print(f"\n{name} dt={dt_s:.0f}s: max |error| T {worst[0]:.4f} K, C {worst[1]:.3f} ppm, "
           f"RH {worst[2]:.4f} %, B {worst[3]:.2e} kg m-2 over one day")
     assert worst[0] < limit[0] and worst[1] < limit[1] and worst[2] < limit[2]
 
