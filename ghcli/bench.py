@@ -13,7 +13,7 @@ import numpy as np
 
 from ghcli.closed_loop import day_inputs, run_loop, timing_stats
 from ghcli.config import Config
-from ghcli.export import CPolicy, compile_c, compiler
+from ghcli.export import CPolicy, ExtensionPolicy, compile_c, compile_extension, compiler
 from ghcli.nmpc import TrackingNmpc
 from ghcli.ocp import DayPlanner
 from ghcli.plant import Plant
@@ -60,12 +60,12 @@ def bench_policy(cfg: Config, calls: int = 20000) -> dict[str, dict[str, float]]
     x = np.random.default_rng(0).normal(size=16)
     paths = {"numpy": NumpyPolicy(w)}
     if compiler() is not None:
-        paths["c (ctypes)"] = CPolicy(compile_c(w, Path(tempfile.mkdtemp()) / "c"))
+        build = Path(tempfile.mkdtemp()) / "c"
+        paths["c (ctypes)"] = CPolicy(compile_c(w, build))
+        ext = ExtensionPolicy(compile_extension(w, build))
+        ext.input[:] = x
+        paths["c (extension, buffers filled; the closed-loop path)"] = lambda _x: ext.run()
     out = {}
-    if "c (ctypes)" in paths:
-        c = paths["c (ctypes)"]
-        c.input[:] = x
-        paths["c (ctypes, preallocated buffers)"] = lambda _x: c.run()
     for name, fn in paths.items():
         ts = np.empty(calls)
         for i in range(calls):

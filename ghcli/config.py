@@ -145,8 +145,10 @@ class TrainConfig:
     activation: str = par("relu", "-", "relu, tanh or gelu")
     lr: float = par(1e-3, "-", "Adam learning rate")
     batch_size: int = par(512, "-", "batch size")
-    max_epochs: int = par(200, "-", "epoch limit")
-    patience: int = par(15, "-", "early-stopping patience [epochs]")
+    max_epochs: int = par(400, "-", "epoch limit")
+    patience: int = par(40, "-", "early-stopping patience [epochs]")
+    lr_patience: int = par(10, "-", "epochs without improvement before the learning rate is reduced")
+    lr_factor: float = par(0.5, "-", "learning-rate reduction factor on a plateau")
     val_fraction: float = par(0.2, "-", "fraction of days held out (split by day)")
     max_bytes: int = par(14000, "B", "memory budget for the search (fp32)")
 

@@ -86,7 +86,7 @@ def to_c(weights: PolicyWeights, out_dir: Path, name: str = "ghcli_policy") -> t
             f'hidden {list(weights.hidden)}, {weights.activation}. */\n#include <math.h>\n#include "{name}.h"\n\n',
             _arr("MEAN", weights.mean), _arr("INV_STD", 1.0 / weights.std.astype(np.float64))]
     for i, (W, b) in enumerate(weights.layers):
-        body += [_arr(f"W{i}", W), _arr(f"B{i}", b)]
+        body += [_arr(f"WT{i}", np.ascontiguousarray(W.T)), _arr(f"B{i}", b)]  # transposed: axpy form
     body.append(f"\nvoid {name}(const float w[{N_IN}], float u[{N_OUT}]) {{\n"
                 f"    float h0[{max_w}], h1[{max_w}];\n    float *in = h0, *out = h1, *t;\n"
                 f"    for (int i = 0; i < {N_IN}; ++i) h0[i] = (w[i] - MEAN[i]) * INV_STD[i];\n")
@@ -94,9 +94,11 @@ def to_c(weights: PolicyWeights, out_dir: Path, name: str = "ghcli_policy") -> t
     for i, n in enumerate(widths):
         last = i == len(widths) - 1
         store = "out[j] = a < 0.0f ? 0.0f : (a > 1.0f ? 1.0f : a);" if last else f"out[j] = {act};"
-        body.append(f"    for (int j = 0; j < {n}; ++j) {{\n        float a = B{i}[j];\n"
-                    f"        for (int k = 0; k < {n_prev}; ++k) a += W{i}[j * {n_prev} + k] * in[k];\n"
-                    f"        {store}\n    }}\n    t = in; in = out; out = t;\n")
+        body.append(f"    for (int j = 0; j < {n}; ++j) out[j] = B{i}[j];\n"
+                    f"    for (int k = 0; k < {n_prev}; ++k) {{\n        const float x = in[k];\n"
+                    f"        for (int j = 0; j < {n}; ++j) out[j] += WT{i}[k * {n} + j] * x;\n    }}\n"
+                    f"    for (int j = 0; j < {n}; ++j) {{\n        const float a = out[j];\n        {store}\n    }}\n"
+                    f"    t = in; in = out; out = t;\n")
         n_prev = n
     body.append(f"    for (int j = 0; j < {N_OUT}; ++j) u[j] = in[j];\n}}\n")
     h_path, c_path = out_dir / f"{name}.h", out_dir / f"{name}.c"
@@ -129,6 +131,82 @@ def compile_c(weights: PolicyWeights, build_dir: Path) -> Path:
             raise GhcliError(f"compiling the C policy failed: {proc.stderr.strip()[:300]}")
         tmp.replace(lib)
     return lib
+
+
+EXT_TEMPLATE = """/* Host-side CPython extension around the float32 policy: static float64 buffers, no argument parsing. */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include "ghcli_policy.h"
+static double w_in[GHCLI_POLICY_N_IN], u_out[GHCLI_POLICY_N_OUT];
+static PyObject *run(PyObject *self, PyObject *unused) {
+    float wf[GHCLI_POLICY_N_IN], uf[GHCLI_POLICY_N_OUT];
+    for (int i = 0; i < GHCLI_POLICY_N_IN; ++i) wf[i] = (float)w_in[i];
+    ghcli_policy(wf, uf);
+    for (int j = 0; j < GHCLI_POLICY_N_OUT; ++j) u_out[j] = uf[j];
+    Py_RETURN_NONE;
+}
+static PyObject *buffers(PyObject *self, PyObject *unused) {
+    return Py_BuildValue("(NN)", PyMemoryView_FromMemory((char *)w_in, sizeof w_in, PyBUF_WRITE),
+                         PyMemoryView_FromMemory((char *)u_out, sizeof u_out, PyBUF_WRITE));
+}
+static PyMethodDef methods[] = {{"run", run, METH_NOARGS, "evaluate the input buffer"},
+                                {"buffers", buffers, METH_NOARGS, "(input, output) memoryviews"},
+                                {NULL, NULL, 0, NULL}};
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "@NAME@", NULL, -1, methods};
+PyMODINIT_FUNC PyInit_@NAME@(void) { return PyModule_Create(&module); }
+"""
+
+
+def compile_extension(weights: PolicyWeights, build_dir: Path) -> Path:
+    """Build the C export as a CPython extension module (cached by content hash); returns its path."""
+    import sysconfig
+
+    cc = compiler()
+    if cc is None:
+        raise GhcliError("no C compiler found (install gcc) for the compiled policy")
+    build_dir = Path(build_dir)
+    _, c_path = to_c(weights, build_dir)
+    digest = hashlib.sha256(c_path.read_bytes() + EXT_TEMPLATE.encode()).hexdigest()[:16]
+    name = f"ghcli_policy_{digest}"
+    ext = build_dir / f"{name}{sysconfig.get_config_var('EXT_SUFFIX') or '.so'}"
+    if not ext.exists():
+        src = build_dir / f"{name}.c"
+        src.write_text(EXT_TEMPLATE.replace("@NAME@", name))
+        tmp = build_dir / f".{name}.{os.getpid()}.tmp"
+        cmd = [cc, *CFLAGS, "-shared", "-fPIC", f"-I{sysconfig.get_paths()['include']}", "-o", str(tmp),
+               str(c_path), str(src), "-lm"]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise GhcliError(f"compiling the C policy failed: {proc.stderr.strip()[:300]}")
+        tmp.replace(ext)
+    return ext
+
+
+class ExtensionPolicy:
+    """The compiled policy as a CPython extension: ``input`` buffer, ``run()`` -> ``output`` (views)."""
+
+    def __init__(self, ext_path: Path) -> None:
+        import importlib.machinery
+        import importlib.util
+
+        name = Path(ext_path).name.split(".")[0]
+        loader = importlib.machinery.ExtensionFileLoader(name, str(ext_path))
+        spec = importlib.util.spec_from_file_location(name, str(ext_path), loader=loader)
+        mod = importlib.util.module_from_spec(spec)
+        loader.exec_module(mod)
+        w, u = mod.buffers()
+        self.input = np.frombuffer(w, dtype=np.float64)
+        self.output = np.frombuffer(u, dtype=np.float64)
+        self._run = mod.run
+
+    def run(self) -> np.ndarray:
+        self._run()
+        return self.output
+
+    def __call__(self, w: np.ndarray) -> np.ndarray:
+        self.input[:] = w
+        self._run()
+        return self.output.copy()
 
 
 class CPolicy:

@@ -23,7 +23,7 @@ from ghcli.closed_loop import day_inputs, run_loop, timing_stats, tracking_rmse
 from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
 from ghcli.errors import GhcliError
-from ghcli.export import CPolicy, compile_c, compiler
+from ghcli.export import ExtensionPolicy, compile_extension, compiler
 from ghcli.model import INPUT_NAMES, STATE_NAMES
 from ghcli.network_controller import NetworkController
 from ghcli.nmpc import TrackingNmpc
@@ -63,7 +63,7 @@ def mean_ci(v: np.ndarray) -> tuple[float, float]:
 
 def _policy(ctx: RunContext, weights: PolicyWeights, key: str) -> tuple[Any, str]:
     if compiler() is not None:
-        return CPolicy(compile_c(weights, ctx.store.root / ".build" / key[:16])), "c"
+        return ExtensionPolicy(compile_extension(weights, ctx.store.root / ".build" / key[:16])), "c"
     return NumpyPolicy(weights), "numpy"
 
 

@@ -57,6 +57,7 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
     net.mean.copy_(torch.from_numpy(mean.astype(np.float32)))
     net.std.copy_(torch.from_numpy(std.astype(np.float32)))
     opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=tc.lr_factor, patience=tc.lr_patience)
     X, Y = torch.from_numpy(x_tr.astype(np.float32)), torch.from_numpy(y_tr.astype(np.float32))
     Xv, Yv = torch.from_numpy(x_va.astype(np.float32)), torch.from_numpy(y_va.astype(np.float32))
     gen = torch.Generator().manual_seed(seed)
@@ -73,7 +74,9 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
             opt.step()
             total += float(loss.detach()) * len(idx)
         val = evaluate_mse(net, Xv, Yv)
-        history.append({"epoch": epoch + 1, "train_mse": total / len(X), "val_mse": val})
+        sched.step(val)
+        history.append({"epoch": epoch + 1, "train_mse": total / len(X), "val_mse": val,
+                        "lr": opt.param_groups[0]["lr"]})
         if progress is not None:
             progress(epoch + 1, val)
         if val < best - 1e-9:

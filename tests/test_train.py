@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import ctypes
-
 import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
 
 from ghcli.errors import GhcliError
-from ghcli.export import CPolicy, compile_c, to_c, to_onnx
+from ghcli.export import CPolicy, ExtensionPolicy, compile_c, compile_extension, to_c, to_onnx
 from ghcli.policy import NumpyPolicy, PolicyWeights, param_count
 from stages import generate, train
 
@@ -45,14 +43,14 @@ def test_exports_agree_with_torch(weights, inputs, tmp_path):
     sess = ort.InferenceSession(str(to_onnx(weights, tmp_path / "p.onnx")), providers=["CPUExecutionProvider"])
     onnx_u = sess.run(None, {"w": inputs})[0]
     np.testing.assert_allclose(onnx_u, ref, rtol=0, atol=1e-5)
-    c = CPolicy(compile_c(weights, tmp_path / "build"))
-    c_u = np.array([c(w) for w in inputs])
-    np.testing.assert_allclose(c_u, ref, rtol=0, atol=1e-5)
+    for compiled in (CPolicy(compile_c(weights, tmp_path / "build")),
+                     ExtensionPolicy(compile_extension(weights, tmp_path / "build"))):
+        c_u = np.array([compiled(w) for w in inputs])
+        np.testing.assert_allclose(c_u, ref, rtol=0, atol=1e-5)
     np.testing.assert_allclose(NumpyPolicy(weights)(inputs.astype(float)), ref, rtol=0, atol=1e-5)
     h, src = to_c(weights, tmp_path / "c")
     text = src.read_text()
     assert "malloc" not in text and "#include <math.h>" in text and "ghcli_policy(const float w[16]" in h.read_text()
-    assert ctypes.CDLL  # compiled by the system compiler above
 
 
 def test_reload_is_identical_and_tamper_is_rejected(small_policy, weights, inputs, tmp_path):
