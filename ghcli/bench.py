@@ -64,8 +64,16 @@ def bench_policy(cfg: Config, calls: int = 20000) -> dict[str, dict[str, float]]
         paths["c (ctypes)"] = CPolicy(compile_c(w, build))
         ext = ExtensionPolicy(compile_extension(w, build))
         ext.input[:] = x
-        paths["c (extension, buffers filled; the closed-loop path)"] = lambda _x: ext.run()
     out = {}
+    if compiler() is not None:
+        run, ts = ext.run, np.empty(calls)
+        for i in range(calls):
+            t0 = time.perf_counter_ns()
+            run()
+            ts[i] = time.perf_counter_ns() - t0
+        out["c (extension, the closed-loop path)"] = {"us_median": float(np.median(ts) / 1e3),
+                                                      "us_mean": float(ts.mean() / 1e3),
+                                                      "us_p95": float(np.percentile(ts, 95) / 1e3)}
     for name, fn in paths.items():
         ts = np.empty(calls)
         for i in range(calls):

@@ -151,6 +151,7 @@ class TrainConfig:
     lr_factor: float = par(0.5, "-", "learning-rate reduction factor on a plateau")
     val_fraction: float = par(0.2, "-", "fraction of days held out (split by day)")
     max_bytes: int = par(14000, "B", "memory budget for the search (fp32)")
+    dagger_rounds: int = par(1, "-", "DAgger rounds: the network drives, the NMPC labels, retrain (0 = plain cloning)")
 
 
 @dataclass(frozen=True)

@@ -183,7 +183,8 @@ def compile_extension(weights: PolicyWeights, build_dir: Path) -> Path:
 
 
 class ExtensionPolicy:
-    """The compiled policy as a CPython extension: ``input`` buffer, ``run()`` -> ``output`` (views)."""
+    """The compiled policy as a CPython extension: fill ``input``, call ``run()`` (the C function
+    itself, returns None), read ``output``; both are views on the module's static buffers."""
 
     def __init__(self, ext_path: Path) -> None:
         import importlib.machinery
@@ -197,11 +198,7 @@ class ExtensionPolicy:
         w, u = mod.buffers()
         self.input = np.frombuffer(w, dtype=np.float64)
         self.output = np.frombuffer(u, dtype=np.float64)
-        self._run = mod.run
-
-    def run(self) -> np.ndarray:
-        self._run()
-        return self.output
+        self._run = self.run = mod.run
 
     def __call__(self, w: np.ndarray) -> np.ndarray:
         self.input[:] = w
@@ -224,9 +221,8 @@ class CPolicy:
         self.output = np.zeros(N_OUT, np.float64)
         self._wp, self._up = self.input.ctypes.data, self.output.ctypes.data
 
-    def run(self) -> np.ndarray:
+    def run(self) -> None:
         self._fn(self._wp, self._up)
-        return self.output
 
     def __call__(self, w: np.ndarray) -> np.ndarray:
         self.input[:] = w

@@ -53,10 +53,11 @@ class NetworkController:
         if buf is not None:  # compiled policy: fill its input buffer, time the call alone
             np.concatenate([x, xref[0], uref[0], d[0]], out=buf)
             w = buf
+            run = self.policy.run
             t0 = time.perf_counter()
-            u = self.policy.run()
+            run()
             wall_ms = (time.perf_counter() - t0) * 1e3
-            u = u.copy()
+            u = self.policy.output.copy()
         else:
             w = np.concatenate([x, xref[0], uref[0], d[0]])
             t0 = time.perf_counter()

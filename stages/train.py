@@ -141,6 +141,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
     candidates += [_search_space(tc, rng) for _ in range(search)]
     results = []
     best = None
+    dagger_rows = 0
     with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog:
         for i, (hidden, act) in enumerate(candidates):
             task = prog.add_task(f"training {i + 1}/{len(candidates)} {list(hidden)} {act}", total=tc.max_epochs)
@@ -152,7 +153,21 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
                             "bytes": param_count(hidden) * 4, "val_mse": val, "epochs": len(hist)})
             if best is None or val < best[0]:
                 best = (val, net, hist)
-    val, net, hist = best
+                best_arch = (hidden, act)
+        val, net, hist = best
+        for r in range(tc.dagger_rounds):
+            extra = _dagger(ctx, PolicyWeights.from_net(net), sorted(train_d), r, prog)
+            dagger_rows += len(extra)
+            x_tr = np.vstack([xy["train"][0], extra[list(W_NAMES)].to_numpy()])
+            y_tr = np.vstack([xy["train"][1], extra[list(INPUT_NAMES)].to_numpy()])
+            xy["train"] = (x_tr, y_tr)
+            task = prog.add_task(f"retraining after DAgger round {r + 1}", total=tc.max_epochs)
+            net, hist = fit(*xy["train"], *xy["val"], tc, cfg.seed, best_arch[0], best_arch[1],
+                            lambda e, v, t=task: prog.update(t, completed=e, description=f"epoch {e} val {v:.2e}"))
+            val = min(h["val_mse"] for h in hist)
+            results.append({"hidden": str(list(best_arch[0])), "activation": best_arch[1],
+                            "params": param_count(best_arch[0]), "bytes": param_count(best_arch[0]) * 4,
+                            "val_mse": val, "epochs": len(hist)})
     Xt, Yt = (torch.from_numpy(a.astype(np.float32)) for a in xy["test"])
     per = evaluate_mse(net, Xt, Yt, per_output=True)
     weights = PolicyWeights.from_net(net)
@@ -164,7 +179,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
     metrics = {"params": param_count(weights.hidden), "bytes": weights.nbytes(), "hidden": list(weights.hidden),
                "activation": weights.activation, "val_mse": val, "test_mse": float(np.mean(per)),
                **{f"test_mse_{n}": v for n, v in zip(INPUT_NAMES, per, strict=True)},
-               "epochs": len(hist), "wall_s": time.perf_counter() - t0, "rows_train": len(xy["train"][0]),
+               "epochs": len(hist), "wall_s": time.perf_counter() - t0, "rows_dagger": dagger_rows, "rows_train": len(xy["train"][0]),
                "rows_val": len(xy["val"][0]), "rows_test": len(xy["test"][0]), "rows_excluded_failed": int((~ok).sum()),
                "days_train": len(train_d), "days_val": len(val_d), "days_test": len(test_d),
                "test_days": sorted(test_d)}
@@ -172,6 +187,26 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
               "search.parquet": pa.Table.from_pandas(pd.DataFrame(results), preserve_index=False)}
     payload = {"version": VERSION, "dataset": dataset_key, "seed": cfg.seed}
     return ctx.store.put(STAGE, k, payload, tables=tables, files={POLICY_FILE: blob}, metrics=metrics)
+
+
+def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: int, prog: Any) -> pd.DataFrame:
+    """NMPC labels of the states the network visits on the training days (parallel over days)."""
+    import os
+
+    from joblib import Parallel, delayed
+
+    from ghcli.dagger import relabel_day
+
+    cfg = ctx.config
+    task = prog.add_task(f"DAgger round {round_ + 1}: network drives, NMPC labels", total=len(days))
+    frames = []
+    par = Parallel(n_jobs=min(len(days), os.cpu_count() or 1), return_as="generator")
+    for df in par(delayed(relabel_day)(cfg, cfg.weather.source, str(ctx.store.root.resolve()), d, weights, round_)
+                  for d in days):
+        frames.append(df)
+        prog.advance(task)
+    out = pd.concat(frames, ignore_index=True)
+    return out[out["success"].astype(bool)]
 
 
 def load_weights(art: Artifact) -> PolicyWeights:
