@@ -106,7 +106,6 @@ class PlanConfig:
     tol: float = par(1e-6, "-", "IPOPT tolerance")
     acceptable_tol: float = par(1e-4, "-", "IPOPT acceptable tolerance (3 consecutive iterations)")
     du_weight: float = par(0.5, "EUR per (unit step of u)^2", "input-move regularisation of the plan (not in the paper)", "A")
-    homotopy: bool = par(False, "-", "first solve with smoothing 1e-2, then warm-start at model.gamma")
 
 
 @dataclass(frozen=True)

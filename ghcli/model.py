@@ -175,14 +175,13 @@ def greenhouse_fluxes(x: Any, u: Any, d: Any, p: GreenhouseParams) -> dict[str, 
 def greenhouse_rhs(x: Any, u: Any, d: Any, p: GreenhouseParams) -> Any:
     """dx/dt = f(x, u, d) [degC s-1, ppm s-1, % s-1, kg m-2 s-1] (paper eqs. 1-4)."""
     q = greenhouse_fluxes(x, u, d, p)
-    T, C, RH = x[0], x[1], x[2]
+    T, RH = x[0], x[2]
     dT = (q["Q_sun"] + q["Q_vent"] + q["Q_cov"] + q["Q_trans"] + q["Q_heat"] - q["Q_cool"]) / p.k_C_gh
     dC_gm3 = (q["C_inj"] + q["C_vent"] - q["C_phot"]) / p.h_gh
     dH_a = (q["H_trans"] - q["H_vent"] - q["H_cov"] + q["H_heat"] - q["H_cool"]) / p.h_gh
     dC = dC_gm3 / ppm_to_gm3(T)
     dRH = 100 / q["H_sat"] * dH_a - RH * 0.0572 * dT
     dB = p.k_B_CO2 * q["P_nc"]
-    del C
     return ca.vertcat(dT, dC, dRH, dB)
 
 

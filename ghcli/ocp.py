@@ -21,7 +21,6 @@ from ghcli.config import Config
 from ghcli.economics import cost_parts, terminal_value
 from ghcli.model import ND, NU, NX, build_collocation, build_rk4
 
-HOMOTOPY_GAMMA = 1e-2  # first solve with wider smoothing, then warm-start at the paper's gamma
 X_SCALE = np.array([10.0, 1000.0, 100.0, 1.0])
 
 
@@ -52,7 +51,7 @@ class DayPlanner:
         U = sym("U", NU, N)
         S = sym("S", 3, N + 1)
         x0, D, prices = sym("x0", NX), sym("D", ND, N), sym("prices", 3)  # prices: p_E, p_C, p_y
-        gam = sym("gamma")  # penalty smoothing, a parameter for the homotopy
+        gam = sym("gamma")  # penalty smoothing (a parameter, so tests can probe it)
         sc = ca.DM(X_SCALE)
         X = Xs * ca.repmat(sc, 1, N + 1)
         g = [(X[:, 0] - x0) / sc]
@@ -93,9 +92,6 @@ class DayPlanner:
         fs, gs = nlp_fun(ws, ps)
         nlp = {"x": ws, "p": ps, "f": fs, "g": gs}
         self.solver = ca.nlpsol("plan", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
-        warm = {**ipopt, "warm_start_init_point": "yes", "mu_init": 1e-4, "warm_start_bound_push": 1e-6,
-                "warm_start_mult_bound_push": 1e-6}
-        self.solver_warm = ca.nlpsol("plan_warm", "ipopt", nlp, {"print_time": False, "ipopt": warm}) if pc.homotopy else None
         lbx_x = np.full(NX * (N + 1), -np.inf)
         ubx_x = np.full(NX * (N + 1), np.inf)
         lbx_x[3::4] = b.x_hard_min[3] / X_SCALE[3]
@@ -117,22 +113,10 @@ class DayPlanner:
         p = np.concatenate([x0, np.asarray(d, float).ravel(), prices])  # vec(D) stacks d_0, d_1, ...
         bounds = {"lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
         t0 = time.perf_counter()
-        if not self.cfg.plan.homotopy:
-            sol = self.solver(x0=w0, p=np.append(p, self.cfg.model.gamma), **bounds)
-            return self._solution(sol, self.solver.stats(), 0, time.perf_counter() - t0)
-        sol = self.solver(x0=w0, p=np.append(p, HOMOTOPY_GAMMA), **bounds)
-        it0 = int(self.solver.stats().get("iter_count", 0))
-        sol = self.solver_warm(x0=sol["x"], lam_x0=sol["lam_x"], lam_g0=sol["lam_g"],
-                               p=np.append(p, self.cfg.model.gamma), **bounds)
-        solve_s = time.perf_counter() - t0
-        st = self.solver_warm.stats()
-        if not st["success"]:  # the homotopy start failed to help: solve cold at the paper's gamma
-            sol = self.solver(x0=w0, p=np.append(p, self.cfg.model.gamma), **bounds)
-            st = self.solver.stats()
-            solve_s = time.perf_counter() - t0
-        return self._solution(sol, st, it0, solve_s)
+        sol = self.solver(x0=w0, p=np.append(p, self.cfg.model.gamma), **bounds)
+        return self._solution(sol, self.solver.stats(), time.perf_counter() - t0)
 
-    def _solution(self, sol: dict, st: dict, it0: int, solve_s: float) -> PlanSolution:
+    def _solution(self, sol: dict, st: dict, solve_s: float) -> PlanSolution:
         N = self.N
         wopt = np.asarray(sol["x"]).ravel()
         nx = NX * (N + 1)
@@ -141,5 +125,5 @@ class DayPlanner:
         u = np.clip(wopt[nu0:nu0 + NU * N].reshape(N, NU), 0.0, 1.0)
         s = wopt[nu0 + NU * N:].reshape(N + 1, 3)
         return PlanSolution(x=x, u=u, slack=s, status=st["return_status"], success=bool(st["success"]),
-                            iterations=it0 + int(st.get("iter_count", -1)), solve_s=solve_s,
+                            iterations=int(st.get("iter_count", -1)), solve_s=solve_s,
                             objective=float(sol["f"]) * 100.0)

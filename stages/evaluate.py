@@ -8,7 +8,6 @@ network's held-out test days.  Results: per-run rows, per (level, controller) me
 
 from __future__ import annotations
 
-import dataclasses
 import datetime as dt
 import math
 import os
@@ -228,5 +227,3 @@ def _plots(ctx: RunContext, art: Any, out_dir: Path) -> list[str]:
             break
     return paths
 
-
-__all__ = ["dataclasses", "run"]

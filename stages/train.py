@@ -8,7 +8,6 @@ thread, seeded generators, deterministic algorithms.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import Any
 
@@ -233,5 +232,3 @@ def run(ctx: RunContext, dataset_key: str | None = None, search: int = 0, jobs: 
     m = {k: v for k, v in art.meta["metrics"].items() if k != "test_days"}
     return StageResult(STAGE, art.key, cached, [str(art.file(POLICY_FILE))], m)
 
-
-__all__ = ["dataclasses", "get", "load_weights", "run"]

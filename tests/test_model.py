@@ -46,10 +46,12 @@ def test_venting_pulls_towards_outdoor():
         sign_T = np.sign(d[0] - x[0])
         assert (open_[0] - closed[0]) * sign_T > 0  # T moves towards T_out
         assert open_[1] < closed[1]  # C above C_out falls faster
-        H_a = x[2] / 100 * float(h_sat(x[0]))
-        sign_H = np.sign(d[2] - H_a)
-        dHa = lambda r: r[2] / 100 * float(h_sat(x[0])) + x[2] / 100 * float(h_sat(x[0])) * 0.0572 * r[0]
-        assert (dHa(open_) - dHa(closed)) * sign_H > 0  # H_a moves towards H_out
+        hs = float(h_sat(x[0]))
+        sign_H = np.sign(d[2] - x[2] / 100 * hs)
+        # dH_a/dt from dRH/dt and dT/dt (chain rule on H_a = RH/100 H_sat(T))
+        dHa_open = open_[2] / 100 * hs + x[2] / 100 * hs * 0.0572 * open_[0]
+        dHa_closed = closed[2] / 100 * hs + x[2] / 100 * hs * 0.0572 * closed[0]
+        assert (dHa_open - dHa_closed) * sign_H > 0  # H_a moves towards H_out
 
 
 def _pnc(T, C, Q, RH=75.0):

@@ -80,7 +80,7 @@ def test_training_is_deterministic(small_ctx, small_dataset):
     a, _ = train.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")
     b, _ = train.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")
     c, _ = train.fit(x[:120], y[:120], x[120:], y[120:], tc, 1, (26,) * 5, "relu")
-    for (ka, va), (_, vb), (_, vc) in zip(a.state_dict().items(), b.state_dict().items(), c.state_dict().items(), strict=True):
+    for (ka, va), (_, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert torch.equal(va, vb), ka
     assert any(not torch.equal(va, vc) for va, vc in zip(a.state_dict().values(), c.state_dict().values(), strict=True))
 
