@@ -344,20 +344,21 @@ def evaluate(
         return
     from stages.evaluate import CONTROLLERS
 
-    t = Table(title=f"NMPC vs network  [dim]evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}[/]")
-    for col in ("uncertainty", "controller", "S [EUR]", "L [EUR]", "V [EUR]", "soft [min]", "hard [min]",
-                "step mean [ms]", "step SD [ms]", "fallbacks", "clipped"):
-        t.add_column(col, justify="right")
+    t = Table(title=f"NMPC vs network  [dim]evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}[/]",
+              caption="S, L, V [EUR]; minutes outside soft/hard bounds; time per step [us]")
+    for col in ("unc.", "ctrl", "S ± CI95", "L", "V", "soft", "hard", "step", "fallb.", "clip"):
+        t.add_column(col, justify="right", no_wrap=True)
     for level, entry in res.metrics.items():
         if not isinstance(entry, dict):
             continue
         for name in CONTROLLERS:
             s = entry[name]
-            t.add_row(f"{float(level) * 100:g} %", name, f"{s['S_eur']:.2f} ± {s['S_eur_ci95']:.2f}", f"{s['L_eur']:.2f}",
-                      f"{s['V_eur']:.2f}", f"{s['soft_violation_min']:.1f}", f"{s['hard_violation_min']:.1f}",
-                      f"{s['step_ms_mean']:.4f}", f"{s['step_ms_sd']:.4f}", f"{s['fallbacks']:.1f}", f"{s['clipped_steps']:.0f}")
-        t.add_row("", "network - NMPC", f"{entry['paired_S_diff_eur']:.2f} ± {entry['paired_S_diff_ci95']:.2f}",
-                  "", "", "", "", f"{entry['speedup']:.0f}x faster", "", "", "")
+            t.add_row(f"{float(level) * 100:g}%", "NMPC" if name == "nmpc" else "net",
+                      f"{s['S_eur']:.1f}±{s['S_eur_ci95']:.1f}", f"{s['L_eur']:.1f}", f"{s['V_eur']:.1f}",
+                      f"{s['soft_violation_min']:.0f}", f"{s['hard_violation_min']:.1f}",
+                      f"{s['step_ms_mean'] * 1e3:.2f}", f"{s['fallbacks']:.1f}", f"{s['clipped_steps']:.0f}")
+        t.add_row("", "net-NMPC", f"{entry['paired_S_diff_eur']:.1f}±{entry['paired_S_diff_ci95']:.1f}",
+                  "", "", "", "", f"{entry['speedup']:.0f}x", "", "", end_section=True)
     Console().print(t)
     for a in res.artifacts:
         Console().print(f"[dim]artifact:[/] {a}")
