@@ -112,25 +112,29 @@ def compiler() -> str | None:
     return shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 
 
-def compile_c(weights: PolicyWeights, build_dir: Path) -> Path:
-    """Build the C export into a shared library (cached by content hash) and return its path."""
+def _shared_library(out: Path, sources: list[Path], extra: tuple[str, ...] = ()) -> Path:
+    """Compile ``sources`` into the shared library ``out`` unless it exists (names carry a content hash)."""
     cc = compiler()
     if cc is None:
         raise GhcliError("no C compiler found (install gcc) for the compiled policy")
+    if not out.exists():
+        tmp = out.parent / f".{out.name}.{os.getpid()}.tmp"
+        cmd = [cc, *CFLAGS, *extra, "-shared", "-fPIC", "-o", str(tmp), *map(str, sources), "-lm"]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise GhcliError(f"compiling the C policy failed: {proc.stderr.strip()[:300]}")
+        tmp.replace(out)
+    return out
+
+
+def compile_c(weights: PolicyWeights, build_dir: Path) -> Path:
+    """Build the C export (plus a double-precision wrapper) as a shared library for ctypes."""
     build_dir = Path(build_dir)
     _, c_path = to_c(weights, build_dir)
     wrapper = build_dir / "ghcli_policy_f64.c"
     wrapper.write_text(F64_WRAPPER)
     digest = hashlib.sha256(c_path.read_bytes() + wrapper.read_bytes()).hexdigest()[:16]
-    lib = build_dir / f"libghcli_policy_{digest}.so"
-    if not lib.exists():
-        tmp = lib.with_suffix(f".{digest}.{os.getpid()}.tmp.so")
-        cmd = [cc, *CFLAGS, "-shared", "-fPIC", "-o", str(tmp), str(c_path), str(wrapper), "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        if proc.returncode != 0:
-            raise GhcliError(f"compiling the C policy failed: {proc.stderr.strip()[:300]}")
-        tmp.replace(lib)
-    return lib
+    return _shared_library(build_dir / f"libghcli_policy_{digest}.so", [c_path, wrapper])
 
 
 EXT_TEMPLATE = """/* Host-side CPython extension around the float32 policy: static float64 buffers, no argument parsing. */
@@ -161,25 +165,14 @@ def compile_extension(weights: PolicyWeights, build_dir: Path) -> Path:
     """Build the C export as a CPython extension module (cached by content hash); returns its path."""
     import sysconfig
 
-    cc = compiler()
-    if cc is None:
-        raise GhcliError("no C compiler found (install gcc) for the compiled policy")
     build_dir = Path(build_dir)
     _, c_path = to_c(weights, build_dir)
     digest = hashlib.sha256(c_path.read_bytes() + EXT_TEMPLATE.encode()).hexdigest()[:16]
     name = f"ghcli_policy_{digest}"
+    src = build_dir / f"{name}.c"
+    src.write_text(EXT_TEMPLATE.replace("@NAME@", name))
     ext = build_dir / f"{name}{sysconfig.get_config_var('EXT_SUFFIX') or '.so'}"
-    if not ext.exists():
-        src = build_dir / f"{name}.c"
-        src.write_text(EXT_TEMPLATE.replace("@NAME@", name))
-        tmp = build_dir / f".{name}.{os.getpid()}.tmp"
-        cmd = [cc, *CFLAGS, "-shared", "-fPIC", f"-I{sysconfig.get_paths()['include']}", "-o", str(tmp),
-               str(c_path), str(src), "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        if proc.returncode != 0:
-            raise GhcliError(f"compiling the C policy failed: {proc.stderr.strip()[:300]}")
-        tmp.replace(ext)
-    return ext
+    return _shared_library(ext, [c_path, src], (f"-I{sysconfig.get_paths()['include']}",))
 
 
 class ExtensionPolicy:
