@@ -37,8 +37,10 @@ def _solve(source: str, dates: list[str]) -> list[dict]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("record", nargs="?", default="all")
-    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes (1 = solve times without a second solve on the other core)")
+    ap.add_argument("--out", help="write the per-day rows and summaries as JSON to this file")
     args = ap.parse_args()
+    report = []
     for source in (["greensboro", "bleiswijk"] if args.record == "all" else [args.record]):
         rec = load_weather(source)
         days = [(rec.first_day + dt.timedelta(days=i)).isoformat()
@@ -52,8 +54,13 @@ def main() -> None:
                    "failed": [r["date"] for r in rows if not r["success"]],
                    "solve_s_median": float(np.median(s)), "solve_s_p95": float(np.percentile(s, 95)),
                    "solve_s_max": float(s.max()), "iterations_median": float(np.median([r["iterations"] for r in rows])),
+                   "iterations_max": int(max(r["iterations"] for r in rows)), "jobs": args.jobs,
                    "days_with_hard_slack": sum(r["max_slack"] > 1e-4 for r in rows), "wall_s": wall}
-        print(json.dumps(summary))
+        print(json.dumps(summary), flush=True)
+        report.append({"summary": summary, "days": sorted(rows, key=lambda r: r["date"])})
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(report, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -102,7 +102,9 @@ class PlanConfig:
     discretisation: str = par("collocation", "-", "collocation (Radau, paper) or rk4 (explicit Euler at 300 s diverges, F7)")
     collocation_degree: int = par(4, "-", "collocation degree (paper: 4)")
     n_substeps: int = par(3, "-", "RK4 sub-steps per interval when discretisation = rk4")
-    max_iter: int = par(500, "-", "IPOPT iterations")
+    max_iter: int = par(1000, "-", "IPOPT iterations")
+    mu_init: float = par(1e-3, "-", "IPOPT initial barrier parameter; with max_soc = 0: 519 iterations on 7 sampled days against 938 with IPOPT's defaults", "A")
+    max_soc: int = par(0, "-", "IPOPT second-order-correction trials (IPOPT's 4 cycled near the smoothed soft-bound kinks)", "A")
     tol: float = par(1e-6, "-", "IPOPT tolerance")
     acceptable_tol: float = par(1e-4, "-", "IPOPT acceptable tolerance (3 consecutive iterations)")
     du_weight: float = par(0.5, "EUR per (unit step of u)^2", "input-move regularisation of the plan (not in the paper)", "A")
@@ -150,6 +152,7 @@ class TrainConfig:
     lr_factor: float = par(0.5, "-", "learning-rate reduction factor on a plateau")
     val_fraction: float = par(0.2, "-", "fraction of days held out (split by day)")
     max_bytes: int = par(14000, "B", "memory budget for the search (fp32)")
+    loss: str = par("applied", "-", "applied: squared error of the clipped input u = clip(net, 0, 1), free beyond a bound the label sits on; mse: plain MSE", "A")
     dagger_rounds: int = par(1, "-", "DAgger rounds: the network drives, the NMPC labels, retrain (0 = plain cloning)")
 
 
@@ -186,7 +189,8 @@ class Config:
         return self.to_dict()[name]
 
 
-_CHOICES = {("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("train", "activation"): {"relu", "tanh", "gelu"}}
+_CHOICES = {("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("train", "activation"): {"relu", "tanh", "gelu"},
+            ("train", "loss"): {"applied", "mse"}}
 
 
 def _coerce(section: str, name: str, default: Any, value: Any) -> Any:

@@ -85,7 +85,8 @@ class DayPlanner:
         n_eq = sum(int(gi.numel()) for gi in g)
         n_hard = 2 * 3 * (N + 1)
         ipopt = {"print_level": 0, "max_iter": pc.max_iter, "tol": pc.tol, "sb": "yes", "linear_solver": "mumps",
-                 "acceptable_tol": pc.acceptable_tol, "acceptable_iter": 3}
+                 "acceptable_tol": pc.acceptable_tol, "acceptable_iter": 3,
+                 "mu_init": pc.mu_init, "max_soc": pc.max_soc}
         pvec = ca.vertcat(x0, ca.vec(D), prices, gam)
         nlp_fun = ca.Function("nlp", [w, pvec], [J / 100.0, ca.vertcat(*g, *hard)]).expand()
         ws, ps = ca.SX.sym("w", w.numel()), ca.SX.sym("p", pvec.numel())

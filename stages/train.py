@@ -45,9 +45,27 @@ def split_days(days: np.ndarray, seed: int, test_fraction: float) -> tuple[set[s
     return train, val, test or val
 
 
+BOUND_TOL = 1e-3  # a label within this of 0 or 1 sits on the input bound
+
+
+def applied_loss(pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Squared error of the input the plant receives, clip(pred, 0, 1), with gradients kept.
+
+    Where the label sits on a bound (the NMPC switched heating, cooling, CO2 or vents off or
+    fully on), a prediction beyond that bound is applied as the bound itself and costs
+    nothing; elsewhere the error is plain.  Plain MSE instead spreads predictions for the
+    many "off" labels evenly around 0, and the half above 0 heat and cool at once (about
+    a quarter of all steps in closed loop), which costs euros the NMPC does not spend.
+    """
+    err = pred - y
+    free = ((y <= BOUND_TOL) & (err < 0)) | ((y >= 1 - BOUND_TOL) & (err > 0))
+    return torch.where(free, torch.zeros_like(err), err).square().mean()
+
+
 def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, tc: TrainConfig, seed: int,
         hidden: tuple[int, ...], activation: str, progress: Any = None) -> tuple[PolicyNet, list[dict[str, float]]]:
-    """Adam on MSE with early stopping on the validation MSE; returns the best network and history."""
+    """Adam on ``tc.loss`` with early stopping on the validation MSE of the applied (clipped)
+    input; returns the best network and its history."""
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
     net = PolicyNet(hidden, activation)
@@ -60,6 +78,7 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
     X, Y = torch.from_numpy(x_tr.astype(np.float32)), torch.from_numpy(y_tr.astype(np.float32))
     Xv, Yv = torch.from_numpy(x_va.astype(np.float32)), torch.from_numpy(y_va.astype(np.float32))
     gen = torch.Generator().manual_seed(seed)
+    loss_fn = applied_loss if tc.loss == "applied" else torch.nn.functional.mse_loss
     best, best_state, bad, history = np.inf, None, 0, []
     for epoch in range(tc.max_epochs):
         net.train()
@@ -68,13 +87,13 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
         for i in range(0, len(X), tc.batch_size):
             idx = perm[i:i + tc.batch_size]
             opt.zero_grad()
-            loss = torch.nn.functional.mse_loss(net(X[idx]), Y[idx])
+            loss = loss_fn(net(X[idx]), Y[idx])
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(idx)
         val = evaluate_mse(net, Xv, Yv)
         sched.step(val)
-        history.append({"epoch": epoch + 1, "train_mse": total / len(X), "val_mse": val,
+        history.append({"epoch": epoch + 1, "train_loss": total / len(X), "val_mse": val,
                         "lr": opt.param_groups[0]["lr"]})
         if progress is not None:
             progress(epoch + 1, val)

@@ -68,6 +68,19 @@ def test_reload_is_identical_and_tamper_is_rejected(small_policy, weights, input
         PolicyWeights.load(bad)
 
 
+def test_applied_loss_is_the_error_of_the_clipped_input():
+    y = torch.tensor([[0.0, 1.0, 0.4, 0.0]])
+    below = torch.tensor([[-0.3, 1.2, 0.4, -2.0]], requires_grad=True)  # beyond the labels' bounds
+    assert train.applied_loss(below, y).item() == 0.0  # clip() applies exactly the label
+    above = torch.tensor([[0.1, 0.8, 0.6, 0.0]], requires_grad=True)
+    loss = train.applied_loss(above, y)
+    assert loss.item() == pytest.approx((0.01 + 0.04 + 0.04) / 4)
+    loss.backward()
+    assert torch.all(above.grad[0, :3] != 0)  # gradients flow wherever the applied input is wrong
+    inner = torch.tensor([[0.5, 0.5, -0.1, 0.5]])  # an interior label is plain MSE on both sides
+    assert float(train.applied_loss(inner, torch.full((1, 4), 0.5))) == pytest.approx(0.36 / 4)
+
+
 def test_training_is_deterministic(small_ctx, small_dataset):
     df = generate.load_rows(small_ctx.store, small_dataset)
     from ghcli.closed_loop import W_NAMES
