@@ -154,6 +154,7 @@ class TrainConfig:
     max_bytes: int = par(14000, "B", "memory budget for the search (fp32)")
     loss: str = par("applied", "-", "applied: squared error of the clipped input u = clip(net, 0, 1), free beyond a bound the label sits on; mse: plain MSE", "A")
     dagger_rounds: int = par(1, "-", "DAgger rounds: the network drives, the NMPC labels, retrain (0 = plain cloning)")
+    dagger_fraction: float = par(0.6, "-", "share of the training days (seeded, new each round) the network drives in a DAgger round; 1.0 took training past 10 min", "A")
 
 
 @dataclass(frozen=True)
@@ -231,6 +232,7 @@ def _validate(cfg: Config) -> None:
         (cfg.nmpc.r > 0 and cfg.nmpc.q >= 0, "nmpc.r must be > 0 and nmpc.q >= 0 (R > 0, Q >= 0)"),
         (all(s > 0 for s in cfg.nmpc.x_scale), "nmpc.x_scale entries must be positive"),
         (0 < cfg.train.val_fraction < 1, "train.val_fraction must lie in (0, 1)"),
+        (0 < cfg.train.dagger_fraction <= 1, "train.dagger_fraction must lie in (0, 1]"),
         (len(cfg.train.hidden) >= 1 and all(h > 0 for h in cfg.train.hidden), "train.hidden must list positive widths"),
         (cfg.dataset.months > 0, "dataset.months must be positive"),
         (all(0 <= v <= 1 for v in cfg.dataset.uncertainty_levels), "dataset.uncertainty_levels must lie in [0, 1]"),

@@ -173,8 +173,13 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
                 best = (val, net, hist)
                 best_arch = (hidden, act)
         val, net, hist = best
+        phase_s = {"fit_s": time.perf_counter() - t0, "dagger_s": 0.0, "refit_s": 0.0}
         for r in range(tc.dagger_rounds):
-            extra = _dagger(ctx, PolicyWeights.from_net(net), sorted(train_d), r, prog)
+            t1 = time.perf_counter()
+            extra = _dagger(ctx, PolicyWeights.from_net(net), dagger_days(sorted(train_d), tc.dagger_fraction, cfg.seed, r),
+                            r, prog)
+            t2 = time.perf_counter()
+            phase_s["dagger_s"] += t2 - t1
             dagger_rows += len(extra)
             x_tr = np.vstack([xy["train"][0], extra[list(W_NAMES)].to_numpy()])
             y_tr = np.vstack([xy["train"][1], extra[list(INPUT_NAMES)].to_numpy()])
@@ -183,6 +188,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
             net, hist = fit(*xy["train"], *xy["val"], tc, cfg.seed, best_arch[0], best_arch[1],
                             lambda e, v, t=task: prog.update(t, completed=e, description=f"epoch {e} val {v:.2e}"))
             val = min(h["val_mse"] for h in hist)
+            phase_s["refit_s"] += time.perf_counter() - t2
             results.append({"hidden": str(list(best_arch[0])), "activation": best_arch[1],
                             "params": param_count(best_arch[0]), "bytes": param_count(best_arch[0]) * 4,
                             "val_mse": val, "epochs": len(hist)})
@@ -197,7 +203,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
     metrics = {"params": param_count(weights.hidden), "bytes": weights.nbytes(), "hidden": list(weights.hidden),
                "activation": weights.activation, "val_mse": val, "test_mse": float(np.mean(per)),
                **{f"test_mse_{n}": v for n, v in zip(INPUT_NAMES, per, strict=True)},
-               "epochs": len(hist), "wall_s": time.perf_counter() - t0, "rows_dagger": dagger_rows, "rows_train": len(xy["train"][0]),
+               "epochs": len(hist), "wall_s": time.perf_counter() - t0, **phase_s, "rows_dagger": dagger_rows, "rows_train": len(xy["train"][0]),
                "rows_val": len(xy["val"][0]), "rows_test": len(xy["test"][0]), "rows_excluded_failed": int((~ok).sum()),
                "days_train": len(train_d), "days_val": len(val_d), "days_test": len(test_d),
                "test_days": sorted(test_d)}
@@ -205,6 +211,15 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
               "search.parquet": pa.Table.from_pandas(pd.DataFrame(results), preserve_index=False)}
     payload = {"version": VERSION, "dataset": dataset_key, "seed": cfg.seed}
     return ctx.store.put(STAGE, k, payload, tables=tables, files={POLICY_FILE: blob}, metrics=metrics)
+
+
+def dagger_days(days: list[str], fraction: float, seed: int, round_: int) -> list[str]:
+    """The seeded share of training days the network drives in DAgger round ``round_``."""
+    if fraction >= 1.0:
+        return days
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xDA6, round_]))
+    n = max(1, round(fraction * len(days)))
+    return sorted(rng.choice(days, size=n, replace=False).tolist())
 
 
 def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: int, prog: Any) -> pd.DataFrame:

@@ -81,6 +81,16 @@ def test_applied_loss_is_the_error_of_the_clipped_input():
     assert float(train.applied_loss(inner, torch.full((1, 4), 0.5))) == pytest.approx(0.36 / 4)
 
 
+def test_dagger_days_are_a_seeded_share_new_each_round():
+    days = [f"2001-05-{i:02d}" for i in range(1, 31)]
+    first = train.dagger_days(days, 0.6, seed=0, round_=0)
+    assert first == train.dagger_days(days, 0.6, seed=0, round_=0) and len(first) == 18
+    assert set(first) <= set(days) and first == sorted(first)
+    assert first != train.dagger_days(days, 0.6, seed=0, round_=1)
+    assert first != train.dagger_days(days, 0.6, seed=1, round_=0)
+    assert train.dagger_days(days, 1.0, seed=0, round_=0) == days
+
+
 def test_training_is_deterministic(small_ctx, small_dataset):
     df = generate.load_rows(small_ctx.store, small_dataset)
     from ghcli.closed_loop import W_NAMES
