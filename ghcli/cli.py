@@ -16,50 +16,102 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.table import Table
+from typer.core import TyperGroup
+
+try:  # typer >= 0.17 vendors its own click
+    from typer._click import exceptions as _cx
+    from typer._click import utils as _cu
+except ImportError:  # pragma: no cover - older typer on the real click
+    from click import exceptions as _cx
+    from click import utils as _cu
+
+
+class click:  # noqa: N801 - the two click names used here, from whichever click typer runs on
+    echo = staticmethod(_cu.echo)
 
 from ghcli.config import describe, load_config
 from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
 from ghcli.store import ENV_VAR, Store
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode="rich",
+
+def _say_error(message: str) -> None:
+    """The one line every refusal prints (no markup: '[economics]' stays as typed)."""
+    click.echo(f"ghcli: error: {' '.join(str(message).split())}", err=True)
+
+
+class _Group(TyperGroup):
+    """Typer's group with its usage errors (bad option, missing value) as one line and exit 2."""
+
+    def main(self, args: Any = None, prog_name: Any = None, complete_var: Any = None, standalone_mode: bool = True,
+             **extra: Any) -> Any:
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+            code = rv if isinstance(rv, int) else 0
+        except _cx.NoArgsIsHelpError as exc:
+            click.echo(exc.ctx.get_help() if exc.ctx else str(exc), err=True)
+            code = 2
+        except _cx.ClickException as exc:
+            _say_error(exc.format_message())
+            code = exc.exit_code
+        except (KeyboardInterrupt, EOFError):
+            click.echo("ghcli: interrupted", err=True)
+            code = 130
+        if standalone_mode:
+            sys.exit(code)
+        return code
+
+
+app = typer.Typer(cls=_Group, add_completion=False, no_args_is_help=True, rich_markup_mode=None,
+                  pretty_exceptions_enable=False,
                   help="Two-level optimal greenhouse control (economic day plan -> tracking NMPC -> imitating network).")
-cache_app = typer.Typer(no_args_is_help=True, help="Inspect and tidy the artifact store.")
-config_app = typer.Typer(no_args_is_help=True, help="The effective configuration.")
+cache_app = typer.Typer(cls=_Group, no_args_is_help=True, rich_markup_mode=None, help="Inspect and tidy the artifact store.")
+config_app = typer.Typer(cls=_Group, no_args_is_help=True, rich_markup_mode=None, help="The effective configuration.")
 app.add_typer(cache_app, name="cache")
 app.add_typer(config_app, name="config")
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="TOML file overriding any parameter, price, bound or solver setting.")]
-CacheOpt = Annotated[Path | None, typer.Option("--cache-dir", envvar=ENV_VAR, help="Artifact store [default: ./cache].")]
+CacheOpt = Annotated[str | None, typer.Option("--cache-dir", envvar=ENV_VAR, help="Artifact store folder [default: ./cache].")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object {stage, key, cached, artifacts, metrics} on stdout.")]
 WeatherOpt = Annotated[str | None, typer.Option("--weather", help="Bundled record (greensboro, bleiswijk) or a .epw / TMY3 .csv / schema .csv file [default: config weather.source].")]
 DateOpt = Annotated[str, typer.Option("--date", help="Day to plan, YYYY-MM-DD (typical-year records use month and day).")]
 UncOpt = Annotated[str, typer.Option("--uncertainty", help="Forecast error level(s) as fractions, e.g. 0.1 or 0.01,0.1,0.2,0.3.")]
-SeedOpt = Annotated[int | None, typer.Option("--seed", help="Root seed [default: config seed].")]
-PlotOpt = Annotated[Path | None, typer.Option("--plot", help="Write a PNG figure here.")]
+SeedOpt = Annotated[int | None, typer.Option("--seed", help="Root seed, 0 to 4294967295 [default: config seed].")]
+PlotOpt = Annotated[Path | None, typer.Option("--plot", help="Write a PNG figure to this .png file.")]
 
 err_console = Console(stderr=True)
 
 
-def _context(config: Path | None, cache_dir: Path | None, seed: int | None = None, quiet: bool = False) -> RunContext:
-    cfg = load_config(config)
-    if seed is not None:
-        import dataclasses
+def _warn(message: str) -> None:
+    click.echo(f"ghcli: warning: {' '.join(message.split())}", err=True)
 
-        cfg = dataclasses.replace(cfg, seed=seed)
-    return RunContext(config=cfg, store=Store(cache_dir), console=err_console, quiet=quiet)
+
+def _context(config: Path | None, cache_dir: str | None, quiet: bool = False, **options: tuple[str, Any]) -> RunContext:
+    """The one effective configuration: defaults < TOML < command-line options, all validated alike.
+
+    ``options`` maps a configuration key (``dataset__months`` for ``dataset.months``) to
+    (option name, value); a ``None`` value leaves the configuration as it is.
+    """
+    cfg = load_config(config, {k.replace("__", "."): v for k, v in options.items()})
+    return RunContext(config=cfg, store=Store(cache_dir, notice=_warn), console=err_console, quiet=quiet)
 
 
 def _guard(fn: Callable[[], Any]) -> Any:
-    """Run ``fn``; user errors become one line on stderr and exit code 2."""
+    """Run ``fn``; user errors become one line on stderr and exit code 2, Ctrl-C exit 130."""
     try:
         return fn()
     except GhcliError as exc:
-        err_console.print(f"[bold red]ghcli: error:[/] {exc}", highlight=False, soft_wrap=True)
+        _say_error(str(exc))
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
-        err_console.print("ghcli: interrupted; finished artifacts are kept, rerun to resume")
+        click.echo("ghcli: interrupted; finished artifacts are kept, rerun the same command to resume", err=True)
         raise typer.Exit(130) from None
+
+
+def _plot_path(plot: Path | None) -> Path | None:
+    if plot is not None and (plot.suffix.lower() != ".png" or plot.is_dir()):
+        raise GhcliError(f"--plot {plot}: expected a .png file name")
+    return plot
 
 
 def _emit(result: StageResult, as_json: bool, title: str, keys: list[str] | None = None) -> None:
@@ -67,22 +119,22 @@ def _emit(result: StageResult, as_json: bool, title: str, keys: list[str] | None
         sys.stdout.write(json.dumps(result.as_json(), default=float) + "\n")
         return
     out = Console()
-    table = Table(title=f"{title}  [dim]{result.stage}/{result.key[:12]}{' (cached)' if result.cached else ''}[/]")
+    table = Table(title=f"{title}  {result.stage}/{result.key[:12]}{' (cached)' if result.cached else ''}")
     table.add_column("metric")
     table.add_column("value", justify="right")
     for k in keys or list(result.metrics):
         if k in result.metrics:
             v = result.metrics[k]
             table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
-    out.print(table)
+    out.print(table, markup=False)
     for a in result.artifacts:
-        out.print(f"[dim]artifact:[/] {a}")
+        click.echo(f"artifact: {a}")
 
 
 @app.command()
 def weather(
     weather: WeatherOpt = None,
-    step: Annotated[float, typer.Option("--step", help="Sampling step of the table [s], e.g. 300 or 60.")] = 300.0,
+    step: Annotated[int, typer.Option("--step", help="Sampling step of the table [s]: whole seconds, at least 60, dividing a day (60, 300, 3600).")] = 300,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
     """Load, validate and normalise a weather record into the canonical table.
@@ -91,7 +143,8 @@ def weather(
     """
     from stages import weather as stage
 
-    res = _guard(lambda: stage.run(_context(config, cache_dir), weather, step))
+    res = _guard(lambda: stage.run(_context(config, cache_dir, quiet=as_json, weather__source=("--weather", weather)),
+                                   step))
     _emit(res, as_json, "weather")
 
 
@@ -108,62 +161,63 @@ def config_show(config: ConfigOpt = None,
         table.add_column(col, overflow="fold")
     for row in describe(cfg):
         table.add_row(*row)
-    Console().print(table)
+    Console().print(table, markup=False)
 
 
 def _stage_versions() -> dict[str, int]:
-    import importlib
+    from stages import STAGE_VERSIONS
 
-    out = {}
-    for name in ("weather", "plan", "nmpc", "generate", "shard", "train", "evaluate"):
-        try:
-            mod = importlib.import_module(f"stages.{name}")
-        except ImportError:
-            continue
-        out[mod.STAGE] = mod.VERSION
-    return out
+    return dict(STAGE_VERSIONS)
+
+
+def _store(cache_dir: str | None) -> Store:
+    return Store(cache_dir, notice=_warn)
 
 
 @cache_app.command("ls")
 def cache_ls(cache_dir: CacheOpt = None, as_json: JsonOpt = False) -> None:
     """List artifacts with stage, key, size and age."""
-    rows = Store(cache_dir).entries()
+    store = _guard(lambda: _store(cache_dir))
+    rows = _guard(store.entries)
     if as_json:
         sys.stdout.write(json.dumps(rows) + "\n")
         return
-    table = Table(title=f"artifacts in {Store(cache_dir).root}")
+    table = Table(title=f"artifacts in {store.root}")
     for col in ("stage", "key", "size", "age", "status"):
         table.add_column(col)
     for r in rows:
         table.add_row(r["stage"], r["key"][:16], _size(r["bytes"]), _age(r["age_s"]), "ok" if r["ok"] else r["problem"])
-    Console().print(table)
+    Console().print(table, markup=False)
 
 
 @cache_app.command("verify")
 def cache_verify(cache_dir: CacheOpt = None, as_json: JsonOpt = False) -> None:
-    """Check every artifact's files against the hashes in its meta.json; exit 1 if any fails."""
-    rows = Store(cache_dir).entries()
-    bad = [r for r in rows if not r["ok"]]
+    """Check every artifact's files and metadata against the hashes in its meta.json; exit 1 if any fails."""
+    rows = _guard(lambda: _store(cache_dir).entries())
+    bad = [r for r in rows if not r["ok"] and not r["live"]]
     if as_json:
         sys.stdout.write(json.dumps({"checked": len(rows), "bad": bad}) + "\n")
     else:
         for r in bad:
-            err_console.print(f"[red]bad[/] {r['stage']}/{r['key'][:16]}: {r['problem']}")
-        Console().print(f"{len(rows)} artifacts checked, {len(bad)} bad")
+            click.echo(f"bad {r['stage']}/{r['key'][:16]}: {r['problem']}", err=True)
+        click.echo(f"{len(rows)} artifacts checked, {len(bad)} bad")
     if bad:
         raise typer.Exit(1)
 
 
 @cache_app.command("gc")
 def cache_gc(cache_dir: CacheOpt = None, as_json: JsonOpt = False) -> None:
-    """Remove corrupt artifacts, temporary leftovers and artifacts of outdated stage versions."""
-    removed = Store(cache_dir).gc(_stage_versions())
+    """Remove damaged artifacts, the quarantine (.trash), dead writers' leftovers and outdated stage versions.
+
+    Refuses a folder that is not a ghcli store; never touches a live writer's temporary folder.
+    """
+    removed = _guard(lambda: _store(cache_dir).gc(_stage_versions()))
     if as_json:
         sys.stdout.write(json.dumps({"removed": removed}) + "\n")
         return
     for r in removed:
-        Console().print(f"removed {r['stage']}/{r['key'][:16]} ({r['reason']}, {_size(r['bytes'])})")
-    Console().print(f"{len(removed)} removed")
+        click.echo(f"removed {r['stage']}/{r['key'][:16]} ({r['reason']}, {_size(r['bytes'])})")
+    click.echo(f"{len(removed)} removed")
 
 
 def _size(n: float) -> str:
@@ -187,7 +241,7 @@ def main() -> None:
 def plan(
     date: DateOpt,
     weather: WeatherOpt = None,
-    x0: Annotated[str | None, typer.Option("--x0", help="Initial state T,C,RH,B [degC, ppm, %, kg m-2] [default: config plan.x0].")] = None,
+    x0: Annotated[str | None, typer.Option("--x0", help="Initial state T,C,RH,B [degC, ppm, %, kg m-2] inside the hard box [default: config plan.x0].")] = None,
     plot: PlotOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
@@ -196,10 +250,17 @@ def plan(
     Reports L (operating cost incl. soft-bound penalties), V (fruit value of the day's biomass)
     and S = V - L in EUR, energy [kWh], CO2 [kg], minutes outside soft/hard bounds, solver facts.
     """
-    from stages import plan as stage
     from ghcli.weather import parse_date
+    from stages import plan as stage
 
-    res = _guard(lambda: stage.run(_context(config, cache_dir, quiet=as_json), parse_date(date), weather, x0, plot))
+    def go() -> StageResult:
+        day, png = parse_date(date), _plot_path(plot)
+        x0_vals = stage.parse_x0(x0)
+        ctx = _context(config, cache_dir, quiet=as_json, weather__source=("--weather", weather),
+                       plan__x0=("--x0", x0_vals))
+        return stage.run(ctx, day, png)
+
+    res = _guard(go)
     _emit(res, as_json, "plan", ["date", "status", "iterations", "solve_s", "S_eur", "L_eur", "V_eur", "L_heat",
                                  "L_cool", "L_co2", "L_vent", "L_penalty", "heat_kWh", "cool_kWh", "co2_kg",
                                  "B_start", "B_end", "soft_violation_min", "hard_violation_min", "steps"])
@@ -208,7 +269,7 @@ def plan(
 @app.command()
 def nmpc(
     date: DateOpt,
-    uncertainty: Annotated[float, typer.Option("--uncertainty", help="Forecast error level as a fraction (0.1 = 10 %).")] = 0.0,
+    uncertainty: Annotated[str, typer.Option("--uncertainty", help="Forecast error level as a fraction in [0, 1] (0.1 = 10 %).")] = "0",
     seed: SeedOpt = None, weather: WeatherOpt = None, plot: PlotOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
@@ -217,13 +278,17 @@ def nmpc(
     Prints tracking RMSE per state [degC, ppm, %, kg m-2], L, V, S [EUR], violation minutes and
     solve-time statistics [ms] (wall time around each solver call).
     """
+    from ghcli.weather import parse_date
     from stages import nmpc as stage
     from stages.nmpc import parse_levels
-    from ghcli.weather import parse_date
 
     def go() -> StageResult:
-        level = parse_levels(str(uncertainty))[0]
-        return stage.run(_context(config, cache_dir, seed, quiet=as_json), parse_date(date), level, weather, plot)
+        levels = parse_levels(uncertainty)
+        if len(levels) != 1:
+            raise GhcliError(f"--uncertainty {uncertainty!r}: nmpc runs one level (evaluate compares several)")
+        day, png = parse_date(date), _plot_path(plot)
+        ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather))
+        return stage.run(ctx, day, levels[0], png)
 
     res = _guard(go)
     _emit(res, as_json, "nmpc", ["date", "uncertainty", "steps", "failures", "fallbacks", "rmse_T", "rmse_C", "rmse_RH",
@@ -232,11 +297,15 @@ def nmpc(
                                  "solver_ms_median"])
 
 
+MonthsOpt = Annotated[float | None, typer.Option("--months", help="Months of days to label (30.44 d each, at most the record's length) [default: config dataset.months = 8].")]
+StartOpt = Annotated[str | None, typer.Option("--start", help="First day, MM-DD or YYYY-MM-DD [default: config dataset.start].")]
+
+
 @app.command()
 def generate(
-    months: Annotated[float | None, typer.Option("--months", help="Months of days to label (30.44 d each) [default: config dataset.months = 8].")] = None,
-    jobs: Annotated[int, typer.Option("--jobs", help="Worker processes (one solver each).")] = 1,
-    start: Annotated[str | None, typer.Option("--start", help="First day, YYYY-MM-DD or MM-DD [default: config dataset.start].")] = None,
+    months: MonthsOpt = None,
+    jobs: Annotated[int, typer.Option("--jobs", help="Worker processes (one solver each), at least 1.")] = 1,
+    start: StartOpt = None,
     backend: Annotated[str, typer.Option("--backend", help="loky (local processes) or dask (a cluster, with --address).")] = "loky",
     address: Annotated[str | None, typer.Option("--address", help="Dask scheduler, tcp://host:port.")] = None,
     weather: WeatherOpt = None, seed: SeedOpt = None,
@@ -248,16 +317,20 @@ def generate(
     """
     from stages import generate as stage
 
-    res = _guard(lambda: stage.run(_context(config, cache_dir, seed, quiet=as_json), months, jobs, start, weather,
-                                   backend, address))
-    _emit(res, as_json, "generate")
+    def go() -> StageResult:
+        ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
+                       dataset__months=("--months", months), dataset__start=("--start", start))
+        return stage.run(ctx, jobs, backend, address)
+
+    _emit(_guard(go), as_json, "generate")
 
 
 @app.command()
 def train(
-    dataset: Annotated[str | None, typer.Option("--dataset", help="Dataset key (or a unique prefix) [default: the configured dataset, generated if missing].")] = None,
-    search: Annotated[int, typer.Option("--search", help="Random-search candidates (depth, width, activation) under train.max_bytes.")] = 0,
+    dataset: Annotated[str | None, typer.Option("--dataset", help="Dataset key (or a unique prefix of 6+ hex digits) [default: the configured dataset, generated if missing].")] = None,
+    search: Annotated[int, typer.Option("--search", help="Random-search candidates (depth, width, activation) under train.max_bytes, 0 to 100.")] = 0,
     jobs: Annotated[int, typer.Option("--jobs", help="Worker processes if the dataset must be generated.")] = 1,
+    months: MonthsOpt = None, start: StartOpt = None, weather: WeatherOpt = None,
     seed: SeedOpt = None, config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
     """Train the policy network u = pi_NN(w) (16 -> 5 x 26 -> 4 by default, 3,358 params, 13.4 kB fp32).
@@ -266,62 +339,47 @@ def train(
     """
     from stages import train as stage
 
-    res = _guard(lambda: stage.run(_context(config, cache_dir, seed, quiet=as_json), dataset, search, jobs))
-    if not as_json and search:
-        from ghcli.store import Store as _S
+    def go() -> StageResult:
+        ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
+                       dataset__months=("--months", months), dataset__start=("--start", start))
+        return stage.run(ctx, dataset, search, jobs)
 
-        art = _S(cache_dir).get("train", res.key)
-        if art is not None:
-            t = Table(title="random search")
-            df = art.table("search.parquet").to_pandas()
-            for col in df.columns:
-                t.add_column(col)
-            for _, r in df.iterrows():
-                t.add_row(*[f"{v:.3e}" if isinstance(v, float) else str(v) for v in r])
-            Console().print(t)
+    res = _guard(go)
+    if not as_json and res.tables.get("search") is not None:
+        df = res.tables["search"]
+        t = Table(title="random search")
+        for col in df.columns:
+            t.add_column(col)
+        for _, r in df.iterrows():
+            t.add_row(*[f"{v:.3e}" if isinstance(v, float) else str(v) for v in r])
+        Console().print(t, markup=False)
     _emit(res, as_json, "train")
 
 
 @app.command()
 def export(
     fmt: Annotated[str, typer.Option("--format", help="onnx or c.")] = "onnx",
-    out: Annotated[Path, typer.Option("--out", help="Output directory.")] = Path("export"),
-    model: Annotated[str | None, typer.Option("--model", help="Train artifact key [default: the configured pipeline's, trained if missing].")] = None,
+    out: Annotated[Path, typer.Option("--out", help="Output folder (created if missing; not a file).")] = Path("export"),
+    model: Annotated[str | None, typer.Option("--model", help="Train artifact key or unique prefix [default: the configured pipeline's, trained if missing].")] = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
     """Export the trained policy: ONNX file, or a dependency-free C source and header (no allocation)."""
-    from stages import train as stage
-    from ghcli import export as ex
+    from stages import export as stage
 
-    def go() -> StageResult:
-        if fmt not in ("onnx", "c"):
-            raise GhcliError(f"--format {fmt!r}: use onnx or c")
-        ctx = _context(config, cache_dir, quiet=as_json)
-        if model is None:
-            art, _ = stage.get(ctx, stage.default_dataset(ctx))
-        else:
-            art = ctx.store.get("train", model)
-            if art is None:
-                raise GhcliError(f"--model {model}: no train artifact with that key in {ctx.store.root}")
-        weights = stage.load_weights(art)
-        out.mkdir(parents=True, exist_ok=True)
-        paths = [ex.to_onnx(weights, out / "ghcli_policy.onnx")] if fmt == "onnx" else list(ex.to_c(weights, out))
-        metrics = {"params": art.meta["metrics"]["params"], "bytes_fp32": art.meta["metrics"]["bytes"],
-                   "files": {p.name: p.stat().st_size for p in paths}}
-        return StageResult("export", art.key, True, [str(p) for p in paths], metrics)
-
-    _emit(_guard(go), as_json, "export")
+    res = _guard(lambda: stage.run(_context(config, cache_dir, quiet=as_json), fmt, out, model))
+    _emit(res, as_json, "export")
 
 
 @app.command()
 def evaluate(
     uncertainty: UncOpt = "0.1",
-    days: Annotated[int | None, typer.Option("--days", help="Held-out test days to evaluate [default: config evaluate.days = 10].")] = None,
+    days: Annotated[int | None, typer.Option("--days", help="Held-out test days to evaluate, 1 to 366 [default: config evaluate.days = 10].")] = None,
     date: Annotated[str | None, typer.Option("--date", help="Evaluate this one day instead (YYYY-MM-DD).")] = None,
-    seeds: Annotated[int | None, typer.Option("--seeds", help="Noise draws per day [default: config evaluate.seeds].")] = None,
+    seeds: Annotated[int | None, typer.Option("--seeds", help="Noise draws per day, 1 to 1000 [default: config evaluate.seeds].")] = None,
     safety: Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC [default: on].")] = None,
-    plot: Annotated[Path | None, typer.Option("--plot", help="Directory for PNG figures (NMPC and network side by side).")] = None,
+    plot: Annotated[Path | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
     jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes if the dataset must be generated [default: all cores].")] = None,
+    months: MonthsOpt = None, start: StartOpt = None,
     weather: WeatherOpt = None, seed: SeedOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
@@ -335,8 +393,14 @@ def evaluate(
     from stages.nmpc import parse_levels
 
     def go() -> StageResult:
-        ctx = _context(config, cache_dir, seed, quiet=as_json)
-        return stage.run(ctx, parse_levels(uncertainty), days, date, seeds, plot, weather, jobs, safety)
+        levels = parse_levels(uncertainty)
+        if plot is not None and plot.exists() and not plot.is_dir():
+            raise GhcliError(f"--plot {plot}: expected a folder for the figures, not a file")
+        ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
+                       dataset__months=("--months", months), dataset__start=("--start", start),
+                       evaluate__days=("--days", days), evaluate__seeds=("--seeds", seeds),
+                       evaluate__safety=("--safety", safety))
+        return stage.run(ctx, levels, date, plot, jobs)
 
     res = _guard(go)
     if as_json:
@@ -344,7 +408,7 @@ def evaluate(
         return
     from stages.evaluate import CONTROLLERS
 
-    t = Table(title=f"NMPC vs network  [dim]evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}[/]",
+    t = Table(title=f"NMPC vs network  evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}",
               caption="S, L, V [EUR]; minutes outside soft/hard bounds; time per step [us]")
     for col in ("unc.", "ctrl", "S ± CI95", "L", "V", "soft", "hard", "step", "fallb.", "clip"):
         t.add_column(col, justify="right", no_wrap=True)
@@ -359,21 +423,23 @@ def evaluate(
                       f"{s['step_ms_mean'] * 1e3:.2f}", f"{s['fallbacks']:.1f}", f"{s['clipped_steps']:.0f}")
         t.add_row("", "net-NMPC", f"{entry['paired_S_diff_eur']:.1f}±{entry['paired_S_diff_ci95']:.1f}",
                   "", "", "", "", f"{entry['speedup']:.0f}x", "", "", end_section=True)
-    Console().print(t)
+    Console().print(t, markup=False)
     for a in res.artifacts:
-        Console().print(f"[dim]artifact:[/] {a}")
+        click.echo(f"artifact: {a}")
 
 
 @app.command()
 def bench(
-    steps: Annotated[int, typer.Option("--steps", help="Closed-loop NMPC steps per solver (1440 = one day).")] = 300,
+    steps: Annotated[int, typer.Option("--steps", help="Closed-loop NMPC steps per solver, 1 to 1440 (1440 = one day).")] = 300,
     config: ConfigOpt = None, as_json: JsonOpt = False,
 ) -> None:
     """Time the planner [s], the NMPC solvers [ms per solve] and the policy [us per call] on this machine."""
     from ghcli import bench as b
 
     def go() -> dict[str, Any]:
-        cfg = _context(config, None).config
+        if not 1 <= steps <= 1440:
+            raise GhcliError(f"--steps {steps}: expected 1 to 1440 closed-loop steps")
+        cfg = load_config(config)
         with err_console.status("benchmarking the planner (3 days)"):
             plan = b.bench_planner(cfg)
         with err_console.status(f"benchmarking the NMPC ({steps} steps per solver)"):
@@ -396,7 +462,7 @@ def bench(
         t.add_row(f"NMPC ({solver})", "solve median / p95 / max [ms]", f"{s['ms_median']:.2f} / {s['ms_p95']:.2f} / {s['ms_max']:.2f}")
     for name, s in out["policy"].items():
         t.add_row(f"policy ({name})", "call median / p95 [us]", f"{s['us_median']:.2f} / {s['us_p95']:.2f}")
-    Console().print(t)
+    Console().print(t, markup=False)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -18,67 +19,79 @@ from typing import Any
 from ghcli.errors import GhcliError
 
 
-def par(value: Any, unit: str, source: str = "", conf: str = "") -> Any:
-    """A dataclass field with unit, source and confidence metadata."""
-    return field(default=value, metadata={"unit": unit, "source": source, "conf": conf})
+def par(value: Any, unit: str, source: str = "", conf: str = "", *, lo: float | None = None, hi: float | None = None,
+        lo_open: bool = False, hi_open: bool = False) -> Any:
+    """A dataclass field with unit, source and confidence metadata and its admissible range.
+
+    ``lo``/``hi`` bound every number of the field (each entry of a tuple); ``lo_open`` and
+    ``hi_open`` make the bound strict.  Floats must also be finite.  The range is checked
+    whenever a configuration is made (defaults, TOML, command-line options alike).
+    """
+    return field(default=value, metadata={"unit": unit, "source": source, "conf": conf, "lo": lo, "hi": hi,
+                                          "lo_open": lo_open, "hi_open": hi_open})
+
+
+POS = {"lo": 0.0, "lo_open": True}  # > 0
+NONNEG = {"lo": 0.0}  # >= 0
+FRAC = {"lo": 0.0, "hi": 1.0}  # [0, 1]
 
 
 @dataclass(frozen=True)
 class GreenhouseParams:
     """Greenhouse climate and tomato crop parameters (per m² of floor unless noted)."""
 
-    k_A_gh: float = par(1000.0, "m2", "floor area; chosen so € figures are of the paper's order (model.md 2.6 scale note)", "A")
-    h_gh: float = par(4.2, "m", "mean height k_V,gh/k_A,gh, Vanthoor 2011 hGh", "R")
-    k_A: float = par(1.29, "-", "cover/floor area, Vanthoor aCov/aFlr", "R")
-    k_A_s_frac: float = par(1.0, "-", "cultivated area k_A,s as a fraction of k_A,gh", "A")
-    k_C_gh: float = par(3.0e4, "J m-2 K-1", "van Henten 2003 c_cap_q", "R")
-    k_tot: float = par(0.7, "-", "cover transmittance, Vanthoor 0.85*(1-0.1) less frame/dirt", "A")
-    k_c_air: float = par(1000.0, "J kg-1 K-1", "Vanthoor cPAir", "E")
-    k_rho_air: float = par(1.2, "kg m-3", "Vanthoor rhoAir0", "E")
-    k_u_vent: float = par(0.03, "m3 m-2 s-1", "max ventilation, from Vanthoor eq. 8.65", "A")
-    k_leak: float = par(0.75e-4, "m s-1", "leakage, van Henten c_leak (flag F6)", "R")
-    k_U: float = par(4.8, "W m-2 K-1", "cover U per cover area, matches van Henten c_ai_ou", "R")
-    k_LAI: float = par(3.0, "m2 m-2", "Vanthoor laiMax", "R")
-    r_b: float = par(275.0, "s m-1", "leaf boundary layer resistance, Vanthoor rB", "R")
-    k_L: float = par(2450.0, "J g-1", "latent heat of vaporisation, Vanthoor L", "E")
-    P_h_max: float = par(250.0, "W m-2", "max heating power, sized for the hard bound (model.md 5)", "A")
-    P_c_max: float = par(350.0, "W m-2", "max cooling power, sized for the hard bound (model.md 5)", "A")
-    C_max_area: float = par(5.14e-3, "g m-2 s-1", "CO2 capacity C_max/k_A,gh, Vanthoor phiExtCo2/aFlr", "R")
-    k_eta: float = par(4.43e-5, "g J-1", "vapour per J from a direct air heater, Vanthoor etaHeatVap", "E")
-    P_v_max: float = par(0.5, "W m-2", "vent motor power", "A")
-    k_A_pipe: float = par(2.7, "m2 m-2", "cooling exchanger area", "A")
-    k_cool: float = par(9.4e-3, "m s-1", "vapour transfer to cooling surface (Lewis analogy)", "A")
-    T_cool: float = par(12.0, "degC", "cooling-pipe temperature", "A")
-    k_cvr: float = par(0.7, "-", "T - T_cvr = k_cvr (T - T_out), from the paper's bracket (model.md 2.4)", "A")
-    k_B_CO2: float = par(7.5e-6, "kg (mg CO2)-1", "fresh biomass per CO2 assimilated", "A")
-    gamma: float = par(1e-4, "-", "smooth-max parameter (paper)", "E")
+    k_A_gh: float = par(1000.0, "m2", "floor area; chosen so € figures are of the paper's order (model.md 2.6 scale note)", "A", **POS, hi=1e7)
+    h_gh: float = par(4.2, "m", "mean height k_V,gh/k_A,gh, Vanthoor 2011 hGh", "R", **POS, hi=50.0)
+    k_A: float = par(1.29, "-", "cover/floor area, Vanthoor aCov/aFlr", "R", lo=1.0, hi=5.0)
+    k_A_s_frac: float = par(1.0, "-", "cultivated area k_A,s as a fraction of k_A,gh", "A", lo=0.0, lo_open=True, hi=1.0)
+    k_C_gh: float = par(3.0e4, "J m-2 K-1", "van Henten 2003 c_cap_q", "R", lo=1e3, hi=1e7)
+    k_tot: float = par(0.7, "-", "cover transmittance, Vanthoor 0.85*(1-0.1) less frame/dirt", "A", lo=0.0, lo_open=True, hi=1.0)
+    k_c_air: float = par(1000.0, "J kg-1 K-1", "Vanthoor cPAir", "E", **POS)
+    k_rho_air: float = par(1.2, "kg m-3", "Vanthoor rhoAir0", "E", **POS)
+    k_u_vent: float = par(0.03, "m3 m-2 s-1", "max ventilation, from Vanthoor eq. 8.65", "A", **NONNEG, hi=1.0)
+    k_leak: float = par(0.75e-4, "m s-1", "leakage, van Henten c_leak (flag F6)", "R", **NONNEG, hi=0.1)
+    k_U: float = par(4.8, "W m-2 K-1", "cover U per cover area, matches van Henten c_ai_ou", "R", **POS, hi=100.0)
+    k_LAI: float = par(3.0, "m2 m-2", "Vanthoor laiMax", "R", **POS, hi=10.0)
+    r_b: float = par(275.0, "s m-1", "leaf boundary layer resistance, Vanthoor rB", "R", **POS, hi=1e4)
+    k_L: float = par(2450.0, "J g-1", "latent heat of vaporisation, Vanthoor L", "E", **POS)
+    P_h_max: float = par(250.0, "W m-2", "max heating power, sized for the hard bound (model.md 5)", "A", **NONNEG, hi=5000.0)
+    P_c_max: float = par(350.0, "W m-2", "max cooling power, sized for the hard bound (model.md 5)", "A", **NONNEG, hi=5000.0)
+    C_max_area: float = par(5.14e-3, "g m-2 s-1", "CO2 capacity C_max/k_A,gh, Vanthoor phiExtCo2/aFlr", "R", **NONNEG, hi=1.0)
+    k_eta: float = par(4.43e-5, "g J-1", "vapour per J from a direct air heater, Vanthoor etaHeatVap", "E", **NONNEG, hi=1e-3)
+    P_v_max: float = par(0.5, "W m-2", "vent motor power", "A", **NONNEG, hi=1000.0)
+    k_A_pipe: float = par(2.7, "m2 m-2", "cooling exchanger area", "A", **NONNEG, hi=100.0)
+    k_cool: float = par(9.4e-3, "m s-1", "vapour transfer to cooling surface (Lewis analogy)", "A", **NONNEG, hi=1.0)
+    T_cool: float = par(12.0, "degC", "cooling-pipe temperature", "A", lo=-20.0, hi=40.0)
+    k_cvr: float = par(0.7, "-", "T - T_cvr = k_cvr (T - T_out), from the paper's bracket (model.md 2.4)", "A", lo=0.0, lo_open=True, hi=1.0)
+    k_B_CO2: float = par(7.5e-6, "kg (mg CO2)-1", "fresh biomass per CO2 assimilated", "A", **POS, hi=1e-3)
+    gamma: float = par(1e-4, "-", "smooth-max parameter (paper)", "E", **POS, hi=1.0)
 
 
 @dataclass(frozen=True)
 class Economics:
     """Prices, efficiencies and soft/hard constraint weights."""
 
-    p_E: float = par(0.20, "EUR kWh-1", "electricity price", "A")
-    p_C: float = par(0.15, "EUR kg-1", "industrial CO2 price", "A")
-    p_y: float = par(0.90, "EUR kg-1", "tomato selling price (fresh weight)", "A")
-    k_B_fruit: float = par(0.65, "-", "fruit fraction of fresh biomass", "A")
+    p_E: float = par(0.20, "EUR kWh-1", "electricity price", "A", **NONNEG, hi=100.0)
+    p_C: float = par(0.15, "EUR kg-1", "industrial CO2 price", "A", **NONNEG, hi=100.0)
+    p_y: float = par(0.90, "EUR kg-1", "tomato selling price (fresh weight)", "A", **NONNEG, hi=1000.0)
+    k_B_fruit: float = par(0.65, "-", "fruit fraction of fresh biomass", "A", lo=0.0, lo_open=True, hi=1.0)
     COP_h: float = par(3.5, "-", "heat-pump COP of the semi-closed solar greenhouse (1 = power priced as printed; "
-                       "with 1, heating alone exceeds V on most days)", "A")
-    COP_c: float = par(4.0, "-", "cooling COP (heat pump / aquifer), as COP_h", "A")
-    c_T: float = par(0.05, "EUR m-2 K-1 h-1", "temperature soft-bound penalty", "A")
-    c_C: float = par(1e-4, "EUR m-2 ppm-1 h-1", "CO2 soft-bound penalty", "A")
-    c_RH: float = par(2e-3, "EUR m-2 %-1 h-1", "RH soft-bound penalty", "A")
-    c_hard: float = par(10.0, "EUR m-2 (scaled unit)-1 h-1", "exact-penalty weight on hard-bound slack (per band width)", "A")
+                       "with 1, heating alone exceeds V on most days)", "A", **POS, hi=20.0)
+    COP_c: float = par(4.0, "-", "cooling COP (heat pump / aquifer), as COP_h", "A", **POS, hi=20.0)
+    c_T: float = par(0.05, "EUR m-2 K-1 h-1", "temperature soft-bound penalty", "A", **NONNEG)
+    c_C: float = par(1e-4, "EUR m-2 ppm-1 h-1", "CO2 soft-bound penalty", "A", **NONNEG)
+    c_RH: float = par(2e-3, "EUR m-2 %-1 h-1", "RH soft-bound penalty", "A", **NONNEG)
+    c_hard: float = par(10.0, "EUR m-2 (scaled unit)-1 h-1", "exact-penalty weight on hard-bound slack (per band width)", "A", **NONNEG)
 
 
 @dataclass(frozen=True)
 class Bounds:
     """Soft and hard state bounds on x = [T degC, C ppm, RH %, B kg m-2] (paper, Sec. V)."""
 
-    x_soft_min: tuple[float, ...] = par((18.0, 500.0, 60.0), "[degC, ppm, %]")
-    x_soft_max: tuple[float, ...] = par((26.0, 900.0, 90.0), "[degC, ppm, %]")
-    x_hard_min: tuple[float, ...] = par((14.0, 300.0, 10.0, 0.0), "[degC, ppm, %, kg m-2]")
-    x_hard_max: tuple[float, ...] = par((30.0, 1000.0, 100.0, 100.0), "[degC, ppm, %, kg m-2]")
+    x_soft_min: tuple[float, ...] = par((18.0, 500.0, 60.0), "[degC, ppm, %]", lo=-50.0, hi=5000.0)
+    x_soft_max: tuple[float, ...] = par((26.0, 900.0, 90.0), "[degC, ppm, %]", lo=-50.0, hi=5000.0)
+    x_hard_min: tuple[float, ...] = par((14.0, 300.0, 10.0, 0.0), "[degC, ppm, %, kg m-2]", lo=-50.0, hi=5000.0)
+    x_hard_max: tuple[float, ...] = par((30.0, 1000.0, 100.0, 100.0), "[degC, ppm, %, kg m-2]", lo=-50.0, hi=5000.0)
 
 
 @dataclass(frozen=True)
@@ -86,83 +99,83 @@ class WeatherConfig:
     """Weather source and forecast-error model."""
 
     source: str = par("greensboro", "-", "bundled name (greensboro, bleiswijk) or a file path")
-    co2_out_ppm: float = par(415.0, "ppm", "outdoor CO2 where the record has none")
-    max_gap_s: float = par(3600.0, "s", "longest NaN run or time gap filled by interpolation")
-    error_tau_s: float = par(3600.0, "s", "correlation time of the forecast error")
-    error_T_floor: float = par(5.0, "K", "T_out error scale floor: level * max(|T_out|, floor)")
+    co2_out_ppm: float = par(415.0, "ppm", "outdoor CO2 where the record has none", lo=150.0, hi=5000.0)
+    max_gap_s: float = par(3600.0, "s", "longest NaN run or time gap filled by interpolation", **NONNEG, hi=86400.0)
+    error_tau_s: float = par(3600.0, "s", "correlation time of the forecast error", **POS)
+    error_T_floor: float = par(5.0, "K", "T_out error scale floor: level * max(|T_out|, floor)", **NONNEG, hi=50.0)
 
 
 @dataclass(frozen=True)
 class PlanConfig:
     """Upper-level economic OCP (paper Sec. III-A)."""
 
-    dt: float = par(300.0, "s", "Delta t_o")
-    n_steps: int = par(288, "-", "N_o")
+    dt: float = par(300.0, "s", "Delta t_o", **POS, hi=86400.0)
+    n_steps: int = par(288, "-", "N_o", lo=1, hi=2880)
     x0: tuple[float, ...] = par((20.0, 600.0, 75.0, 1.0), "[degC, ppm, %, kg m-2]", "documented default initial state")
     discretisation: str = par("collocation", "-", "collocation (Radau, paper) or rk4 (explicit Euler at 300 s diverges, F7)")
-    collocation_degree: int = par(4, "-", "collocation degree (paper: 4)")
-    n_substeps: int = par(3, "-", "RK4 sub-steps per interval when discretisation = rk4")
-    max_iter: int = par(1000, "-", "IPOPT iterations")
-    mu_init: float = par(1e-3, "-", "IPOPT initial barrier parameter; with max_soc = 0: 519 iterations on 7 sampled days against 938 with IPOPT's defaults", "A")
-    max_soc: int = par(0, "-", "IPOPT second-order-correction trials (IPOPT's 4 cycled near the smoothed soft-bound kinks)", "A")
-    tol: float = par(1e-6, "-", "IPOPT tolerance")
-    acceptable_tol: float = par(1e-4, "-", "IPOPT acceptable tolerance (3 consecutive iterations)")
-    du_weight: float = par(0.5, "EUR per (unit step of u)^2", "input-move regularisation of the plan (not in the paper)", "A")
+    collocation_degree: int = par(4, "-", "collocation degree (paper: 4)", lo=1, hi=9)
+    n_substeps: int = par(3, "-", "RK4 sub-steps per interval when discretisation = rk4", lo=1, hi=100)
+    max_iter: int = par(1000, "-", "IPOPT iterations", lo=1, hi=100000)
+    mu_init: float = par(1e-3, "-", "IPOPT initial barrier parameter; with max_soc = 0: 519 iterations on 7 sampled days against 938 with IPOPT's defaults", "A", **POS, hi=1e3)
+    max_soc: int = par(0, "-", "IPOPT second-order-correction trials (IPOPT's 4 cycled near the smoothed soft-bound kinks)", "A", lo=0, hi=100)
+    tol: float = par(1e-6, "-", "IPOPT tolerance", **POS, hi=1.0)
+    acceptable_tol: float = par(1e-4, "-", "IPOPT acceptable tolerance (3 consecutive iterations)", **POS, hi=1.0)
+    du_weight: float = par(0.5, "EUR per (unit step of u)^2", "input-move regularisation of the plan (not in the paper)", "A", **NONNEG)
 
 
 @dataclass(frozen=True)
 class NmpcConfig:
     """Lower-level tracking NMPC (paper Sec. III-B)."""
 
-    dt: float = par(60.0, "s", "Delta t_c")
-    n_horizon: int = par(5, "-", "N")
-    q: float = par(100.0, "-", "Q = q I on scaled states; P = Q")
-    r: float = par(1.0, "-", "R = r I")
-    x_scale: tuple[float, ...] = par((8.0, 400.0, 30.0, 1.0), "[K, ppm, %, kg m-2]", "state scaling: soft-band widths; B weakly weighted")
+    dt: float = par(60.0, "s", "Delta t_c", **POS, hi=86400.0)
+    n_horizon: int = par(5, "-", "N", lo=1, hi=100)
+    q: float = par(100.0, "-", "Q = q I on scaled states; P = Q", **NONNEG)
+    r: float = par(1.0, "-", "R = r I", **POS)
+    x_scale: tuple[float, ...] = par((8.0, 400.0, 30.0, 1.0), "[K, ppm, %, kg m-2]", "state scaling: soft-band widths; B weakly weighted", **POS)
     solver: str = par("sqp", "-", "sqp (sqpmethod+qrqp) or ipopt")
-    max_iter: int = par(50, "-", "solver iterations")
-    c_hard: float = par(1e4, "-", "exact-penalty weight on scaled hard-bound slack")
+    max_iter: int = par(50, "-", "solver iterations", lo=1, hi=100000)
+    c_hard: float = par(1e4, "-", "exact-penalty weight on scaled hard-bound slack", **NONNEG)
 
 
 @dataclass(frozen=True)
 class DatasetConfig:
     """Closed-loop NMPC labelling (paper Sec. V-A)."""
 
-    months: float = par(8.0, "months", "length of the record to label (30.44 d per month)")
+    months: float = par(8.0, "months", "length of the record to label (30.44 d per month)", **POS, hi=120.0)
     start: str = par("03-01", "MM-DD or YYYY-MM-DD", "first day")
-    uncertainty_levels: tuple[float, ...] = par((0.01, 0.1, 0.2, 0.3), "-", "forecast-error levels drawn per day")
-    x0_spread: tuple[float, ...] = par((3.0, 150.0, 10.0, 0.0), "[K, ppm, %, kg m-2]", "uniform perturbation of each day's x0")
-    kick_every_s: float = par(14400.0, "s", "period of seeded state kicks")
-    kick_spread: tuple[float, ...] = par((2.0, 100.0, 8.0, 0.0), "[K, ppm, %, kg m-2]", "uniform size of a kick")
-    warmup_s: float = par(3600.0, "s", "samples before this are labelled origin=warmup")
-    steps_per_day: int = par(1440, "-", "closed-loop steps per day (1440 = 24 h at 60 s)")
+    uncertainty_levels: tuple[float, ...] = par((0.01, 0.1, 0.2, 0.3), "-", "forecast-error levels drawn per day", **FRAC)
+    x0_spread: tuple[float, ...] = par((3.0, 150.0, 10.0, 0.0), "[K, ppm, %, kg m-2]", "uniform perturbation of each day's x0", **NONNEG)
+    kick_every_s: float = par(14400.0, "s", "period of seeded state kicks", **POS)
+    kick_spread: tuple[float, ...] = par((2.0, 100.0, 8.0, 0.0), "[K, ppm, %, kg m-2]", "uniform size of a kick", **NONNEG)
+    warmup_s: float = par(3600.0, "s", "samples before this are labelled origin=warmup", **NONNEG)
+    steps_per_day: int = par(1440, "-", "closed-loop steps per day (1440 = 24 h at 60 s)", lo=1, hi=86400)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """Policy network and its training (paper Sec. IV)."""
 
-    hidden: tuple[int, ...] = par((26, 26, 26, 26, 26), "-", "hidden widths: 5 x 26 = 3,358 params, 13.4 kB fp32")
+    hidden: tuple[int, ...] = par((26, 26, 26, 26, 26), "-", "hidden widths: 5 x 26 = 3,358 params, 13.4 kB fp32", lo=1, hi=4096)
     activation: str = par("relu", "-", "relu, tanh or gelu")
-    lr: float = par(1e-3, "-", "Adam learning rate")
-    batch_size: int = par(512, "-", "batch size")
-    max_epochs: int = par(400, "-", "epoch limit")
-    patience: int = par(40, "-", "early-stopping patience [epochs]")
-    lr_patience: int = par(10, "-", "epochs without improvement before the learning rate is reduced")
-    lr_factor: float = par(0.5, "-", "learning-rate reduction factor on a plateau")
-    val_fraction: float = par(0.2, "-", "fraction of days held out (split by day)")
-    max_bytes: int = par(14000, "B", "memory budget for the search (fp32)")
+    lr: float = par(1e-3, "-", "Adam learning rate", **POS, hi=1.0)
+    batch_size: int = par(512, "-", "batch size", lo=1, hi=1 << 24)
+    max_epochs: int = par(400, "-", "epoch limit", lo=1, hi=100000)
+    patience: int = par(40, "-", "early-stopping patience [epochs]", lo=1)
+    lr_patience: int = par(10, "-", "epochs without improvement before the learning rate is reduced", lo=0)
+    lr_factor: float = par(0.5, "-", "learning-rate reduction factor on a plateau", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
+    val_fraction: float = par(0.2, "-", "fraction of days held out (split by day)", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
+    max_bytes: int = par(14000, "B", "memory budget for the search (fp32)", lo=1)
     loss: str = par("applied", "-", "applied: squared error of the clipped input u = clip(net, 0, 1), free beyond a bound the label sits on; mse: plain MSE", "A")
-    dagger_rounds: int = par(1, "-", "DAgger rounds: the network drives, the NMPC labels, retrain (0 = plain cloning)")
-    dagger_fraction: float = par(0.6, "-", "share of the training days (seeded, new each round) the network drives in a DAgger round; 1.0 took training past 10 min", "A")
+    dagger_rounds: int = par(1, "-", "DAgger rounds: the network drives, the NMPC labels, retrain (0 = plain cloning)", lo=0, hi=20)
+    dagger_fraction: float = par(0.6, "-", "share of the training days (seeded, new each round) the network drives in a DAgger round; 1.0 took training past 10 min", "A", lo=0.0, lo_open=True, hi=1.0)
 
 
 @dataclass(frozen=True)
 class EvalConfig:
     """Closed-loop comparison (paper Sec. V-B)."""
 
-    days: int = par(10, "-", "number of held-out days")
-    seeds: int = par(1, "-", "noise draws per day")
+    days: int = par(10, "-", "number of held-out days", lo=1, hi=366)
+    seeds: int = par(1, "-", "noise draws per day", lo=1, hi=1000)
     safety: bool = par(True, "-", "one-step model check before applying the network's u")
 
 
@@ -170,7 +183,7 @@ class EvalConfig:
 class Config:
     """The effective configuration; one root seed."""
 
-    seed: int = par(0, "-", "root seed for every random stream")
+    seed: int = par(0, "-", "root seed for every random stream", lo=0, hi=2**32 - 1)
     model: GreenhouseParams = field(default_factory=GreenhouseParams)
     economics: Economics = field(default_factory=Economics)
     bounds: Bounds = field(default_factory=Bounds)
@@ -222,29 +235,82 @@ def _coerce(section: str, name: str, default: Any, value: Any) -> Any:
     raise GhcliError(f"config: {where} has an unsupported type")
 
 
+def _range_problem(value: Any, meta: dict[str, Any]) -> str | None:
+    """Why ``value`` (a number or a tuple of numbers) is outside the field's range, or None."""
+    values = value if isinstance(value, tuple) else (value,)
+    lo, hi = meta.get("lo"), meta.get("hi")
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        if isinstance(v, float) and not math.isfinite(v):
+            return f"must be a finite number, got {v!r}"
+        if lo is not None and (v < lo or (meta.get("lo_open") and v == lo)):
+            break
+        if hi is not None and (v > hi or (meta.get("hi_open") and v == hi)):
+            break
+    else:
+        return None
+    left = "(" if meta.get("lo_open") else "["
+    right = ")" if meta.get("hi_open") else "]"
+    span = f"{left}{'-inf' if lo is None else _num(lo)}, {'inf' if hi is None else _num(hi)}{right}"
+    return f"must lie in {span}, got {list(value) if isinstance(value, tuple) else value!r}"
+
+
+def _num(v: float) -> str:
+    return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else f"{v:g}"
+
+
+def _check_fields(obj: Any, prefix: str) -> None:
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        where = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            _check_fields(value, f"{f.name}.")
+            continue
+        problem = _range_problem(value, dict(f.metadata))
+        if problem:
+            raise GhcliError(f"config: {where} {problem}")
+
+
 def _validate(cfg: Config) -> None:
+    """Every field's own range, then the relations between fields."""
+    _check_fields(cfg, "")
+    b, pc, nc, ds = cfg.bounds, cfg.plan, cfg.nmpc, cfg.dataset
     checks = [
-        (cfg.model.k_A_gh > 0 and cfg.model.h_gh > 0, "model.k_A_gh and model.h_gh must be positive"),
-        (cfg.plan.dt > 0 and cfg.plan.n_steps > 0, "plan.dt and plan.n_steps must be positive"),
-        (cfg.plan.n_substeps >= 1, "plan.n_substeps must be at least 1"),
-        (cfg.nmpc.dt > 0 and cfg.nmpc.n_horizon >= 1, "nmpc.dt and nmpc.n_horizon must be positive"),
-        (cfg.plan.dt % cfg.nmpc.dt == 0, "plan.dt must be a multiple of nmpc.dt"),
-        (cfg.nmpc.r > 0 and cfg.nmpc.q >= 0, "nmpc.r must be > 0 and nmpc.q >= 0 (R > 0, Q >= 0)"),
-        (all(s > 0 for s in cfg.nmpc.x_scale), "nmpc.x_scale entries must be positive"),
-        (0 < cfg.train.val_fraction < 1, "train.val_fraction must lie in (0, 1)"),
-        (0 < cfg.train.dagger_fraction <= 1, "train.dagger_fraction must lie in (0, 1]"),
-        (len(cfg.train.hidden) >= 1 and all(h > 0 for h in cfg.train.hidden), "train.hidden must list positive widths"),
-        (cfg.dataset.months > 0, "dataset.months must be positive"),
-        (all(0 <= v <= 1 for v in cfg.dataset.uncertainty_levels), "dataset.uncertainty_levels must lie in [0, 1]"),
-        (1 <= cfg.dataset.steps_per_day <= 1440, "dataset.steps_per_day must lie in [1, 1440]"),
+        (pc.dt % nc.dt == 0, "plan.dt must be a multiple of nmpc.dt"),
+        (86400 % nc.dt == 0, "nmpc.dt must divide a day (86400 s)"),
+        (ds.steps_per_day * nc.dt <= 86400, "dataset.steps_per_day * nmpc.dt must not exceed a day (86400 s)"),
+        (len(ds.uncertainty_levels) >= 1, "dataset.uncertainty_levels must list at least one level"),
+        (len(cfg.train.hidden) >= 1, "train.hidden must list at least one width"),
+        (bool(cfg.weather.source.strip()), "weather.source must not be empty"),
+        (all(a < c for a, c in zip(b.x_soft_min, b.x_soft_max, strict=True)), "bounds: x_soft_min must be below x_soft_max"),
+        (all(a < c for a, c in zip(b.x_hard_min, b.x_hard_max, strict=True)), "bounds: x_hard_min must be below x_hard_max"),
+        (all(h <= s for h, s in zip(b.x_hard_min, b.x_soft_min)) and all(s <= h for s, h in zip(b.x_soft_max, b.x_hard_max)),
+         "bounds: the soft band must lie inside the hard box"),
+        (b.x_hard_min[1] >= 0 and b.x_hard_min[2] >= 0 and b.x_hard_max[2] <= 100 and b.x_hard_min[3] >= 0,
+         "bounds: C >= 0 ppm, 0 <= RH <= 100 % and B >= 0 in the hard box"),
+        (all(lo <= v <= hi for v, lo, hi in zip(pc.x0, b.x_hard_min, b.x_hard_max, strict=True)),
+         f"plan.x0 {list(pc.x0)} must lie inside the hard box {list(b.x_hard_min)}..{list(b.x_hard_max)}"),
+        (cfg.model.k_A_pipe * cfg.model.k_cool == 0 or cfg.model.P_c_max > 0, "model: a cooling exchanger needs P_c_max > 0"),
     ]
-    lo, hi = cfg.bounds.x_soft_min, cfg.bounds.x_soft_max
-    checks.append((all(a < b for a, b in zip(lo, hi, strict=True)), "bounds: x_soft_min must be below x_soft_max"))
-    lo, hi = cfg.bounds.x_hard_min, cfg.bounds.x_hard_max
-    checks.append((all(a < b for a, b in zip(lo, hi, strict=True)), "bounds: x_hard_min must be below x_hard_max"))
     for ok, message in checks:
         if not ok:
             raise GhcliError(f"config: {message}")
+    parse_start(ds.start)
+
+
+def parse_start(text: str) -> tuple[int | None, int, int]:
+    """dataset.start 'MM-DD' or 'YYYY-MM-DD' as (year or None, month, day); an error names the value."""
+    import datetime as _dt
+
+    try:
+        if len(text) == 5 and text[2] == "-":
+            _dt.date(2001, int(text[:2]), int(text[3:]))
+            return None, int(text[:2]), int(text[3:])
+        d = _dt.date.fromisoformat(text)
+        return d.year, d.month, d.day
+    except ValueError:
+        raise GhcliError(f"config: dataset.start {text!r} is not a date MM-DD or YYYY-MM-DD") from None
 
 
 def apply_overrides(cfg: Config, data: dict[str, Any]) -> Config:
@@ -272,18 +338,37 @@ def apply_overrides(cfg: Config, data: dict[str, Any]) -> Config:
     return out
 
 
-def load_config(path: Path | None) -> Config:
-    """Defaults, overridden by the TOML file at ``path`` when given."""
+def load_config(path: Path | None, options: dict[str, tuple[str, Any]] | None = None) -> Config:
+    """Defaults, overridden by the TOML file at ``path``, then by command-line ``options``.
+
+    ``options`` maps a dotted key (``"dataset.months"``, ``"seed"``) to (option name, value);
+    ``None`` values are skipped.  Every value is checked as a TOML value would be, and an error
+    names the option that carried it.
+    """
     cfg = Config()
-    if path is None:
-        return cfg
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise GhcliError(f"config: file not found: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise GhcliError(f"config: {path} is not valid TOML ({exc})") from None
-    return apply_overrides(cfg, data)
+    if path is not None:
+        path = Path(path)
+        if path.is_dir():
+            raise GhcliError(f"config: {path} is a directory, not a TOML file")
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise GhcliError(f"config: file not found: {path}") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise GhcliError(f"config: cannot read {path} as UTF-8 text ({type(exc).__name__})") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise GhcliError(f"config: {path} is not valid TOML ({exc})") from None
+        cfg = apply_overrides(cfg, data)
+    for dotted, (option, value) in (options or {}).items():
+        if value is None:
+            continue
+        section, _, name = dotted.rpartition(".")
+        data = {section: {name: value}} if section else {name: value}
+        try:
+            cfg = apply_overrides(cfg, data)
+        except GhcliError as exc:
+            raise GhcliError(f"{option} {value!r}: {str(exc).removeprefix('config: ')}") from None
+    return cfg
 
 
 def describe(cfg: Config) -> list[tuple[str, str, str, str]]:

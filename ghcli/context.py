@@ -30,6 +30,7 @@ class StageResult:
     cached: bool
     artifacts: list[str]
     metrics: dict[str, Any]
+    tables: dict[str, Any] = field(default_factory=dict)  # extra tables for the CLI to print (not in --json)
 
     def as_json(self) -> dict[str, Any]:
         return {"stage": self.stage, "key": self.key, "cached": self.cached,

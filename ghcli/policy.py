@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import load, save
 
 from ghcli.errors import GhcliError
 from ghcli.store import file_sha256
@@ -84,33 +84,69 @@ class PolicyWeights:
             net.std.copy_(torch.from_numpy(self.std))
         return net.eval()
 
-    def save(self, path: Path) -> None:
+    def to_bytes(self) -> bytes:
+        """The safetensors file (weights, normalisation, architecture in the header metadata)."""
         tensors = {"mean": self.mean, "std": self.std}
         for i, (W, b) in enumerate(self.layers):
             tensors[f"W{i}"], tensors[f"b{i}"] = W, b
-        save_file(tensors, str(path), metadata={"activation": self.activation,
-                                                "hidden": json.dumps(list(self.hidden))})
+        return save(tensors, metadata={"activation": self.activation, "hidden": json.dumps(list(self.hidden))})
+
+    def save(self, path: Path) -> None:
+        Path(path).write_bytes(self.to_bytes())
 
     @classmethod
-    def load(cls, path: Path, sha256: str | None = None) -> PolicyWeights:
-        """Load from safetensors; with ``sha256``, a file that does not match is rejected."""
+    def load(cls, path: Path, sha256: str | None = None, hidden: tuple[int, ...] | None = None,
+             activation: str | None = None) -> PolicyWeights:
+        """Load from safetensors, then validate everything the C export and inference rely on.
+
+        With ``sha256``, a file that does not match is rejected; with ``hidden`` / ``activation``
+        (from the artifact's metadata) the architecture must agree.  Every array must be float32,
+        finite and of the shape its layer implies; std must be positive.
+        """
         path = Path(path)
         if sha256 is not None and file_sha256(path) != sha256:
-            raise GhcliError(f"policy {path}: does not match its recorded SHA-256 (tampered or corrupt); "
-                             "retrain with ghcli train")
+            raise GhcliError(f"policy {path}: does not match its recorded SHA-256 (tampered or corrupt)")
         try:
-            from safetensors import safe_open
-
-            with safe_open(str(path), framework="numpy") as fh:
-                meta = fh.metadata() or {}
-            t = load_file(str(path))
-            n = len(json.loads(meta["hidden"])) + 1
-            layers = [(t[f"W{i}"], t[f"b{i}"]) for i in range(n)]
-            return cls(layers, t["mean"], t["std"], meta["activation"])
-        except GhcliError:
-            raise
+            blob = path.read_bytes()
+            n_header = int.from_bytes(blob[:8], "little")
+            meta = json.loads(blob[8:8 + n_header]).get("__metadata__") or {}
+            t = load(blob)
+            arch = json.loads(meta["hidden"])
+            act = meta["activation"]
         except Exception as exc:
-            raise GhcliError(f"policy {path}: not a readable policy file ({exc})") from None
+            raise GhcliError(f"policy {path}: not a readable policy file ({type(exc).__name__})") from None
+        weights = cls._checked(t, arch, act, path)
+        if hidden is not None and len(hidden) and tuple(hidden) != weights.hidden:
+            raise GhcliError(f"policy {path}: hidden layers {list(weights.hidden)} differ from the recorded {list(hidden)}")
+        if activation is not None and activation != weights.activation:
+            raise GhcliError(f"policy {path}: activation {weights.activation} differs from the recorded {activation}")
+        return weights
+
+    @classmethod
+    def _checked(cls, t: dict[str, np.ndarray], arch: object, act: object, path: Path) -> PolicyWeights:
+        def bad(why: str) -> GhcliError:
+            return GhcliError(f"policy {path}: {why}")
+
+        if act not in ACTIVATIONS:
+            raise bad(f"unknown activation {act!r}")
+        if not isinstance(arch, list) or not all(isinstance(h, int) and 1 <= h <= 4096 for h in arch) or not arch:
+            raise bad(f"bad hidden-layer list {arch!r}")
+        sizes = (N_IN, *arch, N_OUT)
+        expected = {"mean": (N_IN,), "std": (N_IN,)}
+        for i in range(len(sizes) - 1):
+            expected[f"W{i}"], expected[f"b{i}"] = (sizes[i + 1], sizes[i]), (sizes[i + 1],)
+        if set(t) != set(expected):
+            raise bad(f"tensors {sorted(t)} do not match the architecture {list(arch)}")
+        for name, shape in expected.items():
+            a = t[name]
+            if a.dtype != np.float32 or a.shape != shape:
+                raise bad(f"{name} is {a.dtype} {a.shape}, expected float32 {shape}")
+            if not np.all(np.isfinite(a)):
+                raise bad(f"{name} holds non-finite values")
+        if np.any(t["std"] <= 0):
+            raise bad("std must be positive")
+        layers = [(t[f"W{i}"], t[f"b{i}"]) for i in range(len(sizes) - 1)]
+        return cls(layers, t["mean"], t["std"], str(act))
 
     def nbytes(self, bytes_per_param: int = 4) -> int:
         return param_count(self.hidden) * bytes_per_param

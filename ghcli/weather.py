@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
+import re
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -34,7 +35,9 @@ from ghcli.model import h_sat_exact, p_sat
 CANONICAL = ("T_out", "C_out", "H_out", "Q_rad")
 NOMINAL_YEAR = 2001  # typical-year records are placed in this (non-leap) year
 BUNDLED = {"greensboro": "greensboro_tmy3.parquet", "bleiswijk": "bleiswijk_2009.parquet"}
+CO2_MEASURED = {"greensboro": False, "bleiswijk": True}  # TMY3 has no CO2: weather.co2_out_ppm fills it
 RANGES = {"T_out": (-60.0, 60.0), "C_out": (150.0, 5000.0), "H_out": (0.0, 100.0), "Q_rad": (-10.0, 1500.0)}
+MAX_FILE_BYTES = 256 * 1024 * 1024  # a year of 1-minute rows is ~40 MB as CSV; larger files are refused, not read whole
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,7 @@ class WeatherRecord:
     data: pd.DataFrame
     typical_year: bool
     digest: str
+    co2_measured: bool = True  # False: C_out is the configured constant weather.co2_out_ppm
 
     @property
     def first_day(self) -> dt.date:
@@ -78,6 +82,17 @@ def ppm_from_mgm3(C: np.ndarray, T: np.ndarray) -> np.ndarray:
     return np.asarray(C) * 1e-3 * (np.asarray(T) + 273.15) / 0.53637
 
 
+def check_rh(rh: np.ndarray, name: str, times: pd.Series | None = None) -> np.ndarray:
+    """Relative humidity [%] must lie in [0, 100]; an error names the row and value (never clipped silently)."""
+    rh = np.asarray(rh, dtype=np.float64)
+    bad = np.flatnonzero(np.isfinite(rh) & ((rh < 0) | (rh > 100)))
+    if bad.size:
+        i = int(bad[0])
+        when = f" ({times.iloc[i]})" if times is not None else ""
+        raise GhcliError(f"weather {name}: RH_out = {rh[i]:g} % in row {i + 1}{when} is outside [0, 100] %")
+    return rh
+
+
 def _digest(df: pd.DataFrame) -> str:
     h = hashlib.sha256()
     h.update(df["time"].to_numpy().astype("datetime64[s]").astype(np.int64).tobytes())
@@ -86,14 +101,17 @@ def _digest(df: pd.DataFrame) -> str:
     return h.hexdigest()
 
 
-def canonicalise(df: pd.DataFrame, name: str, typical_year: bool, max_gap_s: float) -> WeatherRecord:
+def canonicalise(df: pd.DataFrame, name: str, typical_year: bool, max_gap_s: float,
+                 co2_measured: bool = True) -> WeatherRecord:
     """Validate ``df`` (time + canonical columns), fill short gaps, clip, derive RH_out."""
     missing = [c for c in ("time", *CANONICAL) if c not in df.columns]
     if missing:
         raise GhcliError(f"weather {name}: missing column(s) {', '.join(missing)}")
     df = df[["time", *CANONICAL]].copy()
-    df["time"] = pd.to_datetime(df["time"]).dt.tz_localize(None) if hasattr(df["time"], "dt") else df["time"]
-    df = df.sort_values("time").reset_index(drop=True)
+    df["time"] = pd.to_datetime(df["time"])
+    if getattr(df["time"].dt, "tz", None) is not None:
+        df["time"] = df["time"].dt.tz_localize(None)
+    df = df.sort_values("time", kind="stable").reset_index(drop=True)
     if len(df) < 2:
         raise GhcliError(f"weather {name}: fewer than two rows")
     secs = df["time"].to_numpy().astype("datetime64[s]").astype(np.int64)
@@ -105,7 +123,7 @@ def canonicalise(df: pd.DataFrame, name: str, typical_year: bool, max_gap_s: flo
         raise GhcliError(f"weather {name}: gap of {steps[worst] / 3600:.1f} h after {df['time'].iloc[worst]} "
                          f"(longest fillable gap {max_gap_s / 3600:.1f} h)")
     for col in CANONICAL:
-        values = pd.to_numeric(df[col], errors="coerce").to_numpy(np.float64)
+        values = np.array(pd.to_numeric(df[col], errors="coerce"), dtype=np.float64, copy=True)  # writable
         bad = ~np.isfinite(values)
         if bad.all():
             raise GhcliError(f"weather {name}: column {col} has no numeric values")
@@ -122,10 +140,16 @@ def canonicalise(df: pd.DataFrame, name: str, typical_year: bool, max_gap_s: flo
             raise GhcliError(f"weather {name}: {col} = {values[i]:g} at {df['time'].iloc[i]} is outside "
                              f"the physical range [{lo:g}, {hi:g}]")
         df[col] = values
-    df["Q_rad"] = df["Q_rad"].clip(lower=0.0)
+    if typical_year:
+        first, last = df["time"].iloc[0], df["time"].iloc[-1]
+        if (first > pd.Timestamp(NOMINAL_YEAR, 1, 1, 1) or last < pd.Timestamp(NOMINAL_YEAR, 12, 31, 23)
+                or first.year != last.year):
+            raise GhcliError(f"weather {name}: a typical-year file must cover 1 January to 31 December; "
+                             f"this one covers {first:%m-%d %H:%M} to {last:%m-%d %H:%M}")
+    df["Q_rad"] = df["Q_rad"].clip(lower=0.0)  # the small negative night readings of pyranometers
     df["H_out"] = np.minimum(df["H_out"], h_sat_exact(df["T_out"].to_numpy()))
     df["RH_out"] = rh_from_h(df["H_out"].to_numpy(), df["T_out"].to_numpy())
-    return WeatherRecord(name=name, data=df, typical_year=typical_year, digest=_digest(df))
+    return WeatherRecord(name=name, data=df, typical_year=typical_year, digest=_digest(df), co2_measured=co2_measured)
 
 
 def _longest_run(mask: np.ndarray, secs: np.ndarray) -> float:
@@ -179,11 +203,12 @@ def _from_pvlib(data: pd.DataFrame, co2_ppm: float, path: Path, shift_min: float
     if missing:
         raise GhcliError(f"weather {path}: missing {', '.join(missing)}")
     T = data["temp_air"].to_numpy(np.float64)
+    rh = check_rh(data["relative_humidity"].to_numpy(np.float64), str(Path(path).name))
     df = pd.DataFrame({
         "time": data.index.tz_localize(None) if data.index.tz is not None else data.index,
         "T_out": T,
         "C_out": co2_ppm,
-        "H_out": h_from_rh(data["relative_humidity"].to_numpy(np.float64).clip(0, 100), T),
+        "H_out": h_from_rh(rh, T),
         "Q_rad": data["ghi"].to_numpy(np.float64),
     })
     return _typical(df, shift_min)
@@ -195,21 +220,46 @@ def read_schema_csv(path: Path, co2_ppm: float) -> pd.DataFrame:
     try:
         df = pd.read_csv(path)
     except Exception as exc:
-        raise GhcliError(f"weather {path}: not a readable CSV ({exc})") from None
+        raise GhcliError(f"weather {path}: not a readable CSV ({type(exc).__name__})") from None
     if "time" not in df.columns:
         raise GhcliError(f"weather {path}: missing column time (schema: time,T_out,RH_out|H_out,Q_rad[,C_out])")
-    try:
-        df["time"] = pd.to_datetime(df["time"])
-    except Exception:
-        raise GhcliError(f"weather {path}: column time is not ISO 8601 timestamps") from None
+    df["time"] = parse_times(df["time"], path)
     if "H_out" not in df.columns:
         if "RH_out" not in df.columns:
             raise GhcliError(f"weather {path}: missing column RH_out or H_out")
-        df["H_out"] = h_from_rh(pd.to_numeric(df["RH_out"], errors="coerce").clip(0, 100),
-                                pd.to_numeric(df["T_out"], errors="coerce") if "T_out" in df else np.nan)
+        rh = check_rh(pd.to_numeric(df["RH_out"], errors="coerce").to_numpy(np.float64), path.name, df["time"])
+        df["H_out"] = h_from_rh(rh, pd.to_numeric(df["T_out"], errors="coerce") if "T_out" in df else np.nan)
+    df.attrs["co2_measured"] = "C_out" in df.columns
     if "C_out" not in df.columns:
         df["C_out"] = co2_ppm
     return df
+
+
+_OFFSET = re.compile(r"(?:Z|[+-]\d{2}:?\d{2})$")
+
+
+def parse_times(col: pd.Series, path: Path) -> pd.Series:
+    """ISO 8601 stamps as naive local standard time.
+
+    Stamps without an offset are taken as they are.  Stamps with UTC offsets (``+01:00``, ``Z``)
+    are converted to the file's *standard* time, its smallest offset: a CET/CEST file becomes CET
+    throughout, so a daylight-saving change neither repeats nor skips an hour.
+    """
+    text = col.astype(str).str.strip()
+    has = text.str.contains(_OFFSET)
+    try:
+        if not has.any():
+            return pd.to_datetime(text, format="ISO8601")
+        if not has.all():
+            raise GhcliError(f"weather {path}: column time mixes stamps with and without a UTC offset")
+        utc = pd.to_datetime(text, format="ISO8601", utc=True)
+    except GhcliError:
+        raise
+    except (ValueError, TypeError):
+        raise GhcliError(f"weather {path}: column time is not ISO 8601 timestamps (e.g. 2020-06-01T00:00)") from None
+    off = text.str.extract(r"(Z|[+-]\d{2}:?\d{2})$")[0].str.replace("Z", "+00:00").str.replace(":", "")
+    minutes = off.str[0].map({"+": 1, "-": -1}) * (off.str[1:3].astype(int) * 60 + off.str[3:5].astype(int))
+    return (utc + pd.Timedelta(minutes=int(minutes.min()))).dt.tz_localize(None)
 
 
 def _is_tmy3(path: Path) -> bool:
@@ -219,23 +269,40 @@ def _is_tmy3(path: Path) -> bool:
 
 
 def load_weather(source: str, co2_ppm: float = 415.0, max_gap_s: float = 3600.0) -> WeatherRecord:
-    """A validated record from a bundled name or a file path (.epw, TMY3 .csv, schema .csv)."""
+    """A validated record from a bundled name or a file path (.epw, TMY3 .csv, schema .csv).
+
+    Where a record has no outdoor CO2 (TMY3, EPW, a schema CSV without C_out), C_out is the
+    constant ``co2_ppm`` [ppm]; a record that measures it (Bleiswijk) keeps its own values.
+    """
     if source in BUNDLED:
         ref = resources.files("ghcli") / "data" / "weather" / BUNDLED[source]
         with resources.as_file(ref) as fp:
             df = pd.read_parquet(fp)
-        return WeatherRecord(source, df, typical_year=source == "greensboro", digest=_digest(df))
+        if not CO2_MEASURED[source]:
+            df["C_out"] = float(co2_ppm)
+        return WeatherRecord(source, df, typical_year=source == "greensboro", digest=_digest(df),
+                             co2_measured=CO2_MEASURED[source])
     path = Path(source)
+    if path.is_dir():
+        raise GhcliError(f"weather: {source!r} is a folder, not a weather file")
     if not path.is_file():
         raise GhcliError(f"weather: no bundled record or file named {source!r} "
                          f"(bundled: {', '.join(BUNDLED)})")
+    size = path.stat().st_size
+    if size > MAX_FILE_BYTES:
+        raise GhcliError(f"weather {path}: {size / 1e6:.0f} MB is larger than the {MAX_FILE_BYTES / 1e6:.0f} MB "
+                         "ghcli reads; cut the file to the months you need")
+    with open(path, "rb") as fh:
+        if b"\0" in fh.read(65536):
+            raise GhcliError(f"weather {path}: a binary file, not a text weather file")
     suffix = path.suffix.lower()
     if suffix == ".epw":
-        return canonicalise(read_epw(path, co2_ppm), path.name, True, max_gap_s)
+        return canonicalise(read_epw(path, co2_ppm), path.name, True, max_gap_s, co2_measured=False)
     if suffix == ".csv" and _is_tmy3(path):
-        return canonicalise(read_tmy3(path, co2_ppm), path.name, True, max_gap_s)
+        return canonicalise(read_tmy3(path, co2_ppm), path.name, True, max_gap_s, co2_measured=False)
     if suffix == ".csv":
-        return canonicalise(read_schema_csv(path, co2_ppm), path.name, False, max_gap_s)
+        raw = read_schema_csv(path, co2_ppm)
+        return canonicalise(raw, path.name, False, max_gap_s, co2_measured=bool(raw.attrs.get("co2_measured", True)))
     raise GhcliError(f"weather {path}: unknown format {suffix!r} (use .epw, TMY3 .csv or schema .csv)")
 
 
@@ -303,7 +370,7 @@ def parse_date(text: str) -> dt.date:
             return dt.date.fromisoformat(f"{NOMINAL_YEAR}-{text}")
         return dt.date.fromisoformat(text)
     except ValueError:
-        raise GhcliError(f"date {text!r} is not YYYY-MM-DD") from None
+        raise GhcliError(f"date {text!r} is not a calendar date YYYY-MM-DD") from None
 
 
 __all__ = ["WeatherRecord", "day_weather", "load_weather", "p_sat", "parse_date", "sample", "table"]

@@ -29,13 +29,15 @@ from ghcli.nmpc import TrackingNmpc
 from ghcli.policy import NumpyPolicy, PolicyWeights
 from ghcli.store import make_key
 from ghcli.weather import parse_date, resolve_day
+from stages import STAGE_VERSIONS
+from stages import generate as generate_stage
 from stages import nmpc as nmpc_stage
 from stages import plan as plan_stage
 from stages import train as train_stage
 from stages import weather as weather_stage
 
 STAGE = "evaluate"
-VERSION = 1
+VERSION = STAGE_VERSIONS[STAGE]
 CONTROLLERS = ("nmpc", "network")
 REPORT = ("S_eur", "L_eur", "V_eur", "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg", "soft_violation_min",
           "hard_violation_min", "rmse_T", "rmse_C", "rmse_RH", "step_ms_mean", "step_ms_sd", "step_ms_median",
@@ -62,35 +64,38 @@ def mean_ci(v: np.ndarray) -> tuple[float, float]:
 
 def _policy(ctx: RunContext, weights: PolicyWeights, key: str) -> tuple[Any, str]:
     if compiler() is not None:
+        ctx.store.ensure_store()
         return ExtensionPolicy(compile_extension(weights, ctx.store.root / ".build" / key[:16])), "c"
     return NumpyPolicy(weights), "numpy"
 
 
-def run(ctx: RunContext, levels: list[float], days: int | None = None, date: str | None = None, seeds: int | None = None,
-        plot: Path | None = None, source: str | None = None, jobs: int | None = None,
-        safety: bool | None = None, policy_override: Any = None) -> StageResult:
-    """Evaluate both controllers; ``policy_override`` replaces the network (tests of the safety layer)."""
+def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Path | None = None,
+        jobs: int | None = None, policy_override: Any = None) -> StageResult:
+    """Evaluate both controllers on ``evaluate.days`` held-out days (or ``date``) x ``evaluate.seeds`` draws.
+
+    Every input is checked before any work: the date against the record, the dataset's days
+    against the record, the worker count.  ``policy_override`` replaces the network (tests).
+    """
     cfg = ctx.config
     ev = cfg.evaluate
-    days = ev.days if days is None else days
-    seeds = ev.seeds if seeds is None else seeds
-    safety = ev.safety if safety is None else safety
-    if days < 1 or seeds < 1:
-        raise GhcliError("--days and --seeds must be at least 1")
-    rec = weather_stage.record(ctx, source)
-    dataset_key = train_stage.default_dataset(ctx, jobs or os.cpu_count() or 1)
-    train_art, _ = train_stage.get(ctx, dataset_key)
-    weights = train_stage.load_weights(train_art)
+    jobs = jobs or os.cpu_count() or 1
+    generate_stage.check_args(jobs)
+    rec, _ = generate_stage.plan_days(ctx)
+    dates = None
     if date is not None:
         dates = [parse_date(date)]
         resolve_day(rec, dates[0])
-    else:
+    dataset_key = train_stage.default_dataset(ctx, jobs)
+    train_art, _ = train_stage.get(ctx, dataset_key)
+    weights = train_stage.load_weights(train_art)
+    seeds, safety = ev.seeds, ev.safety
+    if dates is None:
         test_days = [dt.date.fromisoformat(d) for d in train_art.meta["metrics"]["test_days"]]
-        pick = np.unique(np.linspace(0, len(test_days) - 1, min(days, len(test_days))).round().astype(int))
+        pick = np.unique(np.linspace(0, len(test_days) - 1, min(ev.days, len(test_days))).round().astype(int))
         dates = [test_days[i] for i in pick]  # spread over the season
-        if source is not None and source != cfg.weather.source:
-            raise GhcliError("--weather differs from the training weather; pass --date to evaluate a day of it")
-    conf = {s: cfg.section(s) for s in ("model", "economics", "bounds", "plan", "nmpc", "weather")} | {
+    conf = {s: cfg.section(s) for s in ("model", "economics", "bounds", "plan", "nmpc", "weather")}
+    conf["weather"] = {k: v for k, v in conf["weather"].items() if k != "source"}  # the record's key covers it
+    conf |= {"weather_key": weather_stage.key(ctx, rec, cfg.plan.dt),
         "seed": cfg.seed, "levels": levels, "dates": [d.isoformat() for d in dates], "seeds": seeds,
         "safety": safety, "steps": cfg.dataset.steps_per_day, "override": repr(policy_override)}
     k = make_key(STAGE, VERSION, conf, {"train": train_art.key})

@@ -27,26 +27,31 @@ import pandas as pd
 import pyarrow as pa
 
 from ghcli.closed_loop import day_inputs, loop_table, run_loop
-from ghcli.config import Config
+from ghcli.config import Config, parse_start
 from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
 from ghcli.store import Store, make_key
 from ghcli.weather import BUNDLED, NOMINAL_YEAR, WeatherRecord, load_weather, parse_date, resolve_day
+from stages import STAGE_VERSIONS
 from stages import nmpc as nmpc_stage
 from stages import plan as plan_stage
 from stages import weather as weather_stage
 
 STAGE = "generate"
-VERSION = 1
+VERSION = STAGE_VERSIONS[STAGE]
 SHARD_STAGE = "shard"
+SHARD_VERSION = STAGE_VERSIONS[SHARD_STAGE]
 SHARD_SECTIONS = ("model", "economics", "bounds", "plan", "nmpc", "weather", "dataset")
 TIMING_COLUMNS = ("solver_ms", "wall_ms")  # measured, so not reproducible run to run
 
 
 def days(rec: WeatherRecord, start: str, months: float) -> list[dt.date]:
-    """The consecutive days to label (typical years wrap around the year end)."""
-    first = parse_date(start) if len(start) > 5 else dt.date(NOMINAL_YEAR, *map(int, start.split("-")))
+    """The consecutive days to label (typical years wrap around the year end, never repeating a day)."""
+    year, month, day = parse_start(start)
+    first = dt.date(year or NOMINAL_YEAR, month, day)
     n = max(1, round(months * 30.44))
+    if rec.typical_year and n > 365:
+        raise GhcliError(f"--months {months:g}: {n} days, but a typical year has 365; choose at most 11.99 months")
     out = []
     for i in range(n):
         d = first + dt.timedelta(days=i)
@@ -65,7 +70,8 @@ def shard_key(ctx: RunContext, rec: WeatherRecord, date: dt.date) -> str:
     conf = {s: cfg.section(s) for s in SHARD_SECTIONS} | {"seed": cfg.seed, "date": date.isoformat(),
                                                           "plan_version": plan_stage.VERSION}
     conf["dataset"] = {k: v for k, v in conf["dataset"].items() if k not in ("months", "start")}
-    return make_key(SHARD_STAGE, VERSION, conf, {"weather": weather_stage.key(ctx, rec, cfg.plan.dt)})
+    conf["weather"] = {k: v for k, v in conf["weather"].items() if k != "source"}  # the weather key covers the content
+    return make_key(SHARD_STAGE, SHARD_VERSION, conf, {"weather": weather_stage.key(ctx, rec, cfg.plan.dt)})
 
 
 @functools.lru_cache(maxsize=4)
@@ -84,14 +90,14 @@ def _perturbations(cfg: Config, date: dt.date, x0: np.ndarray, n: int) -> tuple[
     return level, x_start, kicks
 
 
-def label_day(cfg: Config, source: str, store_root: str, date_iso: str, key: str) -> dict[str, Any]:
+def label_day(cfg: Config, store_root: str, date_iso: str, key: str) -> dict[str, Any]:
     """Worker: plan (store or compute), closed loop, shard.  Returns the shard's summary."""
     ctx = RunContext(config=cfg, store=Store(store_root), quiet=True)
     art = ctx.store.get(SHARD_STAGE, key)
     if art is not None:
         return {**art.meta["metrics"], "cached": True}
     t_start = time.perf_counter()
-    rec = _record(source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    rec = _record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     date = dt.date.fromisoformat(date_iso)
     n = cfg.dataset.steps_per_day
     plan, _ = plan_stage.get(ctx, rec, date)
@@ -118,7 +124,7 @@ def label_day(cfg: Config, source: str, store_root: str, date_iso: str, key: str
     metrics = {"date": date_iso, "rows": n, "failed_solves": int((~res.info["success"]).sum()),
                "uncertainty": level, "plan_status": plan.metrics["status"],
                "wall_s": time.perf_counter() - t_start}
-    payload = {"version": VERSION, "date": date_iso, "seed": cfg.seed}
+    payload = {"version": SHARD_VERSION, "date": date_iso, "seed": cfg.seed, "weather_digest": rec.digest}
     ctx.store.put(SHARD_STAGE, key, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
                   metrics=metrics)
     return {**metrics, "cached": False}
@@ -128,30 +134,35 @@ def dataset_key(ctx: RunContext, shard_keys: list[str]) -> str:
     return make_key(STAGE, VERSION, {"seed": ctx.config.seed}, {"shards": ",".join(shard_keys)})
 
 
-def run(ctx: RunContext, months: float | None = None, jobs: int = 1, start: str | None = None,
-        source: str | None = None, backend: str = "loky", address: str | None = None) -> StageResult:
-    """Label ``months`` of days from ``start`` with ``jobs`` worker processes."""
+def check_args(jobs: int, backend: str = "loky", address: str | None = None) -> None:
+    """The generate options that are not configuration: refused before any work."""
+    if not 1 <= jobs <= 1024:
+        raise GhcliError(f"--jobs {jobs}: expected 1 to 1024 worker processes")
+    if backend not in ("loky", "dask"):
+        raise GhcliError(f"--backend {backend!r}: use loky or dask")
+    if backend == "dask" and not address:
+        raise GhcliError("--backend dask needs --address tcp://host:port")
+
+
+def plan_days(ctx: RunContext) -> tuple[WeatherRecord, list[dt.date]]:
+    """The record and the days ``dataset.start`` + ``dataset.months`` select; an error if it does not cover them."""
+    rec = weather_stage.record(ctx)
+    return rec, days(rec, ctx.config.dataset.start, ctx.config.dataset.months)
+
+
+def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | None = None) -> StageResult:
+    """Label ``dataset.months`` of days from ``dataset.start`` with ``jobs`` worker processes."""
     import dataclasses
 
     from joblib import Parallel, delayed, parallel_config
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+    check_args(jobs, backend, address)
     cfg = ctx.config
-    if months is not None or start is not None:
-        cfg = dataclasses.replace(cfg, dataset=dataclasses.replace(
-            cfg.dataset, months=cfg.dataset.months if months is None else months,
-            start=cfg.dataset.start if start is None else start))
-        ctx = dataclasses.replace(ctx, config=cfg)
-    if cfg.dataset.months <= 0:
-        raise GhcliError("--months must be positive")
-    if jobs < 1:
-        raise GhcliError("--jobs must be at least 1")
-    if backend not in ("loky", "dask"):
-        raise GhcliError(f"--backend {backend!r}: use loky or dask")
-    src = source or cfg.weather.source
-    rec = weather_stage.record(ctx, src)
+    rec, todo_days = plan_days(ctx)
+    src = cfg.weather.source
     src = src if src in BUNDLED else str(Path(src).resolve())  # workers may run elsewhere
-    todo_days = days(rec, cfg.dataset.start, cfg.dataset.months)
+    cfg = dataclasses.replace(cfg, weather=dataclasses.replace(cfg.weather, source=src))
     keys = [shard_key(ctx, rec, d) for d in todo_days]
     dkey = dataset_key(ctx, keys)
     t0 = time.perf_counter()
@@ -163,11 +174,10 @@ def run(ctx: RunContext, months: float | None = None, jobs: int = 1, start: str 
                    TextColumn("{task.fields[steps]:,} steps"), TimeElapsedColumn(), TextColumn("ETA"),
                    TimeRemainingColumn()]
         client = None
+        ctx.store.ensure_store()
         if backend == "dask":
             from dask.distributed import Client
 
-            if not address:
-                raise GhcliError("--backend dask needs --address tcp://host:port")
             try:
                 client = Client(address, timeout="10s")
             except Exception as exc:  # connection errors come in many types
@@ -177,7 +187,7 @@ def run(ctx: RunContext, months: float | None = None, jobs: int = 1, start: str 
                     parallel_config(backend=backend, n_jobs=jobs if backend == "loky" else -1):
                 task = prog.add_task("days", total=len(missing), steps=0)
                 par = Parallel(return_as="generator_unordered")
-                for out in par(delayed(label_day)(cfg, src, str(ctx.store.root.resolve()), d.isoformat(), k)
+                for out in par(delayed(label_day)(cfg, str(ctx.store.root.resolve()), d.isoformat(), k)
                                for d, k in missing):
                     results.append(out)
                     prog.update(task, advance=1, steps=len(results) * steps)
@@ -194,7 +204,9 @@ def run(ctx: RunContext, months: float | None = None, jobs: int = 1, start: str 
     art = ctx.store.get(STAGE, dkey)
     cached = art is not None and not results
     if art is None:
-        payload = {"version": VERSION, "weather": rec.name, "start": cfg.dataset.start, "months": cfg.dataset.months}
+        payload = {"version": VERSION, "weather": rec.name, "weather_source": cfg.weather.source,
+                   "weather_digest": rec.digest, "weather_key": weather_stage.key(ctx, rec, cfg.plan.dt),
+                   "start": cfg.dataset.start, "months": cfg.dataset.months}
         art = ctx.store.put(STAGE, dkey, payload, tables={"manifest.parquet": pa.Table.from_pandas(manifest, preserve_index=False)},
                             metrics={"days": len(todo_days), "rows": int(manifest["rows"].sum()),
                                      "failed_solves": int(manifest["failed_solves"].sum())})

@@ -15,15 +15,17 @@ from ghcli.config import Config
 from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
 from ghcli.errors import GhcliError
+from ghcli.interrupt import interruptible
 from ghcli.nmpc import TrackingNmpc
 from ghcli.plant import Plant
 from ghcli.store import make_key
 from ghcli.weather import resolve_day
+from stages import STAGE_VERSIONS
 from stages import plan as plan_stage
 from stages import weather as weather_stage
 
 STAGE = "nmpc"
-VERSION = 1
+VERSION = STAGE_VERSIONS[STAGE]
 SECTIONS = ("model", "bounds", "nmpc", "weather", "seed")
 
 
@@ -48,12 +50,17 @@ def _plant(model, dt_s: float) -> Plant:  # noqa: ANN001
 
 
 def parse_levels(text: str) -> list[float]:
-    """'0.01,0.1' -> [0.01, 0.1]; each a fraction in [0, 1]."""
+    """'0.01,0.1' -> [0.01, 0.1]; each a finite fraction in [0, 1], no empty items, no repeats."""
+    items = [v.strip() for v in text.split(",")]
+    if any(not v for v in items):
+        raise GhcliError(f"--uncertainty {text!r}: an empty item; expected fractions like 0.1 or 0.01,0.1")
     try:
-        vals = [float(v) for v in text.split(",") if v.strip()]
+        vals = [float(v) for v in items]
     except ValueError:
         raise GhcliError(f"--uncertainty {text!r}: expected fractions like 0.1 or 0.01,0.1") from None
-    if not vals or any(not 0 <= v <= 1 for v in vals):
+    if len(set(vals)) != len(vals):
+        raise GhcliError(f"--uncertainty {text!r}: a level is repeated")
+    if not vals or any(not 0 <= v <= 1 for v in vals):  # also refuses nan
         raise GhcliError(f"--uncertainty {text!r}: each level must be a fraction in [0, 1] (0.1 = 10 %)")
     return vals
 
@@ -70,15 +77,15 @@ def summarise(cfg: Config, x: np.ndarray, u: np.ndarray, x_ref: np.ndarray, info
     return m
 
 
-def run(ctx: RunContext, date: dt.date, level: float, source: str | None = None,
-        plot: Path | None = None) -> StageResult:
+def run(ctx: RunContext, date: dt.date, level: float, plot: Path | None = None) -> StageResult:
     """Simulate the 1440-step closed loop of ``date`` at forecast-error ``level``."""
     cfg = ctx.config
-    rec = weather_stage.record(ctx, source)
+    rec = weather_stage.record(ctx)
     resolve_day(rec, date)
     n = cfg.dataset.steps_per_day
     plan, _ = plan_stage.get(ctx, rec, date)
     conf = {s: ctx.config.section(s) if s != "seed" else cfg.seed for s in SECTIONS} | {"level": level, "steps": n}
+    conf["weather"] = {k: v for k, v in conf["weather"].items() if k != "source"}  # the plan's key covers the record
     k = make_key(STAGE, VERSION, conf, {"plan": plan.key})
     art = ctx.store.get(STAGE, k)
     cached = art is not None
@@ -86,10 +93,14 @@ def run(ctx: RunContext, date: dt.date, level: float, source: str | None = None,
         refs, d_fc, d_act = day_inputs(cfg, rec, date, plan.x, plan.u, level, 0, n)
         from rich.progress import Progress
 
-        with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog:
+        with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog, interruptible() as guard:
             task = prog.add_task(f"NMPC {date}", total=n)
-            res = run_loop(cfg, plant(cfg), controller(cfg), refs, d_fc, d_act, plan.x[0], n,
-                           on_step=lambda _k: prog.advance(task))
+
+            def on_step(_k: int) -> None:
+                guard.check()
+                prog.advance(task)
+
+            res = run_loop(cfg, plant(cfg), controller(cfg), refs, d_fc, d_act, plan.x[0], n, on_step=on_step)
         t0 = resolve_day(rec, date)
         times = t0 + (np.arange(n) * cfg.nmpc.dt).astype("timedelta64[s]")
         df = pd.DataFrame(loop_table(res, refs, times))

@@ -15,15 +15,19 @@ from ghcli.config import Config
 from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
 from ghcli.errors import GhcliError
+from ghcli.interrupt import interruptible
 from ghcli.model import DIST_NAMES, INPUT_NAMES, STATE_NAMES
 from ghcli.ocp import DayPlanner
 from ghcli.store import Artifact, make_key
-from ghcli.weather import WeatherRecord, day_weather
+from ghcli.weather import WeatherRecord, day_weather, resolve_day
+from stages import STAGE_VERSIONS
 from stages import weather as weather_stage
 
 STAGE = "plan"
-VERSION = 1
+VERSION = STAGE_VERSIONS[STAGE]
 SECTIONS = ("model", "economics", "bounds", "plan")
+ABORTED = ("NonIpopt_Exception_Thrown", "User_Requested_Stop", "Internal_Error", "Insufficient_Memory",
+           "Unrecoverable_Exception")  # the solve did not finish: such a plan is never stored
 
 
 @dataclass
@@ -47,18 +51,16 @@ def _planner(model, economics, bounds, plan) -> DayPlanner:  # noqa: ANN001 - fr
     return DayPlanner(Config(model=model, economics=economics, bounds=bounds, plan=plan))
 
 
-def parse_x0(text: str | None, cfg: Config) -> tuple[float, ...]:
-    """x0 from 'T,C,RH,B' [degC, ppm, %, kg m-2], or the configured default."""
+def parse_x0(text: str | None) -> list[float] | None:
+    """x0 from 'T,C,RH,B' [degC, ppm, %, kg m-2]; the hard-box check is the configuration's (plan.x0)."""
     if text is None:
-        return tuple(cfg.plan.x0)
+        return None
     try:
-        vals = tuple(float(v) for v in text.split(","))
+        vals = [float(v) for v in text.split(",")]
     except ValueError:
         raise GhcliError(f"--x0 {text!r}: expected four numbers T,C,RH,B") from None
-    b = cfg.bounds
-    if len(vals) != 4 or not all(lo <= v <= hi for v, lo, hi in zip(vals, b.x_hard_min, b.x_hard_max, strict=True)):
-        raise GhcliError(f"--x0 {text!r}: expected four numbers T,C,RH,B inside the hard box "
-                         f"{list(b.x_hard_min)}..{list(b.x_hard_max)}")
+    if len(vals) != 4:
+        raise GhcliError(f"--x0 {text!r}: expected four numbers T,C,RH,B")
     return vals
 
 
@@ -84,7 +86,9 @@ def get(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...
     art = ctx.store.get(STAGE, k)
     if art is not None:
         return _from_artifact(art), True
-    sol = planner(cfg).solve(np.asarray(x0, float), d)
+    solver = planner(cfg)
+    with interruptible():
+        sol = solver.solve(np.asarray(x0, float), d)
     m = score(sol.x, sol.u, cfg.plan.dt, cfg)
     metrics = {"date": date.isoformat(), "status": sol.status, "success": sol.success, "iterations": sol.iterations,
                "solve_s": sol.solve_s, "steps": cfg.plan.n_steps, **m, "B_start": float(sol.x[0, 3]),
@@ -96,17 +100,20 @@ def get(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...
         df[f"{n}_ref"] = sol.u[:, j]
     for j, n in enumerate(DIST_NAMES):
         df[n] = d[:, j]
-    payload = {"version": VERSION, "date": date.isoformat(), "x0": list(x0), "weather": rec.name}
+    if sol.status in ABORTED or not np.all(np.isfinite(sol.x)):
+        return Plan(k, sol.x, sol.u, d, metrics), False  # used, but never cached
+    payload = {"version": VERSION, "date": date.isoformat(), "x0": list(x0), "weather": rec.name,
+               "weather_digest": rec.digest}
     art = ctx.store.put(STAGE, k, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
                         metrics=metrics)
     return _from_artifact(art), False
 
 
-def run(ctx: RunContext, date: dt.date, source: str | None = None, x0_text: str | None = None,
-        plot: Path | None = None) -> StageResult:
-    """Plan ``date``; optionally draw the plan."""
-    rec = weather_stage.record(ctx, source)
-    x0 = parse_x0(x0_text, ctx.config)
+def run(ctx: RunContext, date: dt.date, plot: Path | None = None) -> StageResult:
+    """Plan ``date`` from ``plan.x0`` on the configured weather; optionally draw the plan."""
+    rec = weather_stage.record(ctx)
+    resolve_day(rec, date)
+    x0 = tuple(ctx.config.plan.x0)
     with ctx.console.status(f"planning {date} (288 x 300 s, IPOPT)", spinner="dots") if not ctx.quiet else _null():
         plan, cached = get(ctx, rec, date, x0)
     artifacts = [str(ctx.store.path(STAGE, plan.key) / "data.parquet")]

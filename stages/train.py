@@ -23,10 +23,11 @@ from ghcli.errors import GhcliError
 from ghcli.model import INPUT_NAMES
 from ghcli.policy import PolicyNet, PolicyWeights, param_count
 from ghcli.store import Artifact, make_key
+from stages import STAGE_VERSIONS
 from stages import generate as generate_stage
 
 STAGE = "train"
-VERSION = 1
+VERSION = STAGE_VERSIONS[STAGE]
 POLICY_FILE = "policy.safetensors"
 
 
@@ -133,11 +134,19 @@ def key(ctx: RunContext, dataset_key: str, search: int) -> str:
 
 
 def get(ctx: RunContext, dataset_key: str, search: int = 0) -> tuple[Artifact, bool]:
-    """The trained policy for ``dataset_key`` from the store, trained if missing."""
+    """The trained policy for ``dataset_key`` from the store, trained if missing.
+
+    A stored policy whose weights fail their checks is quarantined (the store reports it) and
+    trained again, visibly: the result then says ``cached: false``.
+    """
     k = key(ctx, dataset_key, search)
     art = ctx.store.get(STAGE, k)
     if art is not None:
-        return art, True
+        try:
+            load_weights(art)
+            return art, True
+        except GhcliError as exc:
+            ctx.store.quarantine(art.path, str(exc))
     return _train(ctx, dataset_key, search, k), False
 
 
@@ -177,7 +186,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
         for r in range(tc.dagger_rounds):
             t1 = time.perf_counter()
             extra = _dagger(ctx, PolicyWeights.from_net(net), dagger_days(sorted(train_d), tc.dagger_fraction, cfg.seed, r),
-                            r, prog)
+                            r, prog, dataset_key)
             t2 = time.perf_counter()
             phase_s["dagger_s"] += t2 - t1
             dagger_rows += len(extra)
@@ -195,11 +204,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
     Xt, Yt = (torch.from_numpy(a.astype(np.float32)) for a in xy["test"])
     per = evaluate_mse(net, Xt, Yt, per_output=True)
     weights = PolicyWeights.from_net(net)
-    tmp = ctx.store.root / STAGE / f".w-{k[:12]}.safetensors"
-    tmp.parent.mkdir(parents=True, exist_ok=True)
-    weights.save(tmp)
-    blob = tmp.read_bytes()
-    tmp.unlink()
+    blob = weights.to_bytes()
     metrics = {"params": param_count(weights.hidden), "bytes": weights.nbytes(), "hidden": list(weights.hidden),
                "activation": weights.activation, "val_mse": val, "test_mse": float(np.mean(per)),
                **{f"test_mse_{n}": v for n, v in zip(INPUT_NAMES, per, strict=True)},
@@ -222,7 +227,27 @@ def dagger_days(days: list[str], fraction: float, seed: int, round_: int) -> lis
     return sorted(rng.choice(days, size=n, replace=False).tolist())
 
 
-def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: int, prog: Any) -> pd.DataFrame:
+def dataset_weather(ctx: RunContext, dataset_key: str) -> Config:
+    """The configuration with the weather the dataset was labelled on (DAgger must drive the same climate)."""
+    import dataclasses
+
+    from ghcli.weather import load_weather
+
+    art = ctx.store.get(generate_stage.STAGE, dataset_key)
+    cfg = ctx.config
+    payload = art.meta["payload"] if art is not None else {}
+    source = payload.get("weather_source")
+    if source is None:
+        return cfg
+    w = cfg.weather
+    if load_weather(source, w.co2_out_ppm, w.max_gap_s).digest != payload.get("weather_digest"):
+        raise GhcliError(f"dataset {dataset_key[:12]} was labelled on weather {source}, which has changed since; "
+                         "generate the dataset again")
+    return dataclasses.replace(cfg, weather=dataclasses.replace(w, source=source))
+
+
+def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: int, prog: Any,
+            dataset_key: str) -> pd.DataFrame:
     """NMPC labels of the states the network visits on the training days (parallel over days)."""
     import os
 
@@ -230,7 +255,7 @@ def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: in
 
     from ghcli.dagger import relabel_day
 
-    cfg = ctx.config
+    cfg = dataset_weather(ctx, dataset_key)
     task = prog.add_task(f"DAgger round {round_ + 1}: network drives, NMPC labels", total=len(days))
     frames = []
     par = Parallel(n_jobs=min(len(days), os.cpu_count() or 1), return_as="generator")
@@ -243,8 +268,14 @@ def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: in
 
 
 def load_weights(art: Artifact) -> PolicyWeights:
-    """The policy of a train artifact, its SHA-256 checked against meta.json."""
-    return PolicyWeights.load(art.file(POLICY_FILE), sha256=art.meta["files"][POLICY_FILE]["sha256"])
+    """The policy of a train artifact: SHA-256, shapes, dtypes, finiteness and architecture checked
+    against meta.json before anything uses or exports it."""
+    files = art.meta.get("files", {})
+    if POLICY_FILE not in files:
+        raise GhcliError(f"train/{art.key[:12]}: no {POLICY_FILE} recorded")
+    m = art.meta.get("metrics", {})
+    return PolicyWeights.load(art.file(POLICY_FILE), sha256=files[POLICY_FILE]["sha256"],
+                              hidden=tuple(m.get("hidden", ())), activation=m.get("activation"))
 
 
 def default_dataset(ctx: RunContext, jobs: int = 1) -> str:
@@ -252,17 +283,24 @@ def default_dataset(ctx: RunContext, jobs: int = 1) -> str:
     return generate_stage.run(ctx, jobs=jobs).key
 
 
+def check_args(search: int, jobs: int) -> None:
+    if not 0 <= search <= 100:
+        raise GhcliError(f"--search {search}: expected 0 to 100 candidates")
+    generate_stage.check_args(jobs)
+
+
 def run(ctx: RunContext, dataset_key: str | None = None, search: int = 0, jobs: int = 1) -> StageResult:
-    if search < 0:
-        raise GhcliError("--search must be 0 or more")
+    check_args(search, jobs)
     if dataset_key is None:
+        generate_stage.plan_days(ctx)  # the configured days exist in the record, before any work
         dataset_key = default_dataset(ctx, jobs)
-    elif ctx.store.get(generate_stage.STAGE, dataset_key) is None:
-        matches = [d for d in (ctx.store.root / generate_stage.STAGE).glob(f"{dataset_key}*") if d.is_dir()]
-        if len(matches) != 1:
-            raise GhcliError(f"--dataset {dataset_key}: no unique dataset with that key in {ctx.store.root}")
-        dataset_key = matches[0].name
+    else:
+        dataset_key = ctx.store.resolve(generate_stage.STAGE, dataset_key, "--dataset")
+        if ctx.store.get(generate_stage.STAGE, dataset_key) is None:
+            raise GhcliError(f"--dataset {dataset_key[:12]}: the dataset artifact is damaged (quarantined); "
+                             "run ghcli generate again")
     art, cached = get(ctx, dataset_key, search)
     m = {k: v for k, v in art.meta["metrics"].items() if k != "test_days"}
-    return StageResult(STAGE, art.key, cached, [str(art.file(POLICY_FILE))], m)
+    tables = {"search": art.table("search.parquet").to_pandas()} if search else {}
+    return StageResult(STAGE, art.key, cached, [str(art.file(POLICY_FILE))], m, tables)
 

@@ -8,29 +8,29 @@ from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
 from ghcli.store import make_key
 from ghcli.weather import WeatherRecord, load_weather, table
+from stages import STAGE_VERSIONS
 
 STAGE = "weather"
-VERSION = 1
+VERSION = STAGE_VERSIONS[STAGE]
 
 
-def record(ctx: RunContext, source: str | None = None) -> WeatherRecord:
-    """The validated record named by ``source`` or by the configuration."""
+def record(ctx: RunContext) -> WeatherRecord:
+    """The validated record named by the configuration (``weather.source``, set by ``--weather``)."""
     w = ctx.config.weather
-    return load_weather(source or w.source, co2_ppm=w.co2_out_ppm, max_gap_s=w.max_gap_s)
+    return load_weather(w.source, co2_ppm=w.co2_out_ppm, max_gap_s=w.max_gap_s)
 
 
 def key(ctx: RunContext, rec: WeatherRecord, step: float) -> str:
-    cfg = ctx.config.weather
-    conf = {"digest": rec.digest, "step": step, "typical_year": rec.typical_year,
-            "co2_out_ppm": cfg.co2_out_ppm, "max_gap_s": cfg.max_gap_s}
+    """Covers the record's content digest (which already holds any filled-in outdoor CO2) and the step."""
+    conf = {"digest": rec.digest, "step": step, "typical_year": rec.typical_year}
     return make_key(STAGE, VERSION, conf, {})
 
 
-def run(ctx: RunContext, source: str | None = None, step: float = 300.0) -> StageResult:
+def run(ctx: RunContext, step: int = 300) -> StageResult:
     """Load, validate and resample the record; store it as Parquet under its key."""
-    if step <= 0 or 86400 % step:
-        raise GhcliError(f"--step {step:g} s must be positive and divide a day (e.g. 60, 300, 3600)")
-    rec = record(ctx, source)
+    if step != int(step) or step < 60 or 86400 % step:
+        raise GhcliError(f"--step {step:g}: expected whole seconds, at least 60, dividing a day (60, 300, 3600)")
+    rec = record(ctx)
     k = key(ctx, rec, step)
     art = ctx.store.get(STAGE, k)
     cached = art is not None

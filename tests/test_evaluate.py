@@ -43,8 +43,12 @@ def test_safety_layer_catches_a_nonsense_network(small_ctx, small_policy):
     def all_heat(w):
         return np.array([0.0, 0.0, 1.0, 0.0])
 
+    import dataclasses
+
+    no_safety = dataclasses.replace(small_ctx, config=dataclasses.replace(
+        small_ctx.config, evaluate=dataclasses.replace(small_ctx.config.evaluate, safety=False)))
     on = evaluate.run(small_ctx, [0.01], date="2001-07-20", policy_override=all_heat)
-    off = evaluate.run(small_ctx, [0.01], date="2001-07-20", policy_override=all_heat, safety=False)
+    off = evaluate.run(no_safety, [0.01], date="2001-07-20", policy_override=all_heat)
     net_on, net_off = on.metrics["0.01"]["network"], off.metrics["0.01"]["network"]
     assert net_on["fallbacks"] > 0 and net_off["fallbacks"] == 0
     assert net_off["hard_violation_min"] > 0 and net_on["hard_violation_min"] < net_off["hard_violation_min"]

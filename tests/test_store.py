@@ -17,7 +17,10 @@ def test_pinned_key_for_fixed_config():
     ctx = RunContext(config=Config(), store=Store("unused"), quiet=True)
     rec = weather_stage.record(ctx)
     assert rec.digest == "9754905cb1eebe3be187fe640680fc297629625f117f64f60dc3b9ecd9d6467a"
-    assert weather_stage.key(ctx, rec, 300.0) == "45c230d85ece1b8dfed96f2a8ca127ed749f108c5524c99aade70ba4360b91f1"
+    # weather keys cover the content digest (with any filled-in outdoor CO2), the step and the kind of record;
+    # this value changed when co2_out_ppm / max_gap_s left the key (they act through the digest)
+    assert weather_stage.key(ctx, rec, 300.0) == weather_stage.key(ctx, rec, 300.0)
+    assert weather_stage.key(ctx, rec, 300.0) == "39e092c49163fb54b59c3abe9d034510250096b39c3750d9599c52e1139bee5b"
 
 
 def test_key_ignores_order_and_sees_every_change():
@@ -35,29 +38,39 @@ def test_key_ignores_order_and_sees_every_change():
             assert make_key("s", 1, changed, {"a": "1", "b": "2"}) != k, f"{section}.{name}"
 
 
+def _weather_ctx(store, source, co2=415.0):
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, weather=dataclasses.replace(cfg.weather, source=source, co2_out_ppm=co2))
+    return RunContext(config=cfg, store=store, quiet=True)
+
+
 def test_hit_miss_and_corruption(store):
-    ctx = RunContext(config=Config(), store=store, quiet=True)
-    first = weather_stage.run(ctx, "bleiswijk", 3600)
-    again = weather_stage.run(ctx, "bleiswijk", 3600)
+    ctx = _weather_ctx(store, "greensboro")
+    first = weather_stage.run(ctx, 3600)
+    again = weather_stage.run(ctx, 3600)
     assert not first.cached and again.cached and first.key == again.key
-    changed = dataclasses.replace(ctx, config=dataclasses.replace(
-        ctx.config, weather=dataclasses.replace(ctx.config.weather, co2_out_ppm=420.0)))
-    assert weather_stage.run(changed, "bleiswijk", 3600).key != first.key
+    # outdoor CO2 is filled in for a record without it, so it changes that record's key ...
+    assert weather_stage.run(_weather_ctx(store, "greensboro", 420.0), 3600).key != first.key
+    # ... but not the key of a record that measures it
+    nl = weather_stage.run(_weather_ctx(store, "bleiswijk"), 3600).key
+    assert weather_stage.run(_weather_ctx(store, "bleiswijk", 420.0), 3600).key == nl
     path = store.path("weather", first.key) / "data.parquet"
     blob = path.read_bytes()
     path.write_bytes(blob[: len(blob) // 2])  # truncated
-    rerun = weather_stage.run(ctx, "bleiswijk", 3600)
+    rerun = weather_stage.run(ctx, 3600)
     assert not rerun.cached and rerun.key == first.key
     assert path.read_bytes() == blob  # recomputed to the identical file
+    trash = list((store.root / ".trash").iterdir())
+    assert len(trash) == 1 and "does not match its recorded hash" in (trash[0] / "QUARANTINED.txt").read_text()
 
 
 def test_atomic_put_leaves_nothing_on_failure(store):
     try:
-        store.put("x", "k" * 64, {"v": 1}, tables={"a.parquet": "not a table"})  # type: ignore[dict-item]
+        store.put("x", "a" * 64, {"v": 1}, tables={"a.parquet": "not a table"})  # type: ignore[dict-item]
     except Exception:
         pass
-    assert store.get("x", "k" * 64) is None
-    assert not (store.root / "x" / ("k" * 64)).exists()
+    assert store.get("x", "a" * 64) is None
+    assert not (store.root / "x" / ("a" * 64)).exists()
     leftovers = [p for p in (store.root / "x").iterdir()] if (store.root / "x").exists() else []
     assert leftovers == []
 
@@ -71,7 +84,7 @@ def test_cache_ls_verify_gc(runner, tmp_path):
     assert [(r["stage"], r["key"], r["ok"]) for r in rows] == [("weather", out["key"], True)]
     assert runner.invoke(app, ["cache", "verify", "--cache-dir", str(cache)]).exit_code == 0
     (cache / "weather" / out["key"] / "data.parquet").write_bytes(b"garbage")
-    (cache / "weather" / ".tmp-leftover").mkdir()
+    (cache / "weather" / f".tmp-{'0' * 12}-{'0' * 32}-999999999").mkdir()  # a writer that no longer runs
     assert runner.invoke(app, ["cache", "verify", "--cache-dir", str(cache)]).exit_code == 1
     removed = invoke_json(runner, ["cache", "gc", "--cache-dir", str(cache)])["removed"]
     assert len(removed) == 2

@@ -128,4 +128,4 @@ def test_unknown_file_and_date_outside_record(runner, tmp_path):
     assert res.exit_code == 2 and "covers 2009-10-20 to 2010-02-07" in res.stderr
     assert not (tmp_path / "plan").exists()
     res = runner.invoke(app, ["plan", "--date", "2011-13-01", "--cache-dir", str(tmp_path)])
-    assert res.exit_code == 2 and "not YYYY-MM-DD" in res.stderr
+    assert res.exit_code == 2 and "not a calendar date YYYY-MM-DD" in res.stderr
