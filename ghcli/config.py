@@ -207,6 +207,9 @@ _CHOICES = {("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"
             ("train", "loss"): {"applied", "mse"}}
 
 
+_VARIABLE_LENGTH = {("dataset", "uncertainty_levels"), ("train", "hidden")}
+
+
 def _coerce(section: str, name: str, default: Any, value: Any) -> Any:
     where = f"{section}.{name}" if section else name
     if isinstance(default, bool):
@@ -229,7 +232,9 @@ def _coerce(section: str, name: str, default: Any, value: Any) -> Any:
             raise GhcliError(f"config: {where} must be one of {sorted(allowed)}, got {value!r}")
         return value
     if isinstance(default, tuple):
-        if not isinstance(value, list) or (name != "hidden" and len(value) != len(default)):
+        if not isinstance(value, list):
+            raise GhcliError(f"config: {where} must be a list of numbers, got {value!r}")
+        if (section, name) not in _VARIABLE_LENGTH and len(value) != len(default):
             raise GhcliError(f"config: {where} must be a list of {len(default)} numbers, got {value!r}")
         return tuple(_coerce(section, name, default[0] if default else 0.0, v) for v in value)
     raise GhcliError(f"config: {where} has an unsupported type")
@@ -277,8 +282,8 @@ def _validate(cfg: Config) -> None:
     _check_fields(cfg, "")
     b, pc, nc, ds = cfg.bounds, cfg.plan, cfg.nmpc, cfg.dataset
     checks = [
-        (pc.dt % nc.dt == 0, "plan.dt must be a multiple of nmpc.dt"),
         (86400 % nc.dt == 0, "nmpc.dt must divide a day (86400 s)"),
+        (pc.dt % nc.dt == 0, "plan.dt must be a multiple of nmpc.dt"),
         (ds.steps_per_day * nc.dt <= 86400, "dataset.steps_per_day * nmpc.dt must not exceed a day (86400 s)"),
         (len(ds.uncertainty_levels) >= 1, "dataset.uncertainty_levels must list at least one level"),
         (len(cfg.train.hidden) >= 1, "train.hidden must list at least one width"),

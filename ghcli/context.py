@@ -20,6 +20,11 @@ class RunContext:
     console: Console = field(default_factory=lambda: Console(stderr=True))
     quiet: bool = False
 
+    def log(self, message: str) -> None:
+        """A plain progress line on stderr where no live display runs (a pipe or a log file)."""
+        if not self.quiet and not self.console.is_terminal:
+            self.console.print(message, markup=False, highlight=False, soft_wrap=True)
+
 
 @dataclass
 class StageResult:

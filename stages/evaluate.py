@@ -78,7 +78,7 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
     """
     cfg = ctx.config
     ev = cfg.evaluate
-    jobs = jobs or os.cpu_count() or 1
+    jobs = (os.cpu_count() or 1) if jobs is None else jobs
     generate_stage.check_args(jobs)
     rec, _ = generate_stage.plan_days(ctx)
     dates = None

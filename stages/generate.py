@@ -60,8 +60,10 @@ def days(rec: WeatherRecord, start: str, months: float) -> list[dt.date]:
             if d is None:
                 continue
         out.append(d)
-    resolve_day(rec, out[0])
-    resolve_day(rec, out[-1])  # a dated record must cover the whole span; the error names its range
+    if not rec.typical_year and not (rec.first_day <= out[0] and out[-1] <= rec.last_day):
+        raise GhcliError(f"weather {rec.name} covers {rec.covered()}, but dataset.start {start} and "
+                         f"dataset.months {months:g} ask for {out[0].isoformat()} to {out[-1].isoformat()}; "
+                         "choose --start and --months inside the record")
     return out
 
 

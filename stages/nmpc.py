@@ -95,6 +95,7 @@ def run(ctx: RunContext, date: dt.date, level: float, plot: Path | None = None) 
 
         with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog, interruptible() as guard:
             task = prog.add_task(f"NMPC {date}", total=n)
+            ctx.log(f"closed loop of {date}: {n} NMPC steps of {cfg.nmpc.dt:g} s")
 
             def on_step(_k: int) -> None:
                 guard.check()

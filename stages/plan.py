@@ -87,6 +87,7 @@ def get(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...
     if art is not None:
         return _from_artifact(art), True
     solver = planner(cfg)
+    ctx.log(f"solving the plan of {date} ({cfg.plan.n_steps} x {cfg.plan.dt:g} s, IPOPT)")
     with interruptible():
         sol = solver.solve(np.asarray(x0, float), d)
     m = score(sol.x, sol.u, cfg.plan.dt, cfg)
