@@ -11,13 +11,13 @@ from typing import Any
 
 import numpy as np
 
-from ghcli.closed_loop import day_inputs, run_loop, timing_stats
+from ghcli.closed_loop import timing_stats
 from ghcli.config import Config
 from ghcli.export import CPolicy, ExtensionPolicy, compile_c, compile_extension, compiler
 from ghcli.nmpc import TrackingNmpc
 from ghcli.ocp import DayPlanner
-from ghcli.plant import Plant
 from ghcli.policy import NumpyPolicy, PolicyNet, PolicyWeights
+from ghcli.simulate import simulate_day
 from ghcli.weather import day_weather, load_weather
 
 DATES = (dt.date(2001, 3, 20), dt.date(2001, 5, 2), dt.date(2001, 7, 15))
@@ -39,11 +39,10 @@ def bench_planner(cfg: Config, dates: tuple[dt.date, ...] = DATES) -> dict[str, 
 def bench_nmpc(cfg: Config, sol: Any, date: dt.date, steps: int, level: float = 0.1) -> dict[str, dict[str, float]]:
     """Per-solve wall times [ms] of each NMPC solver over ``steps`` closed-loop steps."""
     rec = load_weather(cfg.weather.source)
-    refs, d_fc, d_act = day_inputs(cfg, rec, date, sol.x, sol.u, level, 0, steps)
     out = {}
     for solver in ("sqp", "ipopt"):
         c = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, solver=solver))
-        res = run_loop(c, Plant(c.model, c.nmpc.dt), TrackingNmpc(c), refs, d_fc, d_act, sol.x[0], steps)
+        res = simulate_day(c, rec, date, sol.x, sol.u, TrackingNmpc(c), level, 0, steps).result
         stats = timing_stats(res.info["wall_ms"], "ms")
         stats["iterations_mean"] = float(np.mean(res.info["iterations"]))
         stats["failures"] = int(np.sum(~res.info["success"]))

@@ -55,12 +55,12 @@ def references(plan_x: np.ndarray, plan_u: np.ndarray, d_forecast: np.ndarray, p
 class LoopResult:
     """Trajectory and per-step facts of one closed loop."""
 
-    x: np.ndarray  # (n+1, 4)
+    x: np.ndarray  # (n+1, 4) the plant state at each step (after any kick)
     u: np.ndarray  # (n, 4)
     w: np.ndarray  # (n, 16) policy inputs
     d_actual: np.ndarray  # (n, 4)
     info: dict[str, np.ndarray] = field(default_factory=dict)
-    origin: np.ndarray | None = None
+    x_next: np.ndarray | None = None  # (n, 4) the plant's state after each step, before the next step's kick
 
 
 def day_noise(cfg: Config, date: dt.date, draw: int, n: int, step: float) -> np.ndarray:
@@ -79,6 +79,7 @@ def run_loop(cfg: Config, plant: Plant, controller: Controller, refs: References
     """
     N = cfg.nmpc.n_horizon
     x = np.empty((n + 1, NX))
+    x_next = np.empty((n, NX))
     u = np.empty((n, 4))
     w = np.empty((n, 16))
     x[0] = x0
@@ -97,10 +98,12 @@ def run_loop(cfg: Config, plant: Plant, controller: Controller, refs: References
         for name, value in vars(res).items():
             if name != "u":
                 info.setdefault(name, []).append(value)
-        x[k + 1] = plant.step(x[k], u[k], d_actual_ext[k])
+        x_next[k] = plant.step(x[k], u[k], d_actual_ext[k])
+        x[k + 1] = x_next[k]
         if on_step is not None:
             on_step(k)
-    return LoopResult(x=x, u=u, w=w, d_actual=d_actual_ext[:n], info={k: np.asarray(v) for k, v in info.items()})
+    return LoopResult(x=x, u=u, w=w, d_actual=d_actual_ext[:n], info={k: np.asarray(v) for k, v in info.items()},
+                      x_next=x_next)
 
 
 def tracking_rmse(x: np.ndarray, x_ref: np.ndarray) -> dict[str, float]:
@@ -141,8 +144,9 @@ def loop_table(res: LoopResult, refs: References, times: np.ndarray) -> dict[str
         cols[name] = res.w[:, j]
     for j, name in enumerate(INPUT_NAMES):
         cols[name] = res.u[:, j]
+    x_next = res.x[1:] if res.x_next is None else res.x_next
     for j, name in enumerate(STATE_NAMES):
-        cols[f"{name}_next"] = res.x[1:, j]
+        cols[f"{name}_next"] = x_next[:, j]  # what the plant produced, not the kicked state
     for name, v in res.info.items():
         cols[name] = v
     return cols

@@ -2,8 +2,10 @@
 
 The C export is one header and one source: static const float weights, normalisation and
 clipping inside, no allocation, no libc beyond <math.h> for tanh/erf activations.
-``compile_c`` builds it as a shared library with the system compiler and ``CPolicy`` calls
-it through ctypes (the fast path the closed loop uses when a compiler is available).
+``compile_extension`` builds it, with the system compiler, as a CPython extension with static
+buffers (``ExtensionPolicy``, the path the closed loop uses when a compiler is available);
+``compile_c`` / ``CPolicy`` build and call the same code through ctypes (kept for comparison in
+``ghcli bench`` and the latency benchmark).
 """
 
 from __future__ import annotations

@@ -16,7 +16,8 @@ Interpretations of the printed equations (flags of the model reference):
 F1 Q_trans = -k_L H_trans (transpiration cools the air);  F2 R_n uses inside radiation
 k_tot Q_rad;  F3 H_cool is driven by u_Qc;  F4 cover condensation g_C max(0, H_a -
 H_sat_exact(T_cvr));  F5 costs carry Delta t (see economics.py);  F6 leakage k_leak > 0;
-F7 controllers integrate with RK4 sub-steps, never explicit Euler at 300 s.
+F7 the planner integrates with Radau collocation (degree 4) and the NMPC with one RK4 step of
+60 s, never explicit Euler at 300 s.
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 Safety layer (on by default): before u is applied, one RK4 step of the model predicts the
 next state; if that prediction leaves the hard box X while the current state is inside it,
 the step falls back to the NMPC (counted as a fallback).  The time per step reported for
-the network is the policy call alone (compiled C through ctypes when a compiler exists,
-else numpy); the safety check's time is reported separately.
+the network is the policy call alone (the compiled C policy as a CPython extension when a
+compiler exists, else numpy); the safety check's time is reported separately.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """Upper level: the day-ahead economic OCP (paper Sec. III-A, eq. 9), built once.
 
-min  sum_k L(x_k+1, u_k) - V(x_N) + hard-bound exact penalty
-s.t. x_k+1 = F(x_k, u_k, d_k)   (RK4 with ``n_substeps`` sub-steps per 300 s, flag F7)
+min  sum_k L(x_k+1, u_k) - V(x_N) + hard-bound exact penalty + input-move regularisation
+s.t. x_k+1 = Phi(x_k, u_k, d_k)   (Radau collocation of degree ``plan.collocation_degree`` over each
+     300 s step, the paper's choice; ``plan.discretisation = "rk4"`` uses RK4 sub-steps instead, flag F7)
      x_0 = x0,  0 <= u <= 1,  x in X relaxed by slacks s >= 0 (exact L1 penalty)
 
 The NLP is an ``nlpsol`` (IPOPT, expanded SX graph) whose parameters are the initial

@@ -1,6 +1,6 @@
 """The "real" greenhouse: the model integrated accurately with CVODES (SUNDIALS).
 
-This is kept apart from the controllers' discretisations (RK4 in ``model.build_rk4``), so
+This is kept apart from the controllers' discretisations (the planner's collocation, the NMPC's RK4), so
 that the closed loop has a plant/model mismatch of the size a real controller would see.
 """
 

@@ -18,26 +18,30 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from ghcli.closed_loop import day_inputs, run_loop, timing_stats, tracking_rmse
+from ghcli.closed_loop import timing_stats, tracking_rmse
 from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
 from ghcli.errors import GhcliError
 from ghcli.export import ExtensionPolicy, compile_extension, compiler
 from ghcli.model import INPUT_NAMES, STATE_NAMES
+from ghcli.interrupt import interruptible
 from ghcli.network_controller import NetworkController
+from ghcli.simulate import controller, simulate_day
 from ghcli.nmpc import TrackingNmpc
 from ghcli.policy import NumpyPolicy, PolicyWeights
-from ghcli.store import make_key
+from ghcli.keys import stage_key
 from ghcli.weather import parse_date, resolve_day
 from stages import STAGE_VERSIONS
 from stages import generate as generate_stage
-from stages import nmpc as nmpc_stage
 from stages import plan as plan_stage
 from stages import train as train_stage
 from stages import weather as weather_stage
 
 STAGE = "evaluate"
 VERSION = STAGE_VERSIONS[STAGE]
+READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_tau_s", "weather.error_T_floor", "seed",
+         "dataset.steps_per_day", "evaluate")
+UPSTREAM = ("train", "weather")
 CONTROLLERS = ("nmpc", "network")
 REPORT = ("S_eur", "L_eur", "V_eur", "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg", "soft_violation_min",
           "hard_violation_min", "rmse_T", "rmse_C", "rmse_RH", "step_ms_mean", "step_ms_sd", "step_ms_median",
@@ -69,36 +73,60 @@ def _policy(ctx: RunContext, weights: PolicyWeights, key: str) -> tuple[Any, str
     return NumpyPolicy(weights), "numpy"
 
 
-def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Path | None = None,
-        jobs: int | None = None, policy_override: Any = None) -> StageResult:
-    """Evaluate both controllers on ``evaluate.days`` held-out days (or ``date``) x ``evaluate.seeds`` draws.
+def key(ctx: RunContext, train_key: str, weather_key: str, levels: list[float], dates: list[dt.date],
+        policy_override: Any = None) -> str:
+    extra = {"levels": levels, "dates": [d.isoformat() for d in dates], "override": repr(policy_override)}
+    return stage_key(STAGE, VERSION, ctx.config, READS, extra, {"train": train_key, "weather": weather_key})
 
-    Every input is checked before any work: the date against the record, the dataset's days
-    against the record, the worker count.  ``policy_override`` replaces the network (tests).
+
+def spread(days: list[dt.date], n: int) -> list[dt.date]:
+    """``n`` days spread evenly over ``days`` (all of them if fewer)."""
+    pick = np.unique(np.linspace(0, len(days) - 1, min(n, len(days))).round().astype(int))
+    return [days[i] for i in pick]
+
+
+def record_days(rec: Any) -> list[dt.date]:
+    """Every day of a record (a typical year: its 365 days)."""
+    return [rec.first_day + dt.timedelta(days=i) for i in range((rec.last_day - rec.first_day).days + 1)]
+
+
+def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Path | None = None,
+        jobs: int | None = None, policy_override: Any = None, model: str | None = None,
+        window: bool = False) -> StageResult:
+    """Evaluate both controllers on ``evaluate.days`` days (or ``date``) x ``evaluate.seeds`` noise draws.
+
+    Without ``model``: the configured pipeline (dataset and network on ``weather.source``, generated
+    and trained if missing), on the network's held-out test days.  With ``model`` (a train key):
+    that network, not retrained, on days of the configured weather, which may be another climate:
+    spread over the ``dataset.start``/``dataset.months`` window if ``window`` (the user gave one),
+    else over the whole record.  Every input is checked before any work.
     """
     cfg = ctx.config
     ev = cfg.evaluate
     jobs = (os.cpu_count() or 1) if jobs is None else jobs
     generate_stage.check_args(jobs)
-    rec, _ = generate_stage.plan_days(ctx)
+    if model is not None:
+        rec = weather_stage.record(ctx)
+        train_art = ctx.store.get(train_stage.STAGE, ctx.store.resolve(train_stage.STAGE, model, "--model"))
+        if train_art is None:
+            raise GhcliError(f"--model {model}: the train artifact was damaged and is quarantined; retrain it")
+        season = generate_stage.plan_days(ctx)[1] if window else record_days(rec)
+    else:
+        rec, season = generate_stage.plan_days(ctx)
+        train_art = None
     dates = None
     if date is not None:
         dates = [parse_date(date)]
         resolve_day(rec, dates[0])
-    dataset_key = train_stage.default_dataset(ctx, jobs)
-    train_art, _ = train_stage.get(ctx, dataset_key)
+    if train_art is None:
+        train_art, _ = train_stage.get(ctx, train_stage.default_dataset(ctx, jobs))
+        if dates is None:
+            dates = spread([dt.date.fromisoformat(d) for d in train_art.meta["metrics"]["test_days"]], ev.days)
     weights = train_stage.load_weights(train_art)
-    seeds, safety = ev.seeds, ev.safety
     if dates is None:
-        test_days = [dt.date.fromisoformat(d) for d in train_art.meta["metrics"]["test_days"]]
-        pick = np.unique(np.linspace(0, len(test_days) - 1, min(ev.days, len(test_days))).round().astype(int))
-        dates = [test_days[i] for i in pick]  # spread over the season
-    conf = {s: cfg.section(s) for s in ("model", "economics", "bounds", "plan", "nmpc", "weather")}
-    conf["weather"] = {k: v for k, v in conf["weather"].items() if k != "source"}  # the record's key covers it
-    conf |= {"weather_key": weather_stage.key(ctx, rec, cfg.plan.dt),
-        "seed": cfg.seed, "levels": levels, "dates": [d.isoformat() for d in dates], "seeds": seeds,
-        "safety": safety, "steps": cfg.dataset.steps_per_day, "override": repr(policy_override)}
-    k = make_key(STAGE, VERSION, conf, {"train": train_art.key})
+        dates = spread(season, ev.days)
+    seeds, safety = ev.seeds, ev.safety
+    k = key(ctx, train_art.key, weather_stage.key(ctx, rec, cfg.plan.dt), levels, dates, policy_override)
     art = ctx.store.get(STAGE, k) if policy_override is None else None
     cached = art is not None
     if art is None:
@@ -106,7 +134,10 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
     artifacts = [str(art.file(n)) for n in ("runs.parquet", "trajectories.parquet", "results.md", "results.json")]
     if plot is not None:
         artifacts += _plots(ctx, art, plot)
-    return StageResult(STAGE, k, cached, artifacts, art.meta["metrics"])
+    p = art.meta["payload"]
+    about = {"weather": p.get("weather"), "trained_on": p.get("trained_on"), "dates": p.get("dates"),
+             "seeds": p.get("seeds")}
+    return StageResult(STAGE, k, cached, artifacts, art.meta["metrics"], {"about": about})
 
 
 def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float], seeds: int, safety: bool,
@@ -115,23 +146,23 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
 
     cfg = ctx.config
     n = cfg.dataset.steps_per_day
-    nmpc = nmpc_stage.controller(cfg)
+    nmpc = controller(cfg)
     fallback = TrackingNmpc(cfg) if safety else None
     ref = NumpyPolicy(weights)
     policy, path = (policy_override, "override") if policy_override is not None else _policy(ctx, weights, train_art.key)
     net = NetworkController(cfg, policy, ref, safety, fallback)
-    plant = nmpc_stage.plant(cfg)
     runs, trajs = [], []
     total = len(levels) * len(dates) * seeds * 2
-    with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog:
+    with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog, interruptible() as guard:
         task = prog.add_task("closed loops", total=total)
         for level in levels:
             for date in dates:
                 plan, _ = plan_stage.get(ctx, rec, date)
                 for draw in range(seeds):
-                    refs, d_fc, d_act = day_inputs(cfg, rec, date, plan.x, plan.u, level, draw, n)
                     for name, ctrl in (("nmpc", nmpc), ("network", net)):
-                        res = run_loop(cfg, plant, ctrl, refs, d_fc, d_act, plan.x[0], n)
+                        day = simulate_day(cfg, rec, date, plan.x, plan.u, ctrl, level, draw, n,
+                                           on_step=lambda _k: guard.check())
+                        res, refs = day.result, day.refs
                         m = score(res.x, res.u, cfg.nmpc.dt, cfg)
                         m.update(tracking_rmse(res.x, refs.x_ref))
                         m.update({k.replace("wall_ms", "step_ms"): v for k, v in timing_stats(res.info["wall_ms"], "wall_ms").items()})
@@ -144,6 +175,7 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
                         tr = pd.DataFrame(res.x[:-1], columns=list(STATE_NAMES))
                         tr[list(INPUT_NAMES)] = res.u
                         tr[[f"{s}_ref" for s in STATE_NAMES]] = refs.x_ref[:-1]
+                        tr[[f"{s}_next" for s in STATE_NAMES]] = res.x[1:]
                         tr.insert(0, "step", np.arange(n))
                         tr.insert(0, "controller", name)
                         tr.insert(0, "draw", draw)
@@ -155,7 +187,10 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
     summary = summarise(runs_df)
     summary["policy_path"] = path
     md = markdown(summary, runs_df)
-    payload = {"version": VERSION, "levels": levels, "dates": [d.isoformat() for d in dates], "seeds": seeds}
+    payload = {"version": VERSION, "levels": levels, "dates": [d.isoformat() for d in dates], "seeds": seeds,
+               "weather": rec.name, "weather_key": weather_stage.key(ctx, rec, 300),
+               "trained_on": train_art.meta["payload"].get("weather"),
+               "trained_on_key": train_art.meta["payload"].get("weather_key")}
     tables = {"runs.parquet": pa.Table.from_pandas(runs_df, preserve_index=False),
               "trajectories.parquet": pa.Table.from_pandas(pd.concat(trajs, ignore_index=True), preserve_index=False)}
     import json

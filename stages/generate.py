@@ -17,7 +17,6 @@ the worker; the dataset artifact is a manifest of shard keys.  A rerun skips fin
 from __future__ import annotations
 
 import datetime as dt
-import functools
 import time
 from pathlib import Path
 from typing import Any
@@ -26,14 +25,15 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from ghcli.closed_loop import day_inputs, loop_table, run_loop
+from ghcli.closed_loop import loop_table
 from ghcli.config import Config, parse_start
 from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
-from ghcli.store import Store, make_key
+from ghcli.keys import stage_key
+from ghcli.simulate import controller, perturbation, record, simulate_day
+from ghcli.store import Store
 from ghcli.weather import BUNDLED, NOMINAL_YEAR, WeatherRecord, load_weather, parse_date, resolve_day
 from stages import STAGE_VERSIONS
-from stages import nmpc as nmpc_stage
 from stages import plan as plan_stage
 from stages import weather as weather_stage
 
@@ -41,7 +41,14 @@ STAGE = "generate"
 VERSION = STAGE_VERSIONS[STAGE]
 SHARD_STAGE = "shard"
 SHARD_VERSION = STAGE_VERSIONS[SHARD_STAGE]
-SHARD_SECTIONS = ("model", "economics", "bounds", "plan", "nmpc", "weather", "dataset")
+# a shard plans its day, perturbs it and runs the NMPC on the plant: it reads what plan and nmpc read,
+# the dataset's per-day settings (not months or start, which choose the days), and the forecast error
+SHARD_READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_tau_s", "weather.error_T_floor", "seed",
+               "dataset.uncertainty_levels", "dataset.x0_spread", "dataset.kick_every_s", "dataset.kick_spread",
+               "dataset.warmup_s", "dataset.steps_per_day")
+SHARD_UPSTREAM = ("weather",)
+READS = ("seed", "dataset.months", "dataset.start")
+UPSTREAM = ("shard",)
 TIMING_COLUMNS = ("solver_ms", "wall_ms")  # measured, so not reproducible run to run
 
 
@@ -68,28 +75,9 @@ def days(rec: WeatherRecord, start: str, months: float) -> list[dt.date]:
 
 
 def shard_key(ctx: RunContext, rec: WeatherRecord, date: dt.date) -> str:
-    cfg = ctx.config
-    conf = {s: cfg.section(s) for s in SHARD_SECTIONS} | {"seed": cfg.seed, "date": date.isoformat(),
-                                                          "plan_version": plan_stage.VERSION}
-    conf["dataset"] = {k: v for k, v in conf["dataset"].items() if k not in ("months", "start")}
-    conf["weather"] = {k: v for k, v in conf["weather"].items() if k != "source"}  # the weather key covers the content
-    return make_key(SHARD_STAGE, SHARD_VERSION, conf, {"weather": weather_stage.key(ctx, rec, cfg.plan.dt)})
-
-
-@functools.lru_cache(maxsize=4)
-def _record(source: str, co2: float, gap: float) -> WeatherRecord:
-    return load_weather(source, co2, gap)
-
-
-def _perturbations(cfg: Config, date: dt.date, x0: np.ndarray, n: int) -> tuple[float, np.ndarray, dict[int, np.ndarray]]:
-    ds, b = cfg.dataset, cfg.bounds
-    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, date.toordinal(), 0x6461]))
-    level = float(rng.choice(ds.uncertainty_levels))
-    lo, hi = np.array(b.x_hard_min), np.array(b.x_hard_max)
-    x_start = np.clip(x0 + rng.uniform(-1, 1, 4) * np.array(ds.x0_spread), lo, hi)
-    every = max(1, int(ds.kick_every_s // cfg.nmpc.dt))
-    kicks = {k: rng.uniform(-1, 1, 4) * np.array(ds.kick_spread) for k in range(every, n, every)}
-    return level, x_start, kicks
+    return stage_key(SHARD_STAGE, SHARD_VERSION, ctx.config, SHARD_READS,
+                     {"date": date.isoformat(), "plan_version": plan_stage.VERSION},
+                     {"weather": weather_stage.key(ctx, rec, ctx.config.plan.dt)})
 
 
 def label_day(cfg: Config, store_root: str, date_iso: str, key: str) -> dict[str, Any]:
@@ -99,18 +87,14 @@ def label_day(cfg: Config, store_root: str, date_iso: str, key: str) -> dict[str
     if art is not None:
         return {**art.meta["metrics"], "cached": True}
     t_start = time.perf_counter()
-    rec = _record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    rec = record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     date = dt.date.fromisoformat(date_iso)
     n = cfg.dataset.steps_per_day
     plan, _ = plan_stage.get(ctx, rec, date)
-    level, x_start, kicks = _perturbations(cfg, date, plan.x[0], n)
-    refs, d_fc, d_act = day_inputs(cfg, rec, date, plan.x, plan.u, level, 0, n)
-    lo, hi = np.array(cfg.bounds.x_hard_min), np.array(cfg.bounds.x_hard_max)
-
-    def kick(k: int, x: np.ndarray) -> np.ndarray:
-        return np.clip(x + kicks[k], lo, hi) if k in kicks else x
-
-    res = run_loop(cfg, nmpc_stage.plant(cfg), nmpc_stage.controller(cfg), refs, d_fc, d_act, x_start, n, kick=kick)
+    pert = perturbation(cfg, date, plan.x[0], n)
+    level, kicks = pert.level, pert.kicks
+    day = simulate_day(cfg, rec, date, plan.x, plan.u, controller(cfg), level, 0, n, x_start=pert.x_start, kicks=kicks)
+    res, refs = day.result, day.refs
     times = resolve_day(rec, date) + (np.arange(n) * cfg.nmpc.dt).astype("timedelta64[s]")
     cols = loop_table(res, refs, times)
     t_s = np.arange(n) * cfg.nmpc.dt
@@ -126,14 +110,15 @@ def label_day(cfg: Config, store_root: str, date_iso: str, key: str) -> dict[str
     metrics = {"date": date_iso, "rows": n, "failed_solves": int((~res.info["success"]).sum()),
                "uncertainty": level, "plan_status": plan.metrics["status"],
                "wall_s": time.perf_counter() - t_start}
-    payload = {"version": SHARD_VERSION, "date": date_iso, "seed": cfg.seed, "weather_digest": rec.digest}
+    payload = {"version": SHARD_VERSION, "date": date_iso, "seed": cfg.seed, "weather": rec.name,
+               "weather_key": weather_stage.key(ctx, rec, 300)}
     ctx.store.put(SHARD_STAGE, key, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
                   metrics=metrics)
     return {**metrics, "cached": False}
 
 
 def dataset_key(ctx: RunContext, shard_keys: list[str]) -> str:
-    return make_key(STAGE, VERSION, {"seed": ctx.config.seed}, {"shards": ",".join(shard_keys)})
+    return stage_key(STAGE, VERSION, ctx.config, READS, {}, {"shards": ",".join(shard_keys)})
 
 
 def check_args(jobs: int, backend: str = "loky", address: str | None = None) -> None:
@@ -207,7 +192,7 @@ def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | No
     cached = art is not None and not results
     if art is None:
         payload = {"version": VERSION, "weather": rec.name, "weather_source": cfg.weather.source,
-                   "weather_digest": rec.digest, "weather_key": weather_stage.key(ctx, rec, cfg.plan.dt),
+                   "weather_digest": rec.digest, "weather_key": weather_stage.key(ctx, rec, 300),
                    "start": cfg.dataset.start, "months": cfg.dataset.months}
         art = ctx.store.put(STAGE, dkey, payload, tables={"manifest.parquet": pa.Table.from_pandas(manifest, preserve_index=False)},
                             metrics={"days": len(todo_days), "rows": int(manifest["rows"].sum()),

@@ -3,22 +3,20 @@
 from __future__ import annotations
 
 import datetime as dt
-import functools
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from ghcli.closed_loop import day_inputs, loop_table, run_loop, timing_stats, tracking_rmse
+from ghcli.closed_loop import loop_table, timing_stats, tracking_rmse
 from ghcli.config import Config
 from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
 from ghcli.errors import GhcliError
 from ghcli.interrupt import interruptible
-from ghcli.nmpc import TrackingNmpc
-from ghcli.plant import Plant
-from ghcli.store import make_key
+from ghcli.simulate import controller, simulate_day
+from ghcli.keys import stage_key
 from ghcli.weather import resolve_day
 from stages import STAGE_VERSIONS
 from stages import plan as plan_stage
@@ -26,27 +24,8 @@ from stages import weather as weather_stage
 
 STAGE = "nmpc"
 VERSION = STAGE_VERSIONS[STAGE]
-SECTIONS = ("model", "bounds", "nmpc", "weather", "seed")
-
-
-def controller(cfg: Config) -> TrackingNmpc:
-    """One NMPC per process and model/bounds/nmpc settings."""
-    return _controller(cfg.model, cfg.bounds, cfg.nmpc)
-
-
-@functools.lru_cache(maxsize=2)
-def _controller(model, bounds, nmpc) -> TrackingNmpc:  # noqa: ANN001 - frozen config sections
-    return TrackingNmpc(Config(model=model, bounds=bounds, nmpc=nmpc))
-
-
-def plant(cfg: Config) -> Plant:
-    """One CVODES plant per process and model/step."""
-    return _plant(cfg.model, cfg.nmpc.dt)
-
-
-@functools.lru_cache(maxsize=2)
-def _plant(model, dt_s: float) -> Plant:  # noqa: ANN001
-    return Plant(model, dt_s)
+READS = ("model", "bounds", "nmpc", "weather.error_tau_s", "weather.error_T_floor", "seed", "dataset.steps_per_day")
+UPSTREAM = ("plan",)
 
 
 def parse_levels(text: str) -> list[float]:
@@ -77,6 +56,10 @@ def summarise(cfg: Config, x: np.ndarray, u: np.ndarray, x_ref: np.ndarray, info
     return m
 
 
+def key(ctx: RunContext, plan_key: str, date: dt.date, level: float) -> str:
+    return stage_key(STAGE, VERSION, ctx.config, READS, {"date": date.isoformat(), "level": level}, {"plan": plan_key})
+
+
 def run(ctx: RunContext, date: dt.date, level: float, plot: Path | None = None) -> StageResult:
     """Simulate the 1440-step closed loop of ``date`` at forecast-error ``level``."""
     cfg = ctx.config
@@ -84,13 +67,10 @@ def run(ctx: RunContext, date: dt.date, level: float, plot: Path | None = None) 
     resolve_day(rec, date)
     n = cfg.dataset.steps_per_day
     plan, _ = plan_stage.get(ctx, rec, date)
-    conf = {s: ctx.config.section(s) if s != "seed" else cfg.seed for s in SECTIONS} | {"level": level, "steps": n}
-    conf["weather"] = {k: v for k, v in conf["weather"].items() if k != "source"}  # the plan's key covers the record
-    k = make_key(STAGE, VERSION, conf, {"plan": plan.key})
+    k = key(ctx, plan.key, date, level)
     art = ctx.store.get(STAGE, k)
     cached = art is not None
     if art is None:
-        refs, d_fc, d_act = day_inputs(cfg, rec, date, plan.x, plan.u, level, 0, n)
         from rich.progress import Progress
 
         with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog, interruptible() as guard:
@@ -101,14 +81,16 @@ def run(ctx: RunContext, date: dt.date, level: float, plot: Path | None = None) 
                 guard.check()
                 prog.advance(task)
 
-            res = run_loop(cfg, plant(cfg), controller(cfg), refs, d_fc, d_act, plan.x[0], n, on_step=on_step)
+            day = simulate_day(cfg, rec, date, plan.x, plan.u, controller(cfg), level, 0, n, on_step=on_step)
+        res, refs = day.result, day.refs
         t0 = resolve_day(rec, date)
         times = t0 + (np.arange(n) * cfg.nmpc.dt).astype("timedelta64[s]")
         df = pd.DataFrame(loop_table(res, refs, times))
         m = summarise(cfg, res.x, res.u, refs.x_ref, res.info, "wall_ms")
         m.update(timing_stats(res.info["solver_ms"], "solver_ms"))
         m.update({"date": date.isoformat(), "uncertainty": level, "fallbacks": int(res.info["fallback"].sum())})
-        payload = {"version": VERSION, "date": date.isoformat(), "level": level, "seed": cfg.seed}
+        payload = {"version": VERSION, "date": date.isoformat(), "level": level, "seed": cfg.seed,
+                   "weather": rec.name, "weather_key": weather_stage.key(ctx, rec, 300)}
         art = ctx.store.put(STAGE, k, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
                             metrics=m)
     artifacts = [str(art.file("data.parquet"))]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,15 +16,17 @@ from ghcli.economics import score
 from ghcli.errors import GhcliError
 from ghcli.interrupt import interruptible
 from ghcli.model import DIST_NAMES, INPUT_NAMES, STATE_NAMES
-from ghcli.ocp import DayPlanner
-from ghcli.store import Artifact, make_key
+from ghcli.simulate import planner
+from ghcli.keys import stage_key
+from ghcli.store import Artifact
 from ghcli.weather import WeatherRecord, day_weather, resolve_day
 from stages import STAGE_VERSIONS
 from stages import weather as weather_stage
 
 STAGE = "plan"
 VERSION = STAGE_VERSIONS[STAGE]
-SECTIONS = ("model", "economics", "bounds", "plan")
+READS = ("model", "economics", "bounds", "plan")
+UPSTREAM = ("weather",)
 ABORTED = ("NonIpopt_Exception_Thrown", "User_Requested_Stop", "Internal_Error", "Insufficient_Memory",
            "Unrecoverable_Exception")  # the solve did not finish: such a plan is never stored
 
@@ -39,16 +40,6 @@ class Plan:
     u: np.ndarray
     d: np.ndarray
     metrics: dict
-
-
-def planner(cfg: Config) -> DayPlanner:
-    """One planner per process and model/economics/bounds/plan settings (building costs seconds)."""
-    return _planner(cfg.model, cfg.economics, cfg.bounds, cfg.plan)
-
-
-@functools.lru_cache(maxsize=2)
-def _planner(model, economics, bounds, plan) -> DayPlanner:  # noqa: ANN001 - frozen config sections
-    return DayPlanner(Config(model=model, economics=economics, bounds=bounds, plan=plan))
 
 
 def parse_x0(text: str | None) -> list[float] | None:
@@ -65,8 +56,8 @@ def parse_x0(text: str | None) -> list[float] | None:
 
 
 def key(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...]) -> str:
-    conf = {s: ctx.config.section(s) for s in SECTIONS} | {"date": date.isoformat(), "x0": list(x0)}
-    return make_key(STAGE, VERSION, conf, {"weather": weather_stage.key(ctx, rec, ctx.config.plan.dt)})
+    return stage_key(STAGE, VERSION, ctx.config, READS, {"date": date.isoformat(), "x0": list(x0)},
+                     {"weather": weather_stage.key(ctx, rec, ctx.config.plan.dt)})
 
 
 def _from_artifact(art: Artifact) -> Plan:
@@ -104,7 +95,7 @@ def get(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...
     if sol.status in ABORTED or not np.all(np.isfinite(sol.x)):
         return Plan(k, sol.x, sol.u, d, metrics), False  # used, but never cached
     payload = {"version": VERSION, "date": date.isoformat(), "x0": list(x0), "weather": rec.name,
-               "weather_digest": rec.digest}
+               "weather_key": weather_stage.key(ctx, rec, 300)}
     art = ctx.store.put(STAGE, k, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
                         metrics=metrics)
     return _from_artifact(art), False

@@ -22,12 +22,15 @@ from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
 from ghcli.model import INPUT_NAMES
 from ghcli.policy import PolicyNet, PolicyWeights, param_count
-from ghcli.store import Artifact, make_key
+from ghcli.keys import stage_key
+from ghcli.store import Artifact
 from stages import STAGE_VERSIONS
 from stages import generate as generate_stage
 
 STAGE = "train"
 VERSION = STAGE_VERSIONS[STAGE]
+READS = ("train", "seed")  # DAgger's plans and NMPC labels read what the dataset's shards read
+UPSTREAM = ("generate",)
 POLICY_FILE = "policy.safetensors"
 
 
@@ -129,8 +132,7 @@ def _search_space(tc: TrainConfig, rng: np.random.Generator) -> tuple[tuple[int,
 
 
 def key(ctx: RunContext, dataset_key: str, search: int) -> str:
-    conf = {"train": ctx.config.section("train"), "seed": ctx.config.seed, "search": search}
-    return make_key(STAGE, VERSION, conf, {"dataset": dataset_key})
+    return stage_key(STAGE, VERSION, ctx.config, READS, {"search": search}, {"dataset": dataset_key})
 
 
 def get(ctx: RunContext, dataset_key: str, search: int = 0) -> tuple[Artifact, bool]:
@@ -214,7 +216,10 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
                "test_days": sorted(test_d)}
     tables = {"history.parquet": pa.Table.from_pandas(pd.DataFrame(hist), preserve_index=False),
               "search.parquet": pa.Table.from_pandas(pd.DataFrame(results), preserve_index=False)}
-    payload = {"version": VERSION, "dataset": dataset_key, "seed": cfg.seed}
+    ds = ctx.store.get(generate_stage.STAGE, dataset_key)
+    ds_payload = ds.meta["payload"] if ds is not None else {}
+    payload = {"version": VERSION, "dataset": dataset_key, "seed": cfg.seed, "weather": ds_payload.get("weather"),
+               "weather_key": ds_payload.get("weather_key")}
     return ctx.store.put(STAGE, k, payload, tables=tables, files={POLICY_FILE: blob}, metrics=metrics)
 
 
@@ -253,13 +258,13 @@ def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: in
 
     from joblib import Parallel, delayed
 
-    from ghcli.dagger import relabel_day
+    from stages.dagger import relabel_day
 
     cfg = dataset_weather(ctx, dataset_key)
     task = prog.add_task(f"DAgger round {round_ + 1}: network drives, NMPC labels", total=len(days))
     frames = []
     par = Parallel(n_jobs=min(len(days), os.cpu_count() or 1), return_as="generator")
-    for df in par(delayed(relabel_day)(cfg, cfg.weather.source, str(ctx.store.root.resolve()), d, weights, round_)
+    for df in par(delayed(relabel_day)(cfg, str(ctx.store.root.resolve()), d, weights, round_)
                   for d in days):
         frames.append(df)
         prog.advance(task)

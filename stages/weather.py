@@ -6,12 +6,14 @@ import pyarrow as pa
 
 from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
-from ghcli.store import make_key
+from ghcli.keys import stage_key
 from ghcli.weather import WeatherRecord, load_weather, table
 from stages import STAGE_VERSIONS
 
 STAGE = "weather"
 VERSION = STAGE_VERSIONS[STAGE]
+READS = ("weather.source", "weather.co2_out_ppm", "weather.max_gap_s")  # source through the content digest
+UPSTREAM: tuple[str, ...] = ()
 
 
 def record(ctx: RunContext) -> WeatherRecord:
@@ -21,9 +23,13 @@ def record(ctx: RunContext) -> WeatherRecord:
 
 
 def key(ctx: RunContext, rec: WeatherRecord, step: float) -> str:
-    """Covers the record's content digest (which already holds any filled-in outdoor CO2) and the step."""
-    conf = {"digest": rec.digest, "step": step, "typical_year": rec.typical_year}
-    return make_key(STAGE, VERSION, conf, {})
+    """Covers the record's content digest (not its path), how it was read and the step.
+
+    ``weather.co2_out_ppm`` enters only for a record without measured CO2 (where it fills C_out).
+    """
+    reads = tuple(r for r in READS if r != "weather.source" and (r != "weather.co2_out_ppm" or not rec.co2_measured))
+    return stage_key(STAGE, VERSION, ctx.config, reads,
+                     {"digest": rec.digest, "step": step, "typical_year": rec.typical_year})
 
 
 def run(ctx: RunContext, step: int = 300) -> StageResult:

@@ -18,6 +18,8 @@ SMALL_TOML = """
 steps_per_day = 60
 months = 0.1
 start = "07-10"
+kick_every_s = 1800  # one kick inside the 60-step days, so the kick labelling runs
+warmup_s = 600
 
 [train]
 max_epochs = 40
@@ -77,7 +79,7 @@ def runner() -> CliRunner:
 
 
 def invoke_json(runner: CliRunner, args: list[str]) -> dict:
-    from ghcli.cli import app
+    from stages.cli import app
 
     res = runner.invoke(app, [*args, "--json"])
     assert res.exit_code == 0, res.output

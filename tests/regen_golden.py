@@ -8,12 +8,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ghcli.closed_loop import day_inputs, run_loop
 from ghcli.config import Config
 from ghcli.nmpc import TrackingNmpc
-from ghcli.plant import Plant
 from ghcli.weather import load_weather
-from stages.plan import planner
+from ghcli.simulate import planner, simulate_day
 
 GOLDEN = Path(__file__).parent / "data" / "nmpc_golden.parquet"
 DATE = dt.date(2001, 7, 15)
@@ -29,8 +27,7 @@ def golden_loop(cfg: Config | None = None) -> pd.DataFrame:
 
     _, d = day_weather(rec, DATE, cfg.plan.dt, cfg.plan.n_steps)
     sol = planner(cfg).solve(np.asarray(cfg.plan.x0, float), d)
-    refs, d_fc, d_act = day_inputs(cfg, rec, DATE, sol.x, sol.u, LEVEL, 0, STEPS)
-    res = run_loop(cfg, Plant(cfg.model, cfg.nmpc.dt), TrackingNmpc(cfg), refs, d_fc, d_act, sol.x[0], STEPS)
+    res = simulate_day(cfg, rec, DATE, sol.x, sol.u, TrackingNmpc(cfg), LEVEL, 0, STEPS).result
     df = pd.DataFrame(res.x[1:], columns=["T", "C", "RH", "B"])
     df[["u_V", "u_C", "u_Qh", "u_Qc"]] = res.u
     df["iterations"] = res.info["iterations"]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ghcli.cli import app
+from stages.cli import app
 
 
 def test_help_lists_every_stage(runner):

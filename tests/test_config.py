@@ -11,7 +11,7 @@ from ghcli.errors import GhcliError
 
 
 def test_override_and_show(runner, tmp_path):
-    from ghcli.cli import app
+    from stages.cli import app
 
     p = tmp_path / "c.toml"
     p.write_text('seed = 7\n[economics]\np_E = 0.3\n[bounds]\nx_soft_min = [17, 450, 55]\n[nmpc]\nsolver = "ipopt"\n')
@@ -35,7 +35,7 @@ def test_override_and_show(runner, tmp_path):
     ("seed = [", "not valid TOML"),
 ])
 def test_bad_config(tmp_path, runner, text, words):
-    from ghcli.cli import app
+    from stages.cli import app
 
     p = tmp_path / "bad.toml"
     p.write_text(text)

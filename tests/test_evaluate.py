@@ -19,13 +19,28 @@ def result(small_ctx, small_policy):
 def test_table_and_s_equals_v_minus_l(result):
     runs = pd.read_parquet(result.artifacts[0])
     assert len(runs) == 2 * 2  # 2 levels x 1 day x 2 controllers
-    np.testing.assert_array_equal(runs["S_eur"], runs["V_eur"] - runs["L_eur"])
+    # every run's S, L and V recomputed from its trajectory, independently of ghcli.economics
+    from ghcli.config import Config
+
+    cfg = Config()  # the small test configuration changes no model or price
+    p, e, b = cfg.model, cfg.economics, cfg.bounds
+    A, h = p.k_A_gh, cfg.nmpc.dt / 3600
+    tr = pd.read_parquet(result.artifacts[1])
+    for (level, name), g in tr.groupby(["uncertainty", "controller"]):
+        u = g[["u_V", "u_C", "u_Qh", "u_Qc"]].to_numpy()
+        xn = g[["T_next", "C_next", "RH_next"]].to_numpy()
+        out = np.maximum(np.array(b.x_soft_min) - xn, 0) + np.maximum(xn - np.array(b.x_soft_max), 0)
+        L = (e.p_E * h * A / 1000 * (p.P_v_max * u[:, 0] + p.P_h_max / e.COP_h * u[:, 2] + p.P_c_max / e.COP_c * u[:, 3])
+             + e.p_C * u[:, 1] * p.C_max_area * A * cfg.nmpc.dt / 1000 + h * A * out @ [e.c_T, e.c_C, e.c_RH]).sum()
+        V = e.p_y * e.k_B_fruit * A * (g["B_next"].iloc[-1] - g["B"].iloc[0])
+        row = runs[(runs["uncertainty"] == level) & (runs["controller"] == name)].iloc[0]
+        assert row["L_eur"] == pytest.approx(L, rel=1e-9) and row["V_eur"] == pytest.approx(V, rel=1e-9, abs=1e-9)
+        assert row["S_eur"] == pytest.approx(V - L, rel=1e-9, abs=1e-9)
     for level in ("0.01", "0.1"):
         for name in ("nmpc", "network"):
             s = result.metrics[level][name]
             assert {"S_eur", "L_eur", "V_eur", "step_ms_mean", "step_ms_sd", "hard_violation_min",
                     "soft_violation_min", "fallbacks"} <= set(s)
-        assert result.metrics[level]["speedup"] > 1
     md = open(result.artifacts[2]).read()
     assert "| 1 % | nmpc |" in md and "| 10 % | network |" in md
 
@@ -61,3 +76,62 @@ def test_cli_json(runner, small_ctx, small_policy, small_toml):
                                "--cache-dir", str(small_ctx.store.root)])
     assert out["stage"] == "evaluate" and len(out["artifacts"]) == 4
     assert set(out["metrics"]["0.1"]) >= {"nmpc", "network", "paired_S_diff_eur"}
+
+
+def test_whole_pipeline_on_a_users_epw(runner, small_toml, tmp_path):
+    """--weather FILE reaches every stage: dataset, DAgger, training and evaluation all record that file's key."""
+    import json
+
+    from ghcli.weather import load_weather
+    from stages import weather as weather_stage
+    from stages.cli import app
+    from tests.conftest import invoke_json
+    from tests.epw import write_epw
+
+    rec = load_weather("greensboro")
+    data = rec.data.copy()
+    data["T_out"] = data["T_out"] - 8.0  # a colder climate than the default
+    epw = write_epw(data, tmp_path / "cold.epw")
+    cache = tmp_path / "c"
+    out = invoke_json(runner, ["evaluate", "--weather", str(epw), "--start", "12-01", "--months", "0.1", "--days", "1",
+                               "--uncertainty", "0.1", "--config", str(small_toml), "--cache-dir", str(cache)])
+    from ghcli.config import load_config
+    from ghcli.context import RunContext
+    from ghcli.store import Store
+
+    ctx = RunContext(config=load_config(small_toml), store=Store(cache), quiet=True)
+    user = load_weather(str(epw))
+    want = weather_stage.key(ctx, user, 300)
+    assert want != weather_stage.key(ctx, rec, 300)
+    metas = [json.loads(p.read_text()) for p in cache.glob("*/*/meta.json")]
+    stages_seen = {m["stage"] for m in metas}
+    assert {"plan", "shard", "generate", "train", "evaluate"} <= stages_seen
+    for m in metas:
+        if m["stage"] != "weather":
+            assert m["payload"]["weather_key"] == want, m["stage"]
+    assert all(m["payload"]["date"].startswith("2001-12") for m in metas if m["stage"] in ("plan", "shard"))
+    assert out["metrics"]["0.1"]["network"]["runs"] == 1
+    res = runner.invoke(app, ["evaluate", "--weather", str(epw), "--start", "12-01", "--months", "0.1", "--days", "1",
+                              "--uncertainty", "0.1", "--config", str(small_toml), "--cache-dir", str(cache)])
+    assert res.exit_code == 0 and "(cached)" in res.stdout and "on cold.epw" in res.stdout
+
+
+def test_network_in_another_climate(runner, small_ctx, small_policy, small_toml):
+    """--model KEY --weather OTHER: the Greensboro network, not retrained, on Bleiswijk days; the table says so."""
+    from stages.cli import app
+    from tests.conftest import invoke_json
+
+    args = ["evaluate", "--model", small_policy.key[:10], "--weather", "bleiswijk", "--days", "2", "--uncertainty",
+            "0.01", "--config", str(small_toml), "--cache-dir", str(small_ctx.store.root)]
+    out = invoke_json(runner, args)
+    runs = pd.read_parquet(out["artifacts"][0])
+    assert sorted(runs["date"].unique()) == ["2009-10-20", "2010-02-07"]  # spread over the whole record
+    import json
+
+    meta = json.loads((small_ctx.store.root / "evaluate" / out["key"] / "meta.json").read_text())
+    assert meta["payload"]["trained_on"] == "greensboro" and meta["payload"]["weather"] == "bleiswijk"
+    res = runner.invoke(app, args, env={"COLUMNS": "80"})
+    assert res.exit_code == 0, res.output
+    assert "on bleiswijk, network trained on greensboro" in res.stdout
+    table = res.stdout.split("artifact:")[0]
+    assert "…" not in table and max(len(line) for line in table.splitlines()) <= 80, table

@@ -28,7 +28,15 @@ def test_dataset_contents(small_ctx, small_dataset):
     df = generate.load_rows(small_ctx.store, small_dataset)
     assert list(df.columns[2:18]) == list(W_NAMES)
     assert len(df) == 3 * 60 and df["day"].nunique() == 3
-    assert set(df["origin"]) <= {"warmup", "kick", "nominal"}
+    assert set(df["origin"]) == {"warmup", "nominal", "kick"}  # 60 steps: 10 min warm-up, a kick at step 30
+    kicked = df[df["time"].dt.minute == 30]  # step 30 of each day: the plant state was moved before the solve
+    before = df[df["time"].dt.minute == 29]
+    jump = np.abs(kicked[["T", "C", "RH"]].to_numpy() - before[["T_next", "C_next", "RH_next"]].to_numpy())
+    assert np.all(jump.max(axis=1) > 1e-3)
+    assert (df.groupby("day")["origin"].apply(lambda o: (o == "kick").sum()) == 30).all()
+    steady = df[(df["time"].dt.minute != 30) & (df["time"].dt.minute > 0)]
+    prev = df.shift(1)[(df["time"].dt.minute != 30) & (df["time"].dt.minute > 0)]
+    np.testing.assert_allclose(steady[["T", "C", "RH"]].to_numpy(), prev[["T_next", "C_next", "RH_next"]].to_numpy())
     assert {"u_V", "u_C", "u_Qh", "u_Qc", "success", "status", "iterations", "solver_ms", "wall_ms", "uncertainty",
             "seed"} <= set(df.columns)
     assert set(df["uncertainty"]) <= set(small_ctx.config.dataset.uncertainty_levels)
@@ -40,7 +48,7 @@ def test_dataset_contents(small_ctx, small_dataset):
 
 
 def _cli(cache: Path, toml: Path) -> list[str]:
-    return [sys.executable, "-m", "ghcli.cli", "generate", "--jobs", "1", "--config", str(toml),
+    return [sys.executable, "-m", "stages.cli", "generate", "--jobs", "1", "--config", str(toml),
             "--cache-dir", str(cache), "--json"]
 
 
@@ -50,11 +58,11 @@ def test_killed_run_resumes_to_identical_dataset(tmp_path, small_toml, small_ctx
                             start_new_session=True)
     deadline = time.time() + 240
     shards = cache / "shard"
-    while time.time() < deadline and not (shards.exists() and list(shards.glob("*/meta.json"))):
+    while time.time() < deadline and not (shards.exists() and list(shards.glob("[0-9a-f]*/meta.json"))):
         time.sleep(0.1)
     os.killpg(proc.pid, signal.SIGKILL)  # a real kill, mid-run
     proc.wait()
-    done = len(list((cache / "shard").glob("*/meta.json")))
+    done = len(list((cache / "shard").glob("[0-9a-f]*/meta.json")))  # not a writer's temporary
     assert 1 <= done < 3, done
     out = subprocess.run(_cli(cache, small_toml), capture_output=True, text=True, check=True)
     import json
@@ -94,7 +102,7 @@ def test_dask_cluster_on_loopback(tmp_path, small_ctx, small_dataset):
 
 
 def test_bad_generate_arguments(runner, tmp_path):
-    from ghcli.cli import app
+    from stages.cli import app
 
     for args, words in ((["--jobs", "0"], "--jobs"), (["--months", "-1"], "--months"),
                         (["--backend", "dask"], "--address"), (["--weather", "bleiswijk", "--start", "2011-01-01"],

@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ghcli.cli import app
+from stages.cli import app
 from ghcli.store import Store
 
 # ---------------------------------------------------------------- helpers
@@ -242,7 +242,7 @@ def test_gc_refuses_an_ordinary_folder(runner, tmp_path):
 def test_gc_in_the_current_folder_refuses(tmp_path):
     tree = _source_tree(tmp_path / "cwd")
     before = snapshot(tree)
-    res = subprocess.run([sys.executable, "-m", "ghcli.cli", "cache", "gc", "--cache-dir", "."], cwd=tree,
+    res = subprocess.run([sys.executable, "-m", "stages.cli", "cache", "gc", "--cache-dir", "."], cwd=tree,
                          capture_output=True, text=True)
     assert res.returncode == 2 and "is not a ghcli store" in res.stderr and "Traceback" not in res.stderr
     assert snapshot(tree) == before
@@ -546,7 +546,7 @@ def test_tampered_weights_are_reported_kept_and_retrained(small_ctx, small_polic
 
 
 def _interrupt_when(args: list[str], marker: str, cache: Path, delay: float) -> subprocess.CompletedProcess:
-    proc = subprocess.Popen([sys.executable, "-m", "ghcli.cli", *args, "--cache-dir", str(cache)],
+    proc = subprocess.Popen([sys.executable, "-m", "stages.cli", *args, "--cache-dir", str(cache)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen = []
     deadline = time.time() + 240
@@ -571,7 +571,7 @@ def test_ctrl_c_during_a_plan_stores_nothing(tmp_path):
 
 def test_ctrl_c_during_the_nmpc_loop_exits_130(tmp_path):
     cache = tmp_path / "c"
-    subprocess.run([sys.executable, "-m", "ghcli.cli", "plan", "--date", "2001-07-15", "--cache-dir", str(cache)],
+    subprocess.run([sys.executable, "-m", "stages.cli", "plan", "--date", "2001-07-15", "--cache-dir", str(cache)],
                    check=True, capture_output=True)
     res = _interrupt_when(["nmpc", "--date", "2001-07-15", "--uncertainty", "0.1"], "closed loop of", cache, 1.0)
     assert res.returncode == 130, res.stderr

@@ -14,7 +14,7 @@ from ghcli.config import Config
 from ghcli.nmpc import TrackingNmpc
 from ghcli.plant import Plant
 from ghcli.weather import load_weather
-from stages.plan import planner
+from ghcli.simulate import planner
 from tests.regen_golden import DATE, GOLDEN, golden_loop
 
 

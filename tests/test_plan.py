@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import datetime as dt
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ghcli.config import Config
 from ghcli.economics import score
-from stages.plan import planner
+from ghcli.simulate import planner
 from tests.conftest import invoke_json
 
 CFG = Config()
@@ -69,8 +70,25 @@ def test_s_equals_v_minus_l_and_cache(runner, tmp_path):
     cache = str(tmp_path / "c")
     out = invoke_json(runner, ["plan", "--date", "2001-04-20", "--cache-dir", cache])
     m = out["metrics"]
-    assert m["S_eur"] == m["V_eur"] - m["L_eur"]
-    assert m["L_eur"] == pytest.approx(sum(m[k] for k in ("L_vent", "L_co2", "L_heat", "L_cool", "L_penalty")), rel=1e-12)
+    # S, L and V recomputed here from the stored plan, independently of ghcli.economics
+    import json
+
+    import pandas as pd
+
+    df = pd.read_parquet(out["artifacts"][0])
+    x_end = json.loads((Path(out["artifacts"][0]).parent / "meta.json").read_text())["metrics"]["x_end"]
+    p, e, b = CFG.model, CFG.economics, CFG.bounds
+    A, h = p.k_A_gh, CFG.plan.dt / 3600
+    u = df[["u_V_ref", "u_C_ref", "u_Qh_ref", "u_Qc_ref"]].to_numpy()
+    power_kw = A / 1000 * (p.P_v_max * u[:, 0] + p.P_h_max / e.COP_h * u[:, 2] + p.P_c_max / e.COP_c * u[:, 3])
+    co2_kg = u[:, 1] * p.C_max_area * A * CFG.plan.dt / 1000
+    x_next = np.vstack([df[["T_ref", "C_ref", "RH_ref"]].to_numpy()[1:], [x_end[:3]]])  # penalty of step k on x_k+1
+    outside = np.maximum(np.array(b.x_soft_min) - x_next, 0) + np.maximum(x_next - np.array(b.x_soft_max), 0)
+    L = (e.p_E * power_kw * h).sum() + (e.p_C * co2_kg).sum() + (h * A * outside @ [e.c_T, e.c_C, e.c_RH]).sum()
+    V = e.p_y * e.k_B_fruit * A * p.k_A_s_frac * (x_end[3] - df["B_ref"].iloc[0])
+    assert m["L_eur"] == pytest.approx(L, rel=1e-9) and m["V_eur"] == pytest.approx(V, rel=1e-9)
+    assert m["S_eur"] == pytest.approx(V - L, rel=1e-9, abs=1e-9)
+    assert m["co2_kg"] == pytest.approx(co2_kg.sum(), rel=1e-9)
     assert m["steps"] == 288 and m["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     assert m["hard_violation_min"] == 0 and m["B_end"] > m["B_start"]
     assert {"solve_s", "status", "L_eur", "V_eur", "S_eur", "soft_violation_min", "hard_violation_min"} <= set(m)
@@ -99,7 +117,7 @@ def test_score_matches_planner_objective(solve):
 
 
 def test_plot(runner, tmp_path):
-    from ghcli.cli import app
+    from stages.cli import app
 
     png = tmp_path / "plan.png"
     res = runner.invoke(app, ["plan", "--date", "2001-04-20", "--plot", str(png), "--cache-dir", str(tmp_path)])

@@ -18,9 +18,9 @@ def test_pinned_key_for_fixed_config():
     rec = weather_stage.record(ctx)
     assert rec.digest == "9754905cb1eebe3be187fe640680fc297629625f117f64f60dc3b9ecd9d6467a"
     # weather keys cover the content digest (with any filled-in outdoor CO2), the step and the kind of record;
-    # this value changed when co2_out_ppm / max_gap_s left the key (they act through the digest)
+    # (this value changed when keys came to be built from each stage's declared READS)
     assert weather_stage.key(ctx, rec, 300.0) == weather_stage.key(ctx, rec, 300.0)
-    assert weather_stage.key(ctx, rec, 300.0) == "39e092c49163fb54b59c3abe9d034510250096b39c3750d9599c52e1139bee5b"
+    assert weather_stage.key(ctx, rec, 300.0) == "37e3a7bc0cd35a512843077ce4c113cc5f8b0e55b5654bd1a3bed39fee2ac741"
 
 
 def test_key_ignores_order_and_sees_every_change():
@@ -76,7 +76,7 @@ def test_atomic_put_leaves_nothing_on_failure(store):
 
 
 def test_cache_ls_verify_gc(runner, tmp_path):
-    from ghcli.cli import app
+    from stages.cli import app
 
     cache = tmp_path / "c"
     out = invoke_json(runner, ["weather", "--weather", "bleiswijk", "--step", "3600", "--cache-dir", str(cache)])

@@ -117,7 +117,7 @@ def test_train_metrics_and_split(small_policy):
 
 
 def test_export_cli(runner, small_ctx, small_policy, small_toml, tmp_path):
-    from ghcli.cli import app
+    from stages.cli import app
 
     for fmt, names in (("onnx", {"ghcli_policy.onnx"}), ("c", {"ghcli_policy.c", "ghcli_policy.h"})):
         res = runner.invoke(app, ["export", "--format", fmt, "--out", str(tmp_path / fmt), "--model", small_policy.key,

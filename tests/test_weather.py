@@ -109,7 +109,7 @@ def _bad_csv(tmp_path, kind):
 @pytest.mark.parametrize(("kind", "words"), [("missing", "missing column"), ("nan", "T_out is missing"),
                                               ("range", "outside the physical range"), ("gap", "gap of")])
 def test_bad_weather_is_one_line_exit_2(runner, tmp_path, kind, words):
-    from ghcli.cli import app
+    from stages.cli import app
 
     cache = tmp_path / "cache"
     res = runner.invoke(app, ["weather", "--weather", str(_bad_csv(tmp_path, kind)), "--cache-dir", str(cache)])
@@ -120,7 +120,7 @@ def test_bad_weather_is_one_line_exit_2(runner, tmp_path, kind, words):
 
 
 def test_unknown_file_and_date_outside_record(runner, tmp_path):
-    from ghcli.cli import app
+    from stages.cli import app
 
     res = runner.invoke(app, ["weather", "--weather", str(tmp_path / "nope.epw"), "--cache-dir", str(tmp_path)])
     assert res.exit_code == 2 and "no bundled record or file" in res.stderr

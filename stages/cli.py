@@ -1,4 +1,5 @@
-"""The ``ghcli`` command line: one thin command per pipeline stage.
+"""The ``ghcli`` command line: one thin command per pipeline stage (it lives beside the stages, so the
+library ``ghcli/`` never imports them).
 
 Every stage command accepts ``--config`` (TOML overrides), ``--cache-dir`` (or the
 GHCLI_CACHE_DIR environment variable) and ``--json`` (one JSON object on stdout, nothing
@@ -120,8 +121,8 @@ def _emit(result: StageResult, as_json: bool, title: str, keys: list[str] | None
         return
     out = Console()
     table = Table(title=f"{title}  {result.stage}/{result.key[:12]}{' (cached)' if result.cached else ''}")
-    table.add_column("metric")
-    table.add_column("value", justify="right")
+    table.add_column("metric", overflow="fold")
+    table.add_column("value", justify="right", overflow="fold")
     for k in keys or list(result.metrics):
         if k in result.metrics:
             v = result.metrics[k]
@@ -373,10 +374,11 @@ def export(
 @app.command()
 def evaluate(
     uncertainty: UncOpt = "0.1",
-    days: Annotated[int | None, typer.Option("--days", help="Held-out test days to evaluate, 1 to 366 [default: config evaluate.days = 10].")] = None,
+    days: Annotated[int | None, typer.Option("--days", help="Days to evaluate, 1 to 366 [default: config evaluate.days = 10].")] = None,
     date: Annotated[str | None, typer.Option("--date", help="Evaluate this one day instead (YYYY-MM-DD).")] = None,
     seeds: Annotated[int | None, typer.Option("--seeds", help="Noise draws per day, 1 to 1000 [default: config evaluate.seeds].")] = None,
     safety: Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC [default: on].")] = None,
+    model: Annotated[str | None, typer.Option("--model", help="A trained network (train key or unique prefix) to evaluate as it is, e.g. in another climate with --weather; days are spread over the record (or --start/--months).")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
     jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes if the dataset must be generated [default: all cores].")] = None,
     months: MonthsOpt = None, start: StartOpt = None,
@@ -385,9 +387,10 @@ def evaluate(
 ) -> None:
     """Compare NMPC and the network in closed loop (the paper's Tables I and II).
 
-    Finds or computes plan, dataset and network through the store. Reports per level and controller
-    S, L, V [EUR], violation minutes, tracking RMSE, time per control step [ms], fallbacks, clipped outputs,
-    with 95 % confidence intervals and the paired difference network - NMPC.
+    Finds or computes plan, dataset and network through the store (on --weather, the whole pipeline
+    runs on that climate). Reports per level and controller S, L, V [EUR], minutes outside the
+    soft/hard bounds, time per control step [ms] and fallbacks, with 95 % confidence intervals and
+    the paired difference network - NMPC; --json has every figure.
     """
     from stages import evaluate as stage
     from stages.nmpc import parse_levels
@@ -400,17 +403,33 @@ def evaluate(
                        dataset__months=("--months", months), dataset__start=("--start", start),
                        evaluate__days=("--days", days), evaluate__seeds=("--seeds", seeds),
                        evaluate__safety=("--safety", safety))
-        return stage.run(ctx, levels, date, plot, jobs)
+        return stage.run(ctx, levels, date, plot, jobs, model=model, window=start is not None or months is not None)
 
     res = _guard(go)
     if as_json:
         _emit(res, True, "evaluate")
         return
+    Console().print(evaluate_table(res), markup=False)
+    for a in res.artifacts:
+        click.echo(f"artifact: {a}")
+
+
+def evaluate_table(res: StageResult) -> Table:
+    """The evaluation as a table that fits an 80-column terminal (units in the caption)."""
+    from rich import box
+
     from stages.evaluate import CONTROLLERS
 
-    t = Table(title=f"NMPC vs network  evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}",
-              caption="S, L, V [EUR]; minutes outside soft/hard bounds; time per step [us]")
-    for col in ("unc.", "ctrl", "S ± CI95", "L", "V", "soft", "hard", "step", "fallb.", "clip"):
+    about = res.tables.get("about", {})
+    where = f"on {about.get('weather')}"
+    if about.get("trained_on") and about.get("trained_on") != about.get("weather"):
+        where += f", network trained on {about.get('trained_on')}"
+    n_days = len(about.get("dates") or [])
+    t = Table(title=f"NMPC vs network {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
+                    f"evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}", box=box.SIMPLE_HEAD,
+              caption="S = V - L, L, V [EUR/day, mean ± 95 % CI]; soft, hard: minutes/day outside the bounds; "
+                      "step: time per control step [ms]; fb: fallbacks/day", caption_justify="left")
+    for col in ("unc.", "ctrl", "S ± CI", "L", "V", "soft", "hard", "step", "fb"):
         t.add_column(col, justify="right", no_wrap=True)
     for level, entry in res.metrics.items():
         if not isinstance(entry, dict):
@@ -420,12 +439,10 @@ def evaluate(
             t.add_row(f"{float(level) * 100:g}%", "NMPC" if name == "nmpc" else "net",
                       f"{s['S_eur']:.1f}±{s['S_eur_ci95']:.1f}", f"{s['L_eur']:.1f}", f"{s['V_eur']:.1f}",
                       f"{s['soft_violation_min']:.0f}", f"{s['hard_violation_min']:.1f}",
-                      f"{s['step_ms_mean'] * 1e3:.2f}", f"{s['fallbacks']:.1f}", f"{s['clipped_steps']:.0f}")
+                      f"{s['step_ms_mean']:.3g}", f"{s['fallbacks']:.1f}")
         t.add_row("", "net-NMPC", f"{entry['paired_S_diff_eur']:.1f}±{entry['paired_S_diff_ci95']:.1f}",
-                  "", "", "", "", f"{entry['speedup']:.0f}x", "", "", end_section=True)
-    Console().print(t, markup=False)
-    for a in res.artifacts:
-        click.echo(f"artifact: {a}")
+                  "", "", "", "", f"/{entry['speedup']:.0f}", "", end_section=True)
+    return t
 
 
 @app.command()

@@ -1,0 +1,112 @@
+"""One simulated day: plan -> perturbation -> day inputs -> closed loop, and the per-process solvers.
+
+Every place that runs a day of the closed loop (the ``nmpc``, ``generate``, ``train`` (DAgger)
+and ``evaluate`` stages, ``ghcli bench`` and the golden-file script) calls ``simulate_day``, so
+the information pattern, the forecast-error draw and the perturbations are the same everywhere.
+Building a planner or an NMPC costs seconds, so each process keeps one per configuration.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ghcli.closed_loop import Controller, LoopResult, References, day_inputs, run_loop
+from ghcli.config import Config
+from ghcli.nmpc import TrackingNmpc
+from ghcli.ocp import DayPlanner
+from ghcli.plant import Plant
+from ghcli.weather import WeatherRecord, load_weather
+
+
+def planner(cfg: Config) -> DayPlanner:
+    """The day planner for the model/economics/bounds/plan settings, built once per process."""
+    return _planner(cfg.model, cfg.economics, cfg.bounds, cfg.plan)
+
+
+@functools.lru_cache(maxsize=2)
+def _planner(model, economics, bounds, plan) -> DayPlanner:  # noqa: ANN001 - frozen config sections
+    return DayPlanner(Config(model=model, economics=economics, bounds=bounds, plan=plan))
+
+
+def controller(cfg: Config) -> TrackingNmpc:
+    """The tracking NMPC for the model/bounds/nmpc settings, built once per process."""
+    return _controller(cfg.model, cfg.bounds, cfg.nmpc)
+
+
+@functools.lru_cache(maxsize=2)
+def _controller(model, bounds, nmpc) -> TrackingNmpc:  # noqa: ANN001
+    return TrackingNmpc(Config(model=model, bounds=bounds, nmpc=nmpc))
+
+
+def plant(cfg: Config) -> Plant:
+    """The CVODES plant over one control step, built once per process."""
+    return _plant(cfg.model, cfg.nmpc.dt)
+
+
+@functools.lru_cache(maxsize=2)
+def _plant(model, dt_s: float) -> Plant:  # noqa: ANN001
+    return Plant(model, dt_s)
+
+
+@functools.lru_cache(maxsize=4)
+def record(source: str, co2_ppm: float, max_gap_s: float) -> WeatherRecord:
+    """A weather record, read once per process (workers label many days of one record)."""
+    return load_weather(source, co2_ppm, max_gap_s)
+
+
+@dataclass
+class Perturbation:
+    """A labelled day's variations: forecast-error level [-], start state x0 (4,), kicks {step: dx (4,)}."""
+
+    level: float
+    x_start: np.ndarray
+    kicks: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+def perturbation(cfg: Config, date: dt.date, x0: np.ndarray, n: int) -> Perturbation:
+    """The seeded variations of a dataset day (depend only on the root seed and the date)."""
+    ds, b = cfg.dataset, cfg.bounds
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, date.toordinal(), 0x6461]))
+    level = float(rng.choice(ds.uncertainty_levels))
+    lo, hi = np.array(b.x_hard_min), np.array(b.x_hard_max)
+    x_start = np.clip(np.asarray(x0, float) + rng.uniform(-1, 1, 4) * np.array(ds.x0_spread), lo, hi)
+    every = max(1, int(ds.kick_every_s // cfg.nmpc.dt))
+    kicks = {k: rng.uniform(-1, 1, 4) * np.array(ds.kick_spread) for k in range(every, n, every)}
+    return Perturbation(level, x_start, kicks)
+
+
+@dataclass
+class DayRun:
+    """A simulated day: the loop's result, the references and the forecast and actual weather it saw."""
+
+    result: LoopResult
+    refs: References
+    d_forecast: np.ndarray
+    d_actual: np.ndarray
+
+
+def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray,
+                 ctrl: Controller, level: float, draw: int, n: int, x_start: np.ndarray | None = None,
+                 kicks: dict[int, np.ndarray] | None = None, on_step: Callable[[int], None] | None = None) -> DayRun:
+    """``n`` control steps of ``date`` under ``ctrl`` on the CVODES plant.
+
+    The plan (x (N+1, 4), u (N, 4)) gives the references; the plant sees the forecast plus the
+    seeded error of (seed, date, ``draw``) at ``level``; the loop starts from ``x_start`` (default
+    the plan's x0) and ``kicks`` {step: dx} perturb the plant state (clipped to the hard box).
+    """
+    refs, d_fc, d_act = day_inputs(cfg, rec, date, plan_x, plan_u, level, draw, n)
+    kick = None
+    if kicks:
+        lo, hi = np.array(cfg.bounds.x_hard_min), np.array(cfg.bounds.x_hard_max)
+
+        def kick(k: int, x: np.ndarray) -> np.ndarray:
+            return np.clip(x + kicks[k], lo, hi) if k in kicks else x
+
+    x0 = plan_x[0] if x_start is None else x_start
+    res = run_loop(cfg, plant(cfg), ctrl, refs, d_fc, d_act, x0, n, kick=kick, on_step=on_step)
+    return DayRun(res, refs, d_fc, d_act)

@@ -1,0 +1,72 @@
+"""Regenerate the README's figures from the store (nothing is solved that the store does not hold).
+
+Usage:  python scripts/figures.py [--cache-dir cache] [--evaluate KEY] [--out docs/img]
+
+Writes
+* ``plan_day.png``: the planned day (states with soft and hard bands, inputs) of the first day of
+  the evaluation, from its plan artifact;
+* ``nmpc_vs_network.png``: NMPC and network over that day at 10 % forecast error (or the
+  evaluation's first level), with the plan's reference, from the evaluation's trajectories.
+The evaluation is the newest in the store unless ``--evaluate`` names one (key or prefix).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+from pathlib import Path
+
+import numpy as np
+
+from ghcli.config import Config
+from ghcli.context import RunContext
+from ghcli.model import INPUT_NAMES, STATE_NAMES
+from ghcli.plots import plot_day
+from ghcli.store import Store
+from stages import plan as plan_stage
+from stages import weather as weather_stage
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cache-dir", default="cache")
+    ap.add_argument("--evaluate", help="evaluate artifact key or prefix [default: the newest]")
+    ap.add_argument("--out", default="docs/img")
+    args = ap.parse_args()
+    store = Store(args.cache_dir)
+    if args.evaluate:
+        key = store.resolve("evaluate", args.evaluate, "--evaluate")
+    else:
+        rows = [r for r in store.entries() if r["stage"] == "evaluate" and r["ok"]]
+        if not rows:
+            raise SystemExit(f"no evaluate artifact in {store.root}: run ghcli evaluate first")
+        key = min(rows, key=lambda r: r["age_s"])["key"]
+    art = store.get("evaluate", key)
+    tr = art.table("trajectories.parquet").to_pandas()
+    levels = sorted(tr["uncertainty"].unique())
+    level = 0.1 if 0.1 in levels else levels[0]
+    date = sorted(tr["date"].unique())[0]
+    day = tr[(tr["uncertainty"] == level) & (tr["date"] == date) & (tr["draw"] == 0)]
+    cfg = Config()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    ctx = RunContext(config=cfg, store=store, quiet=True)
+    rec = weather_stage.record(ctx)
+    plan, cached = plan_stage.get(ctx, rec, dt.date.fromisoformat(date))
+    hours_p = np.arange(len(plan.x)) * cfg.plan.dt / 3600
+    p1 = plot_day(out / "plan_day.png", cfg, hours_p, {"plan": (plan.x, plan.u)}, None, None,
+                  f"The economic plan of {date} ({rec.name}): S = {plan.metrics['S_eur']:.1f} EUR")
+    runs = {}
+    for name, g in day.groupby("controller"):
+        x = np.vstack([g[list(STATE_NAMES)].to_numpy(), g[[f"{s}_next" for s in STATE_NAMES]].to_numpy()[-1:]])
+        runs["NMPC" if name == "nmpc" else "network"] = (x, g[list(INPUT_NAMES)].to_numpy())
+    xr = day[day["controller"] == "nmpc"][[f"{s}_ref" for s in STATE_NAMES]].to_numpy()
+    hours = np.arange(len(xr) + 1) * cfg.nmpc.dt / 3600
+    p2 = plot_day(out / "nmpc_vs_network.png", cfg, hours, runs, xr, hours[:-1],
+                  f"NMPC and network on {date}, {level * 100:g} % forecast error (same plant, same weather)")
+    print(f"wrote {p1} (plan {'from the store' if cached else 'solved'}) and {p2} from evaluate/{key[:12]}")
+
+
+if __name__ == "__main__":
+    main()

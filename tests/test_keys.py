@@ -1,0 +1,137 @@
+"""Keys by declaration: changing any configuration field changes the key of exactly the stages that read it.
+
+Each stage module declares READS (configuration it reads) and UPSTREAM (artifacts whose keys
+enter its key).  This test changes every field of the configuration in turn, recomputes the key
+of every stage the way the pipeline does, and checks that a key changes if and only if the
+field is in the stage's declared reads or in those of a stage upstream of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import functools
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from ghcli.config import Config, apply_overrides
+from ghcli.context import RunContext
+from ghcli.errors import GhcliError
+from ghcli.store import Store
+from ghcli.weather import load_weather
+from stages import evaluate, generate, nmpc, plan, train, weather
+
+DAY = dt.date(2001, 5, 1)  # inside the labelled days of every variation below
+MODULES = {"weather": weather, "plan": plan, "nmpc": nmpc, "generate": generate, "train": train, "evaluate": evaluate}
+READS = {name: m.READS for name, m in MODULES.items()} | {"shard": generate.SHARD_READS}
+UPSTREAM = {name: m.UPSTREAM for name, m in MODULES.items()} | {"shard": generate.SHARD_UPSTREAM}
+
+
+def closure(stage: str) -> set[str]:
+    out = set(READS[stage])
+    for up in UPSTREAM[stage]:
+        out |= closure(up)
+    return out
+
+
+def reads_field(stage: str, field: str) -> bool:
+    return any(field == r or field.startswith(r + ".") for r in closure(stage))
+
+
+@functools.lru_cache(maxsize=8)
+def _record(source: str, co2: float, gap: float):
+    return load_weather(source, co2, gap)
+
+
+def all_keys(cfg: Config) -> dict[str, str]:
+    """Every stage's key for ``cfg``, formed as the stages form them (no solve, no store); the weather
+    artifact at its own default step (downstream stages use it at plan.dt, which they read anyway)."""
+    ctx = RunContext(config=cfg, store=Store("unused"), quiet=True)
+    rec = _record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    wk = weather.key(ctx, rec, cfg.plan.dt)
+    pk = plan.key(ctx, rec, DAY, tuple(cfg.plan.x0))
+    days = generate.days(rec, cfg.dataset.start, cfg.dataset.months)
+    dk = generate.dataset_key(ctx, [generate.shard_key(ctx, rec, d) for d in days])
+    tk = train.key(ctx, dk, 0)
+    return {"weather": weather.key(ctx, rec, 300), "plan": pk, "nmpc": nmpc.key(ctx, pk, DAY, 0.1), "shard": generate.shard_key(ctx, rec, DAY),
+            "generate": dk, "train": tk, "evaluate": evaluate.key(ctx, tk, wk, [0.1], [DAY])}
+
+
+def leaf_fields(cfg: Config) -> list[str]:
+    out = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            out += [f"{f.name}.{g.name}" for g in dataclasses.fields(value)]
+        else:
+            out.append(f.name)
+    return out
+
+
+CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activation": "tanh", "train.loss": "mse",
+           "dataset.start": "03-02"}
+
+
+def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:
+    if field == "weather.source":
+        return [other_weather]
+    if field in CHOICES:
+        return [CHOICES[field]]
+    if isinstance(value, bool):
+        return [not value]
+    if isinstance(value, (int, float)):
+        nums = [value + 1, value - 1] if isinstance(value, int) else [value * 1.01, value * 0.99, value * 2, value / 2,
+                                                                      value + 0.01]
+        return nums
+    if isinstance(value, tuple):
+        return [[c, *value[1:]] for c in _candidates(field, value[0], other_weather)]
+    raise AssertionError(f"no variation for {field}")
+
+
+def changed(cfg: Config, field: str, other_weather: str) -> Config:
+    """``cfg`` with ``field`` changed to the first variation the configuration accepts."""
+    section, _, name = field.rpartition(".")
+    current = getattr(getattr(cfg, section), name) if section else getattr(cfg, name)
+    for value in _candidates(field, current, other_weather):
+        try:
+            return apply_overrides(cfg, {section: {name: value}} if section else {name: value})
+        except GhcliError:
+            continue
+    raise AssertionError(f"no valid variation of {field}")
+
+
+@pytest.fixture(scope="module")
+def other_weather(tmp_path_factory) -> str:
+    """The default record's content, slightly warmer, as a user's schema CSV (a different record)."""
+    df = load_weather("greensboro").data[["time", "T_out", "C_out", "H_out", "Q_rad"]].copy()
+    df["T_out"] += 0.1
+    path = Path(tmp_path_factory.mktemp("w")) / "warmer.csv"
+    df.to_csv(path, index=False)
+    return str(path)
+
+
+def test_every_field_changes_exactly_the_keys_of_the_stages_that_read_it(other_weather):
+    base_cfg = Config()
+    base = all_keys(base_cfg)
+    problems = []
+    fields = leaf_fields(base_cfg)
+    assert len(fields) > 80
+    for field in fields:
+        got = all_keys(changed(base_cfg, field, other_weather))
+        for stage, k in got.items():
+            expect = reads_field(stage, field)
+            if (k != base[stage]) != expect:
+                problems.append(f"{field}: {stage} key {'unchanged' if expect else 'changed'}")
+    assert not problems, "\n".join(problems)
+
+
+def test_declarations_name_real_fields():
+    cfg = Config()
+    names = set(leaf_fields(cfg)) | {f.name for f in dataclasses.fields(cfg)}
+    for stage, reads in READS.items():
+        for r in reads:
+            assert r in names, (stage, r)
+    for stage, ups in UPSTREAM.items():
+        assert set(ups) <= set(READS), (stage, ups)
