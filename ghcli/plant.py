@@ -23,11 +23,27 @@ class Plant:
         opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 20000}
         self.dt = dt
         self._int = ca.integrator("plant", "cvodes", {"x": x, "p": ud, "ode": ode}, 0.0, dt, opts)
+        # called through preallocated buffers: the dict call costs 0.25 ms of which 0.07 ms is CVODES
+        f = self._int
+        self._args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self._res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        self._buf, self._eval = f.buffer()
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buf.set_res(i, memoryview(r))
+        self._x0, self._p = self._args[f.index_in("x0")], self._args[f.index_in("p")]
+        self._xf = self._res[f.index_out("xf")]
 
     def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
         """State after ``dt`` from ``x`` [T degC, C ppm, RH %, B kg m-2] under u [-] and d."""
-        out = self._int(x0=x, p=np.concatenate([u, d]))
-        return np.asarray(out["xf"]).ravel()
+        self._x0[:] = x
+        self._p[:NU] = u
+        self._p[NU:] = d
+        self._eval()
+        if self._buf.ret() != 0:
+            raise RuntimeError("plant: CVODES failed")
+        return self._xf.copy()
 
     def simulate(self, x0: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Trajectory (n+1, 4) under inputs ``u`` (n, 4) and weather ``d`` (n, 4)."""

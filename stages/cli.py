@@ -479,6 +479,8 @@ def bench(
         t.add_row(f"NMPC ({solver})", "solve median / p95 / max [ms]", f"{s['ms_median']:.2f} / {s['ms_p95']:.2f} / {s['ms_max']:.2f}")
     for name, s in out["policy"].items():
         t.add_row(f"policy ({name})", "call median / p95 [us]", f"{s['us_median']:.2f} / {s['us_p95']:.2f}")
+    fastest = min(s["us_median"] for s in out["policy"].values())
+    t.add_row("speed-up", "NMPC (sqp) / fastest policy, medians", f"{out['nmpc']['sqp']['ms_median'] * 1e3 / fastest:.0f}x")
     Console().print(t, markup=False)
 
 

@@ -32,7 +32,7 @@ from ghcli.errors import GhcliError
 from ghcli.keys import stage_key
 from ghcli.simulate import controller, perturbation, record, simulate_day
 from ghcli.store import Store
-from ghcli.weather import BUNDLED, NOMINAL_YEAR, WeatherRecord, load_weather, parse_date, resolve_day
+from ghcli.weather import BUNDLED, NOMINAL_YEAR, WeatherRecord, resolve_day
 from stages import STAGE_VERSIONS
 from stages import plan as plan_stage
 from stages import weather as weather_stage

@@ -10,7 +10,6 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from ghcli.config import Config
 from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
 from ghcli.errors import GhcliError
