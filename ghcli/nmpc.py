@@ -96,6 +96,18 @@ class TrackingNmpc:
         self._lbx = np.concatenate([np.full(NX * (N + 1), -np.inf), np.zeros(NU * N), np.zeros(3 * N)])
         self._ubx = np.concatenate([np.full(NX * (N + 1), np.inf), np.ones(NU * N), np.full(3 * N, np.inf)])
         self._sc = sc
+        # one set of preallocated argument and result arrays, bound to the solver once: the dict call
+        # (x0=..., p=...) and its result conversion cost about a quarter of a solve
+        f = self.solver
+        self._args = {n: np.zeros(f.nnz_in(i)) for i, n in enumerate(f.name_in())}
+        self._res = {n: np.zeros(f.nnz_out(i)) for i, n in enumerate(f.name_out())}
+        self._buf, self._eval = f.buffer()
+        for i, n in enumerate(f.name_in()):
+            self._buf.set_arg(i, memoryview(self._args[n]))
+        for i, n in enumerate(f.name_out()):
+            self._buf.set_res(i, memoryview(self._res[n]))
+        for n, v in (("lbx", self._lbx), ("ubx", self._ubx), ("lbg", self._lbg), ("ubg", self._ubg)):
+            self._args[n][:] = v
         self._w: np.ndarray | None = None
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
@@ -122,21 +134,26 @@ class TrackingNmpc:
     def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> NmpcStep:
         """Solve for state x (4,), references xref (N+1, 4), uref (N, 4), weather d (N, 4)."""
         N = self.N
-        w0 = self._shifted(x, uref)
-        p = np.concatenate([x, xref.ravel(), uref.ravel(), d.ravel()])
-        kw = {}
+        a = self._args
+        a["x0"][:] = self._shifted(x, uref)
+        p = a["p"]
+        p[:NX] = x
+        p[NX:NX * (N + 2)] = xref.ravel()
+        p[NX * (N + 2):NX * (N + 2) + NU * N] = uref.ravel()
+        p[NX * (N + 2) + NU * N:] = d.ravel()
         if self._lam_x is not None:
-            kw = {"lam_x0": self._lam_x, "lam_g0": self._lam_g}
+            a["lam_x0"][:], a["lam_g0"][:] = self._lam_x, self._lam_g
+        else:
+            a["lam_x0"][:], a["lam_g0"][:] = 0.0, 0.0
         t0 = time.perf_counter()
-        sol = self.solver(x0=w0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg, **kw)
+        self._eval()
         wall_ms = (time.perf_counter() - t0) * 1e3
-        st = self.solver.stats()
-        wopt = np.asarray(sol["x"]).ravel()
+        st = self._buf.stats()
+        wopt = self._res["x"].copy()
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(wopt)))
         nx = NX * (N + 1)
         if ok:
-            self._w, self._lam_x = wopt, np.asarray(sol["lam_x"]).ravel()
-            self._lam_g = np.asarray(sol["lam_g"]).ravel()
+            self._w, self._lam_x, self._lam_g = wopt, self._res["lam_x"].copy(), self._res["lam_g"].copy()
             u = np.clip(wopt[nx:nx + NU], 0.0, 1.0)
         else:
             u = np.clip(self._fallback(uref), 0.0, 1.0)
