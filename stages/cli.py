@@ -19,26 +19,22 @@ from rich.console import Console
 from rich.table import Table
 from typer.core import TyperGroup
 
-try:  # typer >= 0.17 vendors its own click
-    from typer._click import exceptions as _cx
-    from typer._click import utils as _cu
-except ImportError:  # pragma: no cover - older typer on the real click
-    from click import exceptions as _cx
-    from click import utils as _cu
-
-
-class click:  # noqa: N801 - the two click names used here, from whichever click typer runs on
-    echo = staticmethod(_cu.echo)
-
 from ghcli.config import describe, load_config
 from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
 from ghcli.store import ENV_VAR, Store
 
+try:  # typer >= 0.17 runs on its own copy of click
+    from typer._click import exceptions as _cx
+    from typer._click.utils import echo
+except ImportError:  # pragma: no cover - older typer on the real click
+    from click import exceptions as _cx
+    from click.utils import echo
+
 
 def _say_error(message: str) -> None:
     """The one line every refusal prints (no markup: '[economics]' stays as typed)."""
-    click.echo(f"ghcli: error: {' '.join(str(message).split())}", err=True)
+    echo(f"ghcli: error: {' '.join(str(message).split())}", err=True)
 
 
 class _Group(TyperGroup):
@@ -50,13 +46,13 @@ class _Group(TyperGroup):
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
             code = rv if isinstance(rv, int) else 0
         except _cx.NoArgsIsHelpError as exc:
-            click.echo(exc.ctx.get_help() if exc.ctx else str(exc), err=True)
+            echo(exc.ctx.get_help() if exc.ctx else str(exc), err=True)
             code = 2
         except _cx.ClickException as exc:
             _say_error(exc.format_message())
             code = exc.exit_code
         except (KeyboardInterrupt, EOFError):
-            click.echo("ghcli: interrupted", err=True)
+            echo("ghcli: interrupted", err=True)
             code = 130
         if standalone_mode:
             sys.exit(code)
@@ -84,7 +80,7 @@ err_console = Console(stderr=True)
 
 
 def _warn(message: str) -> None:
-    click.echo(f"ghcli: warning: {' '.join(message.split())}", err=True)
+    echo(f"ghcli: warning: {' '.join(message.split())}", err=True)
 
 
 def _context(config: Path | None, cache_dir: str | None, quiet: bool = False, **options: tuple[str, Any]) -> RunContext:
@@ -105,7 +101,7 @@ def _guard(fn: Callable[[], Any]) -> Any:
         _say_error(str(exc))
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
-        click.echo("ghcli: interrupted; finished artifacts are kept, rerun the same command to resume", err=True)
+        echo("ghcli: interrupted; finished artifacts are kept, rerun the same command to resume", err=True)
         raise typer.Exit(130) from None
 
 
@@ -129,7 +125,7 @@ def _emit(result: StageResult, as_json: bool, title: str, keys: list[str] | None
             table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
     out.print(table, markup=False)
     for a in result.artifacts:
-        click.echo(f"artifact: {a}")
+        echo(f"artifact: {a}")
 
 
 @app.command()
@@ -200,8 +196,8 @@ def cache_verify(cache_dir: CacheOpt = None, as_json: JsonOpt = False) -> None:
         sys.stdout.write(json.dumps({"checked": len(rows), "bad": bad}) + "\n")
     else:
         for r in bad:
-            click.echo(f"bad {r['stage']}/{r['key'][:16]}: {r['problem']}", err=True)
-        click.echo(f"{len(rows)} artifacts checked, {len(bad)} bad")
+            echo(f"bad {r['stage']}/{r['key'][:16]}: {r['problem']}", err=True)
+        echo(f"{len(rows)} artifacts checked, {len(bad)} bad")
     if bad:
         raise typer.Exit(1)
 
@@ -217,8 +213,8 @@ def cache_gc(cache_dir: CacheOpt = None, as_json: JsonOpt = False) -> None:
         sys.stdout.write(json.dumps({"removed": removed}) + "\n")
         return
     for r in removed:
-        click.echo(f"removed {r['stage']}/{r['key'][:16]} ({r['reason']}, {_size(r['bytes'])})")
-    click.echo(f"{len(removed)} removed")
+        echo(f"removed {r['stage']}/{r['key'][:16]} ({r['reason']}, {_size(r['bytes'])})")
+    echo(f"{len(removed)} removed")
 
 
 def _size(n: float) -> str:
@@ -411,7 +407,7 @@ def evaluate(
         return
     Console().print(evaluate_table(res), markup=False)
     for a in res.artifacts:
-        click.echo(f"artifact: {a}")
+        echo(f"artifact: {a}")
 
 
 def evaluate_table(res: StageResult) -> Table:

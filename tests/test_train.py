@@ -126,3 +126,24 @@ def test_export_cli(runner, small_ctx, small_policy, small_toml, tmp_path):
         assert {p.name for p in (tmp_path / fmt).iterdir()} == names
     res = runner.invoke(app, ["export", "--format", "tflite", "--cache-dir", str(tmp_path)])
     assert res.exit_code == 2 and "--format" in res.stderr
+
+
+def test_dagger_drives_the_climate_the_dataset_was_labelled_on(runner, small_toml, tmp_path):
+    """generate --weather bleiswijk, then train --dataset KEY under a Greensboro configuration: the DAgger
+    round plans and relabels Bleiswijk days (it once read weather.source and drove Greensboro)."""
+    import json
+
+    from tests.conftest import invoke_json
+
+    cache = str(tmp_path / "c")
+    toml = tmp_path / "nl.toml"
+    toml.write_text(small_toml.read_text().replace('start = "07-10"', 'start = "2009-11-10"'))
+    ds = invoke_json(runner, ["generate", "--weather", "bleiswijk", "--config", str(toml), "--cache-dir", cache])
+    before = {p.parent.name for p in (tmp_path / "c" / "plan").glob("*/meta.json")}
+    out = invoke_json(runner, ["train", "--dataset", ds["key"][:8], "--config", str(toml), "--cache-dir", cache])
+    assert out["metrics"]["rows_dagger"] > 0
+    plans = {p.parent.name: json.loads(p.read_text()) for p in (tmp_path / "c" / "plan").glob("*/meta.json")}
+    assert set(plans) == before  # DAgger reused the dataset's Bleiswijk plans; no Greensboro plan was made
+    assert {m["payload"]["weather"] for m in plans.values()} == {"bleiswijk"}
+    meta = json.loads((tmp_path / "c" / "train" / out["key"] / "meta.json").read_text())
+    assert meta["payload"]["weather"] == "bleiswijk" and meta["payload"]["dataset"] == ds["key"]
