@@ -17,6 +17,7 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 from typer.core import TyperGroup
 
 from ghcli.config import describe, load_config
@@ -116,7 +117,7 @@ def _emit(result: StageResult, as_json: bool, title: str, keys: list[str] | None
         sys.stdout.write(json.dumps(result.as_json(), default=float) + "\n")
         return
     out = Console()
-    table = Table(title=f"{title}  {result.stage}/{result.key[:12]}{' (cached)' if result.cached else ''}")
+    table = Table(title=Text(f"{title}  {result.stage}/{result.key[:12]}{' (cached)' if result.cached else ''}"))
     table.add_column("metric", overflow="fold")
     table.add_column("value", justify="right", overflow="fold")
     for k in keys or list(result.metrics):
@@ -179,7 +180,7 @@ def cache_ls(cache_dir: CacheOpt = None, as_json: JsonOpt = False) -> None:
     if as_json:
         sys.stdout.write(json.dumps(rows) + "\n")
         return
-    table = Table(title=f"artifacts in {store.root}")
+    table = Table(title=Text(f"artifacts in {store.root}"))
     for col in ("stage", "key", "size", "age", "status"):
         table.add_column(col)
     for r in rows:
@@ -421,10 +422,11 @@ def evaluate_table(res: StageResult) -> Table:
     if about.get("trained_on") and about.get("trained_on") != about.get("weather"):
         where += f", network trained on {about.get('trained_on')}"
     n_days = len(about.get("dates") or [])
-    t = Table(title=f"NMPC vs network {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
-                    f"evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}", box=box.SIMPLE_HEAD,
-              caption="S = V - L, L, V [EUR/day, mean ± 95 % CI]; soft, hard: minutes/day outside the bounds; "
-                      "step: time per control step [ms]; fb: fallbacks/day", caption_justify="left")
+    t = Table(title=Text(f"NMPC vs network {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
+                         f"evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}"), box=box.SIMPLE_HEAD,
+              caption=Text("S = V - L, L, V [EUR/day, mean ± 95 % CI]; soft, hard: minutes/day outside the bounds; "
+                           "step: time per control step [ms]; fb: fallbacks/day; net-NMPC: paired difference "
+                           "of S and the speed-up of the step"), caption_justify="left")
     for col in ("unc.", "ctrl", "S ± CI", "L", "V", "soft", "hard", "step", "fb"):
         t.add_column(col, justify="right", no_wrap=True)
     for level, entry in res.metrics.items():

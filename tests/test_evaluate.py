@@ -135,3 +135,4 @@ def test_network_in_another_climate(runner, small_ctx, small_policy, small_toml)
     assert "on bleiswijk, network trained on greensboro" in res.stdout
     table = res.stdout.split("artifact:")[0]
     assert "…" not in table and max(len(line) for line in table.splitlines()) <= 80, table
+    assert "[ms]" in table and "[EUR/day" in table  # units are not eaten as markup
