@@ -423,7 +423,7 @@ def evaluate_table(res: StageResult) -> Table:
         where += f", network trained on {about.get('trained_on')}"
     n_days = len(about.get("dates") or [])
     t = Table(title=Text(f"NMPC vs network {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
-                         f"evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}"), box=box.SIMPLE_HEAD,
+                         f"evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}"), box=box.SIMPLE_HEAD, padding=(0, 1, 0, 0),
               caption=Text("S = V - L, L, V [EUR/day, mean ± 95 % CI]; soft, hard: minutes/day outside the bounds; "
                            "step: time per control step [ms]; fb: fallbacks/day; net-NMPC: paired difference "
                            "of S and the speed-up of the step"), caption_justify="left")
