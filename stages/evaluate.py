@@ -137,7 +137,9 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
     p = art.meta["payload"]
     about = {"weather": p.get("weather"), "trained_on": p.get("trained_on"), "dates": p.get("dates"),
              "seeds": p.get("seeds")}
-    return StageResult(STAGE, k, cached, artifacts, art.meta["metrics"], {"about": about})
+    metrics = {**art.meta["metrics"], "weather": about["weather"], "trained_on": about["trained_on"],
+               "dates": about["dates"]}
+    return StageResult(STAGE, k, cached, artifacts, metrics, {"about": about})
 
 
 def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float], seeds: int, safety: bool,

@@ -130,6 +130,7 @@ def test_network_in_another_climate(runner, small_ctx, small_policy, small_toml)
 
     meta = json.loads((small_ctx.store.root / "evaluate" / out["key"] / "meta.json").read_text())
     assert meta["payload"]["trained_on"] == "greensboro" and meta["payload"]["weather"] == "bleiswijk"
+    assert out["metrics"]["trained_on"] == "greensboro" and out["metrics"]["weather"] == "bleiswijk"
     res = runner.invoke(app, args, env={"COLUMNS": "80"})
     assert res.exit_code == 0, res.output
     assert "on bleiswijk, network trained on greensboro" in res.stdout
