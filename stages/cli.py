@@ -75,7 +75,7 @@ WeatherOpt = Annotated[str | None, typer.Option("--weather", help="Bundled recor
 DateOpt = Annotated[str, typer.Option("--date", help="Day to plan, YYYY-MM-DD (typical-year records use month and day).")]
 UncOpt = Annotated[str, typer.Option("--uncertainty", help="Forecast error level(s) as fractions, e.g. 0.1 or 0.01,0.1,0.2,0.3.")]
 SeedOpt = Annotated[int | None, typer.Option("--seed", help="Root seed, 0 to 4294967295 [default: config seed].")]
-PlotOpt = Annotated[Path | None, typer.Option("--plot", help="Write a PNG figure to this .png file.")]
+PlotOpt = Annotated[str | None, typer.Option("--plot", help="Write a PNG figure to this .png file.")]
 
 err_console = Console(stderr=True)
 
@@ -106,10 +106,29 @@ def _guard(fn: Callable[[], Any]) -> Any:
         raise typer.Exit(130) from None
 
 
-def _plot_path(plot: Path | None) -> Path | None:
-    if plot is not None and (plot.suffix.lower() != ".png" or plot.is_dir()):
-        raise GhcliError(f"--plot {plot}: expected a .png file name")
-    return plot
+def _plot_path(plot: str | None) -> Path | None:
+    """A .png file name (its folder is created when the figure is written)."""
+    if plot is None:
+        return None
+    path = Path(plot)
+    if not plot.strip() or path.suffix.lower() != ".png" or path.is_dir():
+        raise GhcliError(f"--plot {plot!r}: expected a .png file name")
+    return path
+
+
+def _out_dir(text: str, option: str) -> Path:
+    """A folder for output files, made now: an empty name, a file, or a place that cannot hold a folder
+    is refused before any work."""
+    if not text.strip():
+        raise GhcliError(f"{option} {text!r}: expected a folder name")
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise GhcliError(f"{option} {text}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GhcliError(f"{option} {text}: cannot create the folder ({exc.strerror})") from None
+    return path
 
 
 def _emit(result: StageResult, as_json: bool, title: str, keys: list[str] | None = None) -> None:
@@ -357,14 +376,19 @@ def train(
 @app.command()
 def export(
     fmt: Annotated[str, typer.Option("--format", help="onnx or c.")] = "onnx",
-    out: Annotated[Path, typer.Option("--out", help="Output folder (created if missing; not a file).")] = Path("export"),
+    out: Annotated[str, typer.Option("--out", help="Output folder (created if missing; not a file).")] = "export",
     model: Annotated[str | None, typer.Option("--model", help="Train artifact key or unique prefix [default: the configured pipeline's, trained if missing].")] = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
     """Export the trained policy: ONNX file, or a dependency-free C source and header (no allocation)."""
     from stages import export as stage
 
-    res = _guard(lambda: stage.run(_context(config, cache_dir, quiet=as_json), fmt, out, model))
+    def go() -> StageResult:
+        stage.check_args(fmt, Path(out) if out.strip() else Path())
+        ctx = _context(config, cache_dir, quiet=as_json)
+        return stage.run(ctx, fmt, _out_dir(out, "--out"), model)
+
+    res = _guard(go)
     _emit(res, as_json, "export")
 
 
@@ -376,7 +400,7 @@ def evaluate(
     seeds: Annotated[int | None, typer.Option("--seeds", help="Noise draws per day, 1 to 1000 [default: config evaluate.seeds].")] = None,
     safety: Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC [default: on].")] = None,
     model: Annotated[str | None, typer.Option("--model", help="A trained network (train key or unique prefix) to evaluate as it is, e.g. in another climate with --weather; days are spread over the record (or --start/--months).")] = None,
-    plot: Annotated[Path | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
+    plot: Annotated[str | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
     jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes if the dataset must be generated [default: all cores].")] = None,
     months: MonthsOpt = None, start: StartOpt = None,
     weather: WeatherOpt = None, seed: SeedOpt = None,
@@ -394,13 +418,14 @@ def evaluate(
 
     def go() -> StageResult:
         levels = parse_levels(uncertainty)
-        if plot is not None and plot.exists() and not plot.is_dir():
+        if plot is not None and Path(plot).exists() and not Path(plot).is_dir():
             raise GhcliError(f"--plot {plot}: expected a folder for the figures, not a file")
         ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
                        dataset__months=("--months", months), dataset__start=("--start", start),
                        evaluate__days=("--days", days), evaluate__seeds=("--seeds", seeds),
                        evaluate__safety=("--safety", safety))
-        return stage.run(ctx, levels, date, plot, jobs, model=model, window=start is not None or months is not None)
+        figures = None if plot is None else _out_dir(plot, "--plot")
+        return stage.run(ctx, levels, date, figures, jobs, model=model, window=start is not None or months is not None)
 
     res = _guard(go)
     if as_json:
