@@ -65,7 +65,7 @@ class LoopResult:
 
 def day_noise(cfg: Config, date: dt.date, draw: int, n: int, step: float) -> np.ndarray:
     """The forecast-error noise of one day and draw (independent of level and controller)."""
-    return noise(cfg.seed, date.toordinal(), draw, n, step, cfg.weather.error_tau_s)
+    return noise(cfg.seed, date.toordinal(), draw, n, step, cfg.weather.error_tau_s, cfg.weather.error_model)
 
 
 def run_loop(cfg: Config, plant: Plant, controller: Controller, refs: References, d_forecast_ext: np.ndarray,

@@ -101,7 +101,9 @@ class WeatherConfig:
     source: str = par("greensboro", "-", "bundled name (greensboro, bleiswijk) or a file path")
     co2_out_ppm: float = par(415.0, "ppm", "outdoor CO2 where the record has none", lo=150.0, hi=5000.0)
     max_gap_s: float = par(3600.0, "s", "longest NaN run or time gap filled by interpolation", **NONNEG, hi=86400.0)
-    error_tau_s: float = par(3600.0, "s", "correlation time of the forecast error", **POS)
+    error_model: str = par("correlated", "-", "forecast error: correlated (OU process, correlation time error_tau_s) "
+                           "or independent (white noise per control step, the simplest reading of the paper)", "A")
+    error_tau_s: float = par(3600.0, "s", "correlation time of the forecast error (error_model = correlated)", **POS)
     error_T_floor: float = par(5.0, "K", "T_out error scale floor: level * max(|T_out|, floor)", **NONNEG, hi=50.0)
 
 
@@ -203,7 +205,7 @@ class Config:
         return self.to_dict()[name]
 
 
-_CHOICES = {("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("train", "activation"): {"relu", "tanh", "gelu"},
+_CHOICES = {("weather", "error_model"): {"correlated", "independent"}, ("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("train", "activation"): {"relu", "tanh", "gelu"},
             ("train", "loss"): {"applied", "mse"}}
 
 

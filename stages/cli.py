@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -116,19 +117,27 @@ def _plot_path(plot: str | None) -> Path | None:
     return path
 
 
-def _out_dir(text: str, option: str) -> Path:
-    """A folder for output files, made now: an empty name, a file, or a place that cannot hold a folder
-    is refused before any work."""
+@contextmanager
+def _out_dir(text: str, option: str) -> Iterator[Path]:
+    """A folder for output files, made before any work (an empty name, a file, or a place that cannot
+    hold a folder is refused at once) and removed again if the command fails and left it empty."""
     if not text.strip():
         raise GhcliError(f"{option} {text!r}: expected a folder name")
     path = Path(text)
     if path.exists() and not path.is_dir():
         raise GhcliError(f"{option} {text}: exists and is not a folder")
+    made = [p for p in (path, *path.parents) if not p.exists()]
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise GhcliError(f"{option} {text}: cannot create the folder ({exc.strerror})") from None
-    return path
+    try:
+        yield path
+    except BaseException:
+        for p in made:  # innermost first
+            if p.is_dir() and not any(p.iterdir()):
+                p.rmdir()
+        raise
 
 
 def _emit(result: StageResult, as_json: bool, title: str, keys: list[str] | None = None) -> None:
@@ -386,7 +395,8 @@ def export(
     def go() -> StageResult:
         stage.check_args(fmt, Path(out) if out.strip() else Path())
         ctx = _context(config, cache_dir, quiet=as_json)
-        return stage.run(ctx, fmt, _out_dir(out, "--out"), model)
+        with _out_dir(out, "--out") as folder:
+            return stage.run(ctx, fmt, folder, model)
 
     res = _guard(go)
     _emit(res, as_json, "export")
@@ -424,8 +434,11 @@ def evaluate(
                        dataset__months=("--months", months), dataset__start=("--start", start),
                        evaluate__days=("--days", days), evaluate__seeds=("--seeds", seeds),
                        evaluate__safety=("--safety", safety))
-        figures = None if plot is None else _out_dir(plot, "--plot")
-        return stage.run(ctx, levels, date, figures, jobs, model=model, window=start is not None or months is not None)
+        window = start is not None or months is not None
+        if plot is None:
+            return stage.run(ctx, levels, date, None, jobs, model=model, window=window)
+        with _out_dir(plot, "--plot") as figures:
+            return stage.run(ctx, levels, date, figures, jobs, model=model, window=window)
 
     res = _guard(go)
     if as_json:

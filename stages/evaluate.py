@@ -39,7 +39,7 @@ from stages import weather as weather_stage
 
 STAGE = "evaluate"
 VERSION = STAGE_VERSIONS[STAGE]
-READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_tau_s", "weather.error_T_floor", "seed",
+READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed",
          "dataset.steps_per_day", "evaluate")
 UPSTREAM = ("train", "weather")
 CONTROLLERS = ("nmpc", "network")
@@ -99,7 +99,8 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
     and trained if missing), on the network's held-out test days.  With ``model`` (a train key):
     that network, not retrained, on days of the configured weather, which may be another climate:
     spread over the ``dataset.start``/``dataset.months`` window if ``window`` (the user gave one),
-    else over the whole record.  Every input is checked before any work.
+    else over the network's held-out test days if this is the record it was trained on, else over
+    the whole record.  Every input is checked before any work.
     """
     cfg = ctx.config
     ev = cfg.evaluate
@@ -111,6 +112,9 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
         if train_art is None:
             raise GhcliError(f"--model {model}: the train artifact was damaged and is quarantined; retrain it")
         season = generate_stage.plan_days(ctx)[1] if window else record_days(rec)
+        home = train_art.meta["payload"].get("weather_key") == weather_stage.key(ctx, rec, 300)
+        if home and not window and date is None:  # its own climate: the network's held-out test days
+            season = [dt.date.fromisoformat(d) for d in train_art.meta["metrics"]["test_days"]]
     else:
         rec, season = generate_stage.plan_days(ctx)
         train_art = None

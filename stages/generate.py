@@ -43,7 +43,7 @@ SHARD_STAGE = "shard"
 SHARD_VERSION = STAGE_VERSIONS[SHARD_STAGE]
 # a shard plans its day, perturbs it and runs the NMPC on the plant: it reads what plan and nmpc read,
 # the dataset's per-day settings (not months or start, which choose the days), and the forecast error
-SHARD_READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_tau_s", "weather.error_T_floor", "seed",
+SHARD_READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed",
                "dataset.uncertainty_levels", "dataset.x0_spread", "dataset.kick_every_s", "dataset.kick_spread",
                "dataset.warmup_s", "dataset.steps_per_day")
 SHARD_UPSTREAM = ("weather",)

@@ -24,7 +24,7 @@ from stages import weather as weather_stage
 
 STAGE = "nmpc"
 VERSION = STAGE_VERSIONS[STAGE]
-READS = ("model", "bounds", "nmpc", "weather.error_tau_s", "weather.error_T_floor", "seed", "dataset.steps_per_day")
+READS = ("model", "bounds", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed", "dataset.steps_per_day")
 UPSTREAM = ("plan",)
 
 

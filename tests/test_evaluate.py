@@ -137,3 +137,12 @@ def test_network_in_another_climate(runner, small_ctx, small_policy, small_toml)
     table = res.stdout.split("artifact:")[0]
     assert "…" not in table and max(len(line) for line in table.splitlines()) <= 80, table
     assert "[ms]" in table and "[EUR/day" in table  # units are not eaten as markup
+
+
+def test_model_at_home_uses_its_held_out_days(runner, small_ctx, small_policy, small_toml):
+    from tests.conftest import invoke_json
+
+    out = invoke_json(runner, ["evaluate", "--model", small_policy.key, "--uncertainty", "0.01", "--config",
+                               str(small_toml), "--cache-dir", str(small_ctx.store.root)])
+    assert out["metrics"]["dates"] == small_policy.meta["metrics"]["test_days"][:1]
+    assert out["metrics"]["trained_on"] == out["metrics"]["weather"] == "greensboro"

@@ -71,7 +71,7 @@ def leaf_fields(cfg: Config) -> list[str]:
 
 
 CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activation": "tanh", "train.loss": "mse",
-           "dataset.start": "03-02"}
+           "dataset.start": "03-02", "weather.error_model": "independent"}
 
 
 def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:

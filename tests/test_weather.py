@@ -88,6 +88,9 @@ def test_forecast_error_model():
     assert 0.05 < rel.std() < 0.15  # about 10 % of C_out
     assert np.corrcoef(rel[:-1], rel[1:])[0, 1] > 0.9  # time-correlated
     assert np.array_equal(actual_weather(fc, 0.0, e1)[:, :2], fc[:, :2])
+    white = noise(0, 5, 0, 1440, 60, 3600, "independent")
+    assert abs(np.corrcoef(white[:-1, 1], white[1:, 1])[0, 1]) < 0.1  # no memory from step to step
+    assert 0.9 < white.std() < 1.1 and np.array_equal(white[0], e1[0])
 
 
 def _bad_csv(tmp_path, kind):
