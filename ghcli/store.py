@@ -171,7 +171,7 @@ class Store:
     def get(self, stage: str, key: str) -> Artifact | None:
         """The verified artifact, or None; a damaged one is quarantined (and reported) first."""
         path = self.path(stage, key)
-        if not (path / "meta.json").exists() and not path.exists():
+        if not path.exists():
             return None
         meta, problem = self._read(path, stage, key)
         if problem:

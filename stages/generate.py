@@ -153,7 +153,8 @@ def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | No
     keys = [shard_key(ctx, rec, d) for d in todo_days]
     dkey = dataset_key(ctx, keys)
     t0 = time.perf_counter()
-    missing = [(d, k) for d, k in zip(todo_days, keys, strict=True) if ctx.store.get(SHARD_STAGE, k) is None]
+    found = {k: ctx.store.get(SHARD_STAGE, k) for k in keys}  # each shard's files are hashed once per run
+    missing = [(d, k) for d, k in zip(todo_days, keys, strict=True) if found[k] is None]
     results: list[dict[str, Any]] = []
     if missing:
         steps = cfg.dataset.steps_per_day
@@ -181,7 +182,7 @@ def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | No
         finally:
             if client is not None:
                 client.close()
-    arts = [ctx.store.get(SHARD_STAGE, k) for k in keys]
+    arts = [found[k] if found[k] is not None else ctx.store.get(SHARD_STAGE, k) for k in keys]
     if any(a is None for a in arts):
         raise GhcliError("some shards are missing after the run; rerun to resume")
     manifest = pd.DataFrame({"day": [d.isoformat() for d in todo_days], "shard": keys,
