@@ -61,6 +61,8 @@ class LoopResult:
     d_actual: np.ndarray  # (n, 4)
     info: dict[str, np.ndarray] = field(default_factory=dict)
     x_next: np.ndarray | None = None  # (n, 4) the plant's state after each step, before the next step's kick
+    x_ref: np.ndarray | None = None  # (n+1, 4) the reference each step tracked (the newest plan's, re-planning)
+    u_ref: np.ndarray | None = None  # (n, 4)
 
 
 def day_noise(cfg: Config, date: dt.date, draw: int, n: int, step: float) -> np.ndarray:
@@ -71,11 +73,15 @@ def day_noise(cfg: Config, date: dt.date, draw: int, n: int, step: float) -> np.
 def run_loop(cfg: Config, plant: Plant, controller: Controller, refs: References, d_forecast_ext: np.ndarray,
              d_actual_ext: np.ndarray, x0: np.ndarray, n: int,
              kick: Callable[[int, np.ndarray], np.ndarray] | None = None,
-             on_step: Callable[[int], None] | None = None) -> LoopResult:
+             on_step: Callable[[int], None] | None = None,
+             replan: Callable[[int, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray] | None] | None = None
+             ) -> LoopResult:
     """Simulate ``n`` control steps from ``x0``.
 
     ``d_forecast_ext`` and ``d_actual_ext`` hold n + N rows (the horizon reaches past the
     last step).  ``kick(k, x)`` may return a perturbed plant state (dataset coverage).
+    ``replan(k, x_k, d_k, forecast_k)`` may return new references (x_ref (n-k+1, 4), u_ref (n-k, 4))
+    from step k on (``ghcli.replan``), which the controller tracks from this step.
     """
     N = cfg.nmpc.n_horizon
     x = np.empty((n + 1, NX))
@@ -90,6 +96,11 @@ def run_loop(cfg: Config, plant: Plant, controller: Controller, refs: References
     for k in range(n):
         if kick is not None:
             x[k] = kick(k, x[k])
+        if replan is not None:
+            new = replan(k, x[k], d_actual_ext[k], d_forecast_ext[k])
+            if new is not None:
+                xr_ext[k:n + 1], xr_ext[n + 1:] = new[0], new[0][-1]
+                u_ext[k:n], u_ext[n:] = new[1], new[1][-1]
         d_h = d_forecast_ext[k:k + N].copy()
         d_h[0] = d_actual_ext[k]  # the current weather is measured
         w[k] = np.concatenate([x[k], xr_ext[k], u_ext[k], d_actual_ext[k]])
@@ -103,7 +114,7 @@ def run_loop(cfg: Config, plant: Plant, controller: Controller, refs: References
         if on_step is not None:
             on_step(k)
     return LoopResult(x=x, u=u, w=w, d_actual=d_actual_ext[:n], info={k: np.asarray(v) for k, v in info.items()},
-                      x_next=x_next)
+                      x_next=x_next, x_ref=xr_ext[:n + 1].copy(), u_ref=u_ext[:n].copy())
 
 
 def tracking_rmse(x: np.ndarray, x_ref: np.ndarray) -> dict[str, float]:

@@ -34,8 +34,9 @@ READS = ("model", "economics", "bounds", "plan")  # what the planner's NLP is bu
 NMPC_READS = ("model", "bounds", "nmpc")  # what the tracking NMPC is built from
 MAX_INSTANCES = 64  # solver memories in one library: CasADi's generated code holds 1 unless told otherwise
 CFLAGS = {"plan": ("-O1", "-fPIC", "-shared"),  # -O1: 11 s to compile its 10 MB of C; -O2 took 3x longer
+          "replan": ("-O1", "-fPIC", "-shared"),  # the planner with a remaining-horizon mask (re-planning)
           "nmpc": ("-O2", "-fPIC", "-shared", f"-DCASADI_MAX_NUM_THREADS={MAX_INSTANCES}")}  # 1.5 MB, 20 s
-LIBRARY = {"plan": "plan_nlp.so", "nmpc": "nmpc.so"}
+LIBRARY = {"plan": "plan_nlp.so", "replan": "replan_nlp.so", "nmpc": "nmpc.so"}
 
 
 @functools.lru_cache(maxsize=1)
@@ -53,16 +54,17 @@ def compiler() -> tuple[str, str] | None:
 
 
 def key(cfg: Config, cc_version: str, kind: str = "plan") -> str:
-    reads = READS if kind == "plan" else NMPC_READS
+    reads = NMPC_READS if kind == "nmpc" else READS
     return stage_key(STAGE, VERSION, cfg, reads, {"casadi": ca.__version__, "compiler": cc_version,
                                                  "cflags": list(CFLAGS[kind]), "kind": kind})
 
 
 def library(kind: str, cfg: Config, store: Store, generate: Callable[[Path], None],
             notice: Callable[[str], None] | None = None) -> Path | None:
-    """The compiled solver ``kind`` ("plan" or "nmpc") for ``cfg`` from the store, compiled now if
+    """The compiled solver ``kind`` ("plan", "replan" or "nmpc") for ``cfg`` from the store, compiled now if
     missing; None without a compiler or if compiling fails (the caller then builds it in-process)."""
     what = {"plan": "the planner is built in-process (~7 s per process)",
+            "replan": "the re-planner is built in-process (~7 s per process)",
             "nmpc": "the NMPC runs in CasADi's virtual machine (about 2-3x slower per step)"}[kind]
     cc = compiler()
     if cc is None:

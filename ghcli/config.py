@@ -202,6 +202,17 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class ReplanConfig:
+    """Re-planning in the closed loop (not in the paper; ``ghcli.replan``)."""
+
+    every_s: float = par(0.0, "s", "re-solve the rest of the day's economic OCP from the measured state this often "
+                         "(a multiple of plan.dt; 0 = off: the paper's single plan at midnight); evaluate then runs "
+                         "static and re-planned side by side", **NONNEG, hi=86400.0)
+    forecast: str = par("persist", "-", "forecast a re-plan uses: persist (the error measured now decays as the "
+                        "error model says) or none (the original forecast)")
+
+
+@dataclass(frozen=True)
 class Config:
     """The effective configuration; one root seed."""
 
@@ -215,6 +226,7 @@ class Config:
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     evaluate: EvalConfig = field(default_factory=EvalConfig)
+    replan: ReplanConfig = field(default_factory=ReplanConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain nested dict (tuples as lists), the canonical form that enters keys."""
@@ -225,7 +237,7 @@ class Config:
         return self.to_dict()[name]
 
 
-_CHOICES = {("weather", "error_model"): {"correlated", "independent"}, ("model", "heater"): {"heat_pump", "gas"}, ("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("plan", "soft_penalty"): {"slack", "smooth"}, ("train", "activation"): {"relu", "tanh", "gelu"},
+_CHOICES = {("weather", "error_model"): {"correlated", "independent"}, ("model", "heater"): {"heat_pump", "gas"}, ("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("plan", "soft_penalty"): {"slack", "smooth"}, ("replan", "forecast"): {"persist", "none"}, ("train", "activation"): {"relu", "tanh", "gelu"},
             ("train", "loss"): {"applied", "mse"}}
 
 
@@ -306,6 +318,7 @@ def _validate(cfg: Config) -> None:
     checks = [
         (86400 % nc.dt == 0, "nmpc.dt must divide a day (86400 s)"),
         (pc.dt % nc.dt == 0, "plan.dt must be a multiple of nmpc.dt"),
+        (cfg.replan.every_s % pc.dt == 0, f"replan.every_s must be a multiple of plan.dt ({pc.dt:g} s)"),
         (ds.steps_per_day * nc.dt <= 86400, "dataset.steps_per_day * nmpc.dt must not exceed a day (86400 s)"),
         (len(ds.uncertainty_levels) >= 1, "dataset.uncertainty_levels must list at least one level"),
         (len(cfg.train.hidden) >= 1, "train.hidden must list at least one width"),

@@ -33,6 +33,7 @@ from ghcli.model import ND, NU, NX, build_collocation, build_rk4
 
 X_SCALE = np.array([10.0, 1000.0, 100.0, 1.0])
 WARM_MU_INIT = 1e-6  # barrier parameter at a primal-dual warm start (not a default: see benchmarks/bench_plan.py --warm)
+TAIL_SLACK = 1e3  # hard-bound slack fixed on the inactive tail of a re-plan [band widths]: never binding
 WARM_PUSH = ("warm_start_bound_push", "warm_start_bound_frac", "warm_start_slack_bound_push",
              "warm_start_slack_bound_frac", "warm_start_mult_bound_push")
 
@@ -54,10 +55,14 @@ class PlanSolution:
 class DayPlanner:
     """The economic OCP for one day, built once and solved for any forecast and x0."""
 
-    def __init__(self, cfg: Config, library: Path | str | None = None, solver: bool = True) -> None:
+    def __init__(self, cfg: Config, library: Path | str | None = None, solver: bool = True,
+                 shrinking: bool = False) -> None:
         """Build the OCP for ``cfg``; ``library`` is its compiled NLP (``generate_c``) if there is one.
 
         ``solver=False`` builds the symbolic problem only (for ``generate_c``), not the in-process solver.
+        ``shrinking=True`` builds the re-planning variant (``solve_rest``): the same N intervals with a
+        parameter ``active`` (N,) of 1s then 0s, so that one compiled NLP serves every remaining horizon;
+        the inactive tail has its inputs and slacks fixed by bounds and costs nothing.
         """
         self.cfg = cfg
         pc, b, e = cfg.plan, cfg.bounds, cfg.economics
@@ -69,6 +74,11 @@ class DayPlanner:
         S = sym("S", 3, N + 1)
         x0, D, prices = sym("x0", NX), sym("D", ND, N), sym("prices", 3)  # prices: p_E, p_C, p_y
         gam = sym("gamma")  # penalty smoothing (a parameter, so tests can probe it)
+        self.shrinking = shrinking
+        act = sym("active", 1, N) if shrinking else None  # 1: interval in the remaining day, 0: the tail
+
+        def masked(v: ca.MX) -> ca.MX:  # (1, N) per-interval terms, the tail's dropped when re-planning
+            return act * v if shrinking else v
         sc = ca.DM(X_SCALE)
         X = Xs * ca.repmat(sc, 1, N + 1)
         g = [(X[:, 0] - x0) / sc]
@@ -92,7 +102,7 @@ class DayPlanner:
         if self._slack_soft:  # the soft-band penalty enters through the epigraph slacks E below
             parts.pop("L_penalty")
         L = ca.Function("L", [xk, uk, pk, gk], [sum(parts.values())])
-        J = ca.sum2(L.map(N, "serial")(X[:, 1:], U, ca.repmat(prices, 1, N), ca.repmat(gam, 1, N)))
+        J = ca.sum2(masked(L.map(N, "serial")(X[:, 1:], U, ca.repmat(prices, 1, N), ca.repmat(gam, 1, N))))
         w_band = np.array(b.x_soft_max) - np.array(b.x_soft_min)
         band = ca.repmat(ca.DM(w_band), 1, N + 1)
         lo_h = ca.repmat(ca.DM(b.x_hard_min[:3]), 1, N + 1)
@@ -107,21 +117,28 @@ class DayPlanner:
             lo_s, hi_s = ca.repmat(ca.DM(b.x_soft_min), 1, N), ca.repmat(ca.DM(b.x_soft_max), 1, N)
             hard += [ca.vec(X[:3, 1:] - lo_s + E * band_n), ca.vec(hi_s - X[:3, 1:] + E * band_n)]
             c_w = ca.DM(np.array([e.c_T, e.c_C, e.c_RH]) * w_band).T
-            J = J + cfg.model.k_A_gh * dt / 3600 * ca.sum2(c_w @ E)
+            J = J + cfg.model.k_A_gh * dt / 3600 * ca.sum2(masked(c_w @ E))
             soft_vars = [ca.vec(E)]
         self._n_soft = 3 * N if self._slack_soft else 0
-        J = J + e.c_hard * cfg.model.k_A_gh * dt / 3600 * ca.sum1(ca.sum2(S))
-        # input-move regularisation: removes the degenerate chattering between heating, cooling and
-        # venting of near-equal cost, which otherwise costs IPOPT hundreds of iterations
-        J = J + pc.du_weight * ca.sumsqr(U[:, 1:] - U[:, :-1])
-        J = J - terminal_value(X[3, N], X[3, 0], cfg, p_y=prices[2])
+        if shrinking:
+            J = J + e.c_hard * cfg.model.k_A_gh * dt / 3600 * ca.sum2(ca.horzcat(1, act) * ca.sum1(S))
+            # input-move regularisation (below) within the remaining day; V on the biomass it gains
+            J = J + pc.du_weight * ca.sum2(act[:, 1:] * ca.sum1((U[:, 1:] - U[:, :-1]) ** 2))
+            B_end = X[3, 0] + ca.sum2(act * (X[3, 1:] - X[3, :-1]))
+        else:
+            J = J + e.c_hard * cfg.model.k_A_gh * dt / 3600 * ca.sum1(ca.sum2(S))
+            # input-move regularisation: removes the degenerate chattering between heating, cooling and
+            # venting of near-equal cost, which otherwise costs IPOPT hundreds of iterations
+            J = J + pc.du_weight * ca.sumsqr(U[:, 1:] - U[:, :-1])
+            B_end = X[3, N]
+        J = J - terminal_value(B_end, X[3, 0], cfg, p_y=prices[2])
         w = ca.vertcat(ca.vec(Xs), *extra, ca.vec(U), ca.vec(S), *soft_vars)
         n_eq = sum(int(gi.numel()) for gi in g)
         n_hard = 2 * 3 * (N + 1) + 2 * self._n_soft
         ipopt = {"print_level": 0, "max_iter": pc.max_iter, "tol": pc.tol, "sb": "yes", "linear_solver": "mumps",
                  "acceptable_tol": pc.acceptable_tol, "acceptable_iter": 3,
                  "mu_init": pc.mu_init, "max_soc": pc.max_soc}
-        pvec = ca.vertcat(x0, ca.vec(D), prices, gam)
+        pvec = ca.vertcat(x0, ca.vec(D), prices, gam, *([ca.vec(act)] if shrinking else []))
         self._nlp_mx = {"x": w, "p": pvec, "f": J / 100.0, "g": ca.vertcat(*g, *hard)}
         self._opts = {"print_time": False, "ipopt": ipopt}
         self.compiled = library is not None
@@ -173,17 +190,85 @@ class DayPlanner:
         w0 = np.concatenate([x_guess, xc_guess, np.full(NU * N, 0.05), np.zeros(3 * (N + 1) + self._n_soft)])
         p = np.concatenate([x0, np.asarray(d, float).ravel(), prices])  # vec(D) stacks d_0, d_1, ...
         bounds = {"lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
+        p = np.append(p, self.cfg.model.gamma)
+        if self.shrinking:
+            p = np.concatenate([p, np.ones(N)])
         t0 = time.perf_counter()
         if warm is None:
             solver = self.solver
-            sol = solver(x0=w0, p=np.append(p, self.cfg.model.gamma), **bounds)
+            sol = solver(x0=w0, p=p, **bounds)
         else:
             solver = self.warm_solver()
-            sol = solver(x0=warm["x"], lam_x0=warm["lam_x"], lam_g0=warm["lam_g"], p=np.append(p, self.cfg.model.gamma),
-                         **bounds)
+            sol = solver(x0=warm["x"], lam_x0=warm["lam_x"], lam_g0=warm["lam_g"], p=p, **bounds)
         solve_s = time.perf_counter() - t0
         self.last = {k: np.asarray(sol[k], float).ravel().copy() for k in ("x", "lam_x", "lam_g")}
         return self._solution(sol, solver.stats(), solve_s)
+
+    def blocks(self) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+        """(rows, columns) of the blocks of the decision vector and of the constraints, in order; each
+        block is a matrix vectorised column by column, one column per node or interval."""
+        N, deg, soft = self.N, self._deg, self._slack_soft
+        xb = [(NX, N + 1), *([(NX * deg, N)] if deg else []), (NU, N), (3, N + 1), *([(3, N)] if soft else [])]
+        gb = [(NX, 1), *([(NX * deg, N)] if deg else []), (NX, N), (3, N + 1), (3, N + 1),
+              *([(3, N), (3, N)] if soft else [])]
+        return xb, gb
+
+    def shifted(self, warm: dict[str, np.ndarray], steps: int) -> dict[str, np.ndarray]:
+        """A primal-dual point ``warm`` (a ``last``) moved ``steps`` intervals earlier, its tail repeated:
+        the starting point of a re-plan made ``steps`` plan steps after it."""
+        xb, gb = self.blocks()
+
+        def move(v: np.ndarray, blocks: list[tuple[int, int]]) -> np.ndarray:
+            out, i = [], 0
+            for r, c in blocks:
+                a = v[i:i + r * c].reshape(c, r)
+                i += r * c
+                k = min(steps, c - 1)
+                out.append(np.vstack([a[k:], np.repeat(a[-1:], k, axis=0)]).ravel())
+            return np.concatenate(out)
+
+        return {"x": move(warm["x"], xb), "lam_x": move(warm["lam_x"], xb), "lam_g": move(warm["lam_g"], gb)}
+
+    def solve_rest(self, x0: np.ndarray, d: np.ndarray, warm: dict[str, np.ndarray] | None = None,
+                   prices: tuple[float, float, float] | None = None) -> PlanSolution:
+        """Re-plan the rest of the day: ``len(d)`` = m <= N intervals from the measured state ``x0``
+        under the forecast ``d`` (m, 4), warm-started from ``warm`` (``shifted`` of the previous plan's
+        ``last``) or cold.  Needs ``shrinking=True``.  Returns x (m+1, 4), u (m, 4)."""
+        if not self.shrinking:
+            raise ValueError("solve_rest needs the planner built with shrinking=True")
+        N, e = self.N, self.cfg.economics
+        d = np.asarray(d, float)
+        m = len(d)
+        if not 1 <= m <= N:
+            raise ValueError(f"remaining horizon {m} outside 1..{N}")
+        if prices is None:
+            prices = (e.p_E, e.p_C, e.p_y)
+        D = np.vstack([d, np.repeat(d[-1:], N - m, axis=0)])
+        p = np.concatenate([x0, D.ravel(), prices, [self.cfg.model.gamma], np.r_[np.ones(m), np.zeros(N - m)]])
+        lbx, ubx = self._lbx.copy(), self._ubx.copy()
+        nu0 = NX * (N + 1) + self._n_extra
+        lbx[nu0 + NU * m:nu0 + NU * N] = ubx[nu0 + NU * m:nu0 + NU * N] = 0.0  # the tail's inputs: fixed
+        s0 = nu0 + NU * N
+        lbx[s0 + 3 * (m + 1):s0 + 3 * (N + 1)] = ubx[s0 + 3 * (m + 1):s0 + 3 * (N + 1)] = TAIL_SLACK
+        if self._slack_soft:
+            e0 = s0 + 3 * (N + 1)
+            lbx[e0 + 3 * m:e0 + 3 * N] = ubx[e0 + 3 * m:e0 + 3 * N] = TAIL_SLACK
+        bounds = {"lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
+        t0 = time.perf_counter()
+        if warm is None:
+            solver = self.solver
+            xs = np.asarray(x0) / X_SCALE
+            w0 = np.concatenate([np.tile(xs, N + 1), np.tile(xs, self._deg * N), np.full(NU * N, 0.05),
+                                 np.zeros(3 * (N + 1) + self._n_soft)])
+            sol = solver(x0=np.clip(w0, lbx, ubx), p=p, **bounds)
+        else:
+            solver = self.warm_solver()
+            sol = solver(x0=np.clip(warm["x"], lbx, ubx), lam_x0=warm["lam_x"], lam_g0=warm["lam_g"], p=p, **bounds)
+        solve_s = time.perf_counter() - t0
+        self.last = {k: np.asarray(sol[k], float).ravel().copy() for k in ("x", "lam_x", "lam_g")}
+        full = self._solution(sol, solver.stats(), solve_s)
+        full.x, full.u, full.slack = full.x[:m + 1], full.u[:m], full.slack[:m + 1]
+        return full
 
     def warm_solver(self) -> ca.Function:
         """IPOPT started at a given primal-dual point: barrier and bound pushes near zero (built on first use)."""

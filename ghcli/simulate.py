@@ -47,6 +47,23 @@ def planner(cfg: Config, store: Store | None = None, notice: Callable[[str], Non
                    lambda: DayPlanner(sub, library=None if store is None else planner_library(sub, store, notice)))
 
 
+def replanner_library(cfg: Config, store: Store, notice: Callable[[str], None] | None = None) -> Path | None:
+    """The shrinking-horizon planner of ``cfg`` compiled in ``store`` (compiled now if missing), or None."""
+    return compiled.library("replan", cfg, store,
+                            lambda path: DayPlanner(cfg, solver=False, shrinking=True).generate_c(path), notice)
+
+
+_REPLANNERS: dict[tuple, DayPlanner] = {}
+
+
+def replanner(cfg: Config, store: Store | None = None, notice: Callable[[str], None] | None = None) -> DayPlanner:
+    """The re-planning variant of the day planner (``DayPlanner(shrinking=True)``), built once per process."""
+    sub = Config(model=cfg.model, economics=cfg.economics, bounds=cfg.bounds, plan=cfg.plan)
+    return _cached(_REPLANNERS, (cfg.model, cfg.economics, cfg.bounds, cfg.plan), store,
+                   lambda: DayPlanner(sub, library=None if store is None else replanner_library(sub, store, notice),
+                                      shrinking=True))
+
+
 _CONTROLLERS: dict[tuple, TrackingNmpc] = {}
 
 
@@ -122,16 +139,20 @@ class DayRun:
     refs: References
     d_forecast: np.ndarray
     d_actual: np.ndarray
+    replan: dict[str, float] = field(default_factory=dict)  # re-plans made, failed, iterations, time [s]
 
 
 def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray,
                  ctrl: Controller, level: float, draw: int, n: int, x_start: np.ndarray | None = None,
-                 kicks: dict[int, np.ndarray] | None = None, on_step: Callable[[int], None] | None = None) -> DayRun:
+                 kicks: dict[int, np.ndarray] | None = None, on_step: Callable[[int], None] | None = None,
+                 replanner: DayPlanner | None = None) -> DayRun:
     """``n`` control steps of ``date`` under ``ctrl`` on the CVODES plant.
 
     The plan (x (N+1, 4), u (N, 4)) gives the references; the plant sees the forecast plus the
     seeded error of (seed, date, ``draw``) at ``level``; the loop starts from ``x_start`` (default
     the plan's x0) and ``kicks`` {step: dx} perturb the plant state (clipped to the hard box).
+    With ``replanner`` (``replanner(cfg, store)``) the rest of the day is re-planned every
+    ``replan.every_s`` from the measured state (``ghcli.replan``); ``DayRun.replan`` has its facts.
     """
     refs, d_fc, d_act = day_inputs(cfg, rec, date, plan_x, plan_u, level, draw, n)
     kick = None
@@ -142,5 +163,14 @@ def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndar
             return np.clip(x + kicks[k], lo, hi) if k in kicks else x
 
     x0 = plan_x[0] if x_start is None else x_start
-    res = run_loop(cfg, plant(cfg), ctrl, refs, d_fc, d_act, x0, n, kick=kick, on_step=on_step)
-    return DayRun(res, refs, d_fc, d_act)
+    rp = None
+    if replanner is not None and cfg.replan.every_s > 0:
+        from ghcli.replan import Replanner
+        from ghcli.weather import day_weather
+
+        _, d_plan = day_weather(rec, date, cfg.plan.dt, cfg.plan.n_steps)
+        rp = Replanner(cfg, replanner, date, np.asarray(plan_x), np.asarray(plan_u), d_plan, n)
+    res = run_loop(cfg, plant(cfg), ctrl, refs, d_fc, d_act, x0, n, kick=kick, on_step=on_step, replan=rp)
+    if rp is not None:  # the references the loop tracked
+        refs = References(x_ref=res.x_ref, u_ref=res.u_ref, d_forecast=refs.d_forecast)
+    return DayRun(res, refs, d_fc, d_act, rp.summary() if rp is not None else {})

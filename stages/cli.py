@@ -411,7 +411,8 @@ def evaluate(
     safety: Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC [default: on].")] = None,
     model: Annotated[str | None, typer.Option("--model", help="A trained network (train key or unique prefix) to evaluate as it is, e.g. in another climate with --weather; days are spread over the record (or --start/--months).")] = None,
     plot: Annotated[str | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
-    jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes if the dataset must be generated [default: all cores].")] = None,
+    jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes for the closed loops (one day each) and, if it must be generated, the dataset [default: all cores].")] = None,
+    replan_every: Annotated[float | None, typer.Option("--replan-every", help="Also run both controllers re-planning the rest of the day from the measured state every this many seconds (a multiple of plan.dt = 300 s, e.g. 3600), side by side with the static plan; 0 = off [default: config replan.every_s = 0].")] = None,
     months: MonthsOpt = None, start: StartOpt = None,
     weather: WeatherOpt = None, seed: SeedOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
@@ -433,7 +434,7 @@ def evaluate(
         ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
                        dataset__months=("--months", months), dataset__start=("--start", start),
                        evaluate__days=("--days", days), evaluate__seeds=("--seeds", seeds),
-                       evaluate__safety=("--safety", safety))
+                       evaluate__safety=("--safety", safety), replan__every_s=("--replan-every", replan_every))
         window = start is not None or months is not None
         if plot is None:
             return stage.run(ctx, levels, date, None, jobs, model=model, window=window)
@@ -464,20 +465,29 @@ def evaluate_table(res: StageResult) -> Table:
                          f"evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}"), box=box.SIMPLE_HEAD, padding=(0, 1, 0, 0),
               caption=Text("S = V - L, L, V [EUR/day, mean ± 95 % CI]; soft, hard: minutes/day outside the bounds; "
                            "step: time per control step [ms]; fb: fallbacks/day; net-NMPC: paired difference "
-                           "of S and the speed-up of the step"), caption_justify="left")
+                           "of S and the speed-up of the step; re: re-planning every replan.every_s; re-st: paired "
+                           "re-planned - static (step column: re-planning solve time per day [s])"), caption_justify="left")
     for col in ("unc.", "ctrl", "S ± CI", "L", "V", "soft", "hard", "step", "fb"):
         t.add_column(col, justify="right", no_wrap=True)
+    label = {"nmpc": "NMPC", "network": "net", "nmpc_replan": "NMPC re", "network_replan": "net re"}
     for level, entry in res.metrics.items():
         if not isinstance(entry, dict):
             continue
         for name in CONTROLLERS:
+            if name not in entry:
+                continue
             s = entry[name]
-            t.add_row(f"{float(level) * 100:g}%", "NMPC" if name == "nmpc" else "net",
+            t.add_row(f"{float(level) * 100:g}%", label[name],
                       f"{s['S_eur']:.1f}±{s['S_eur_ci95']:.1f}", f"{s['L_eur']:.1f}", f"{s['V_eur']:.1f}",
                       f"{s['soft_violation_min']:.0f}", f"{s['hard_violation_min']:.1f}",
                       f"{s['step_ms_mean']:.3g}", f"{s['fallbacks']:.1f}")
         t.add_row("", "net-NMPC", f"{entry['paired_S_diff_eur']:.1f}±{entry['paired_S_diff_ci95']:.1f}",
-                  "", "", "", "", f"/{entry['speedup']:.0f}", "", end_section=True)
+                  "", "", "", "", f"/{entry['speedup']:.0f}", "", end_section="replan_gain" not in entry)
+        for name, gain in entry.get("replan_gain", {}).items():
+            g = {c: gain[c] for c in ("S_eur", "soft_violation_min", "hard_violation_min")}
+            t.add_row("", f"{label[name]} re-st", f"{g['S_eur']['mean']:+.1f}±{g['S_eur']['ci95']:.1f}", "", "",
+                      f"{g['soft_violation_min']['mean']:+.0f}", f"{g['hard_violation_min']['mean']:+.1f}",
+                      f"{entry[name + '_replan']['replan_s']:.0f}s", "", end_section=name == "network")
     return t
 
 

@@ -26,7 +26,12 @@ from ghcli.export import ExtensionPolicy, compile_extension, compiler
 from ghcli.model import INPUT_NAMES, STATE_NAMES
 from ghcli.interrupt import interruptible
 from ghcli.network_controller import NetworkController
-from ghcli.simulate import controller, controller_library, simulate_day
+from ghcli.config import Config
+from ghcli.export import ExtensionPolicy
+from ghcli.simulate import controller, controller_library, replanner, replanner_library, simulate_day
+from ghcli.simulate import record as sim_record
+from ghcli.store import Store
+from ghcli.weather import BUNDLED
 from ghcli.nmpc import TrackingNmpc
 from ghcli.policy import NumpyPolicy, PolicyWeights
 from ghcli.keys import stage_key
@@ -40,12 +45,13 @@ from stages import weather as weather_stage
 STAGE = "evaluate"
 VERSION = STAGE_VERSIONS[STAGE]
 READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed",
-         "dataset.steps_per_day", "evaluate")
+         "dataset.steps_per_day", "evaluate", "replan")
 UPSTREAM = ("train", "weather")
-CONTROLLERS = ("nmpc", "network")
+CONTROLLERS = ("nmpc", "network", "nmpc_replan", "network_replan")  # the last two with replan.every_s > 0
+REPLAN_REPORT = ("replans", "replan_failures", "replan_iterations", "replan_s", "replan_s_max")
 REPORT = ("S_eur", "L_eur", "V_eur", "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg", "soft_violation_min",
           "hard_violation_min", "rmse_T", "rmse_C", "rmse_RH", "step_ms_mean", "step_ms_sd", "step_ms_median",
-          "step_ms_p95", "step_ms_max", "fallbacks", "clipped_steps", "failures")
+          "step_ms_p95", "step_ms_max", "fallbacks", "clipped_steps", "failures", *REPLAN_REPORT)
 T975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23, 15: 2.13,
         20: 2.09, 30: 2.04}
 
@@ -64,13 +70,6 @@ def mean_ci(v: np.ndarray) -> tuple[float, float]:
     if len(v) < 2:
         return float(v.mean()), float("nan")
     return float(v.mean()), float(t975(len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
-
-
-def _policy(ctx: RunContext, weights: PolicyWeights, key: str) -> tuple[Any, str]:
-    if compiler() is not None:
-        ctx.store.ensure_store()
-        return ExtensionPolicy(compile_extension(weights, ctx.store.root / ".build" / key[:16])), "c"
-    return NumpyPolicy(weights), "numpy"
 
 
 def key(ctx: RunContext, train_key: str, weather_key: str, levels: list[float], dates: list[dt.date],
@@ -134,7 +133,7 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
     art = ctx.store.get(STAGE, k) if policy_override is None else None
     cached = art is not None
     if art is None:
-        art = _compute(ctx, rec, dates, levels, seeds, safety, weights, train_art, k, policy_override)
+        art = _compute(ctx, rec, dates, levels, seeds, safety, weights, train_art, k, policy_override, jobs)
     artifacts = [str(art.file(n)) for n in ("runs.parquet", "trajectories.parquet", "results.md", "results.json")]
     if plot is not None:
         artifacts += _plots(ctx, art, plot)
@@ -147,48 +146,50 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
 
 
 def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float], seeds: int, safety: bool,
-             weights: PolicyWeights, train_art: Any, key: str, policy_override: Any) -> Any:
+             weights: PolicyWeights, train_art: Any, key: str, policy_override: Any, jobs: int = 1) -> Any:
+    import dataclasses
+
+    from joblib import Parallel, delayed, parallel_config
     from rich.progress import Progress
 
     cfg = ctx.config
-    n = cfg.dataset.steps_per_day
-    nmpc = controller(cfg, ctx.store, ctx.store.notice)
-    fallback = TrackingNmpc(cfg, library=controller_library(cfg, ctx.store)) if safety else None  # its own warm start
-    ref = NumpyPolicy(weights)
-    policy, path = (policy_override, "override") if policy_override is not None else _policy(ctx, weights, train_art.key)
-    net = NetworkController(cfg, policy, ref, safety, fallback)
-    runs, trajs = [], []
-    total = len(levels) * len(dates) * seeds * 2
+    src = cfg.weather.source
+    src = src if src in BUNDLED else str(Path(src).resolve())  # workers may run elsewhere
+    cfg = dataclasses.replace(cfg, weather=dataclasses.replace(cfg.weather, source=src))
+    controller_library(cfg, ctx.store, ctx.store.notice)  # compiled once here, not in every worker
+    if cfg.replan.every_s > 0:
+        replanner_library(cfg, ctx.store, ctx.store.notice)
+    if policy_override is not None:
+        ext, path = None, "override"
+    elif compiler() is not None:
+        ctx.store.ensure_store()
+        ext, path = str(compile_extension(weights, ctx.store.root / ".build" / train_art.key[:16])), "c"
+    else:
+        ext, path = None, "numpy"
+    plans = {d: plan_stage.get(ctx, rec, d)[0] for d in dates}
+    root = str(ctx.store.root.resolve())
+    tasks = [(d, plans[d].x, plans[d].u) for d in dates]
+    out: dict[dt.date, tuple[list[dict], list[pd.DataFrame]]] = {}
     with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog, interruptible() as guard:
-        task = prog.add_task("closed loops", total=total)
-        for level in levels:
-            for date in dates:
-                plan, _ = plan_stage.get(ctx, rec, date)
-                for draw in range(seeds):
-                    for name, ctrl in (("nmpc", nmpc), ("network", net)):
-                        day = simulate_day(cfg, rec, date, plan.x, plan.u, ctrl, level, draw, n,
-                                           on_step=lambda _k: guard.check())
-                        res, refs = day.result, day.refs
-                        m = score(res.x, res.u, cfg.nmpc.dt, cfg)
-                        m.update(tracking_rmse(res.x, refs.x_ref))
-                        m.update({k.replace("wall_ms", "step_ms"): v for k, v in timing_stats(res.info["wall_ms"], "wall_ms").items()})
-                        m["fallbacks"] = int(np.sum(res.info["fallback"]))
-                        m["clipped_steps"] = int(np.sum(res.info.get("clipped", np.zeros(0))))
-                        m["failures"] = int(np.sum(~res.info["success"].astype(bool)))
-                        if "safety_ms" in res.info:
-                            m["safety_ms_mean"] = float(np.mean(res.info["safety_ms"]))
-                        runs.append({"uncertainty": level, "date": date.isoformat(), "draw": draw, "controller": name, **m})
-                        tr = pd.DataFrame(res.x[:-1], columns=list(STATE_NAMES))
-                        tr[list(INPUT_NAMES)] = res.u
-                        tr[[f"{s}_ref" for s in STATE_NAMES]] = refs.x_ref[:-1]
-                        tr[[f"{s}_next" for s in STATE_NAMES]] = res.x[1:]
-                        tr.insert(0, "step", np.arange(n))
-                        tr.insert(0, "controller", name)
-                        tr.insert(0, "draw", draw)
-                        tr.insert(0, "date", date.isoformat())
-                        tr.insert(0, "uncertainty", level)
-                        trajs.append(tr)
-                        prog.advance(task)
+        task = prog.add_task(f"closed loops ({len(dates)} days x {len(levels)} levels x {seeds} draws)",
+                             total=len(dates))
+        if jobs <= 1 or len(dates) == 1 or policy_override is not None:
+            for d, px, pu in tasks:
+                out[d] = eval_date(cfg, root, d, px, pu, levels, seeds, safety, weights, ext, policy_override,
+                                   on_step=lambda _k: guard.check())
+                prog.advance(task)
+        else:
+            with parallel_config(backend="loky", n_jobs=min(jobs, len(dates))):
+                par = Parallel(return_as="generator_unordered")
+                for d, res in par(delayed(_eval_date_job)(cfg, root, d, px, pu, levels, seeds, safety, weights, ext)
+                                  for d, px, pu in tasks):
+                    out[d] = res
+                    prog.advance(task)
+    order = {d: i for i, d in enumerate(dates)}
+    runs = [r for d in dates for r in out[d][0]]
+    runs.sort(key=lambda r: (r["uncertainty"], order[dt.date.fromisoformat(r["date"])]))  # stable: draw, controller
+    trajs = [t for d in dates for t in out[d][1]]
+    trajs.sort(key=lambda t: (float(t["uncertainty"].iloc[0]), order[dt.date.fromisoformat(t["date"].iloc[0])]))
     runs_df = pd.DataFrame(runs)
     summary = summarise(runs_df)
     summary["policy_path"] = path
@@ -196,7 +197,8 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
     payload = {"version": VERSION, "levels": levels, "dates": [d.isoformat() for d in dates], "seeds": seeds,
                "weather": rec.name, "weather_key": weather_stage.key(ctx, rec, 300),
                "trained_on": train_art.meta["payload"].get("weather"),
-               "trained_on_key": train_art.meta["payload"].get("weather_key")}
+               "trained_on_key": train_art.meta["payload"].get("weather_key"),
+               "replan_every_s": cfg.replan.every_s}
     tables = {"runs.parquet": pa.Table.from_pandas(runs_df, preserve_index=False),
               "trajectories.parquet": pa.Table.from_pandas(pd.concat(trajs, ignore_index=True), preserve_index=False)}
     import json
@@ -205,12 +207,84 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
     return ctx.store.put(STAGE, key, payload, tables=tables, files=files, metrics=summary)
 
 
+def _eval_date_job(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray,
+                   levels: list[float], seeds: int, safety: bool, weights: PolicyWeights,
+                   ext: str | None) -> tuple[dt.date, tuple[list[dict], list[pd.DataFrame]]]:
+    return date, eval_date(cfg, root, date, plan_x, plan_u, levels, seeds, safety, weights, ext, None)
+
+
+def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray, levels: list[float],
+              seeds: int, safety: bool, weights: PolicyWeights, ext: str | None, policy_override: Any,
+              on_step: Any = None) -> tuple[list[dict], list[pd.DataFrame]]:
+    """Every level x draw x controller of one day (in a worker process or in-process): rows and trajectories.
+
+    Controllers: the NMPC and the network on the static plan and, with ``replan.every_s`` > 0, both
+    again re-planning (``nmpc_replan``, ``network_replan``), all on the same actual weather.
+    """
+    store = Store(root)
+    n = cfg.dataset.steps_per_day
+    rec = sim_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    nmpc = controller(cfg, store)
+    fallback = TrackingNmpc(cfg, library=controller_library(cfg, store)) if safety else None  # its own warm start
+    ref = NumpyPolicy(weights)
+    if policy_override is not None:
+        policy = policy_override
+    else:
+        policy = ExtensionPolicy(Path(ext)) if ext is not None else NumpyPolicy(weights)
+    net = NetworkController(cfg, policy, ref, safety, fallback)
+    rp = replanner(cfg, store) if cfg.replan.every_s > 0 else None
+    variants = [(name, ctrl, None) for name, ctrl in (("nmpc", nmpc), ("network", net))]
+    if rp is not None:
+        variants += [(f"{name}_replan", ctrl, rp) for name, ctrl in (("nmpc", nmpc), ("network", net))]
+    runs, trajs = [], []
+    for level in levels:
+        for draw in range(seeds):
+            for name, ctrl, planner_ in variants:
+                day = simulate_day(cfg, rec, date, plan_x, plan_u, ctrl, level, draw, n, on_step=on_step,
+                                   replanner=planner_)
+                res, refs = day.result, day.refs
+                m = score(res.x, res.u, cfg.nmpc.dt, cfg)
+                m.update(tracking_rmse(res.x, refs.x_ref))
+                m.update({k.replace("wall_ms", "step_ms"): v for k, v in timing_stats(res.info["wall_ms"], "wall_ms").items()})
+                m["fallbacks"] = int(np.sum(res.info["fallback"]))
+                m["clipped_steps"] = int(np.sum(res.info.get("clipped", np.zeros(0))))
+                m["failures"] = int(np.sum(~res.info["success"].astype(bool)))
+                if "safety_ms" in res.info:
+                    m["safety_ms_mean"] = float(np.mean(res.info["safety_ms"]))
+                m.update({k: 0.0 for k in REPLAN_REPORT} | day.replan)
+                runs.append({"uncertainty": level, "date": date.isoformat(), "draw": draw, "controller": name, **m})
+                tr = pd.DataFrame(res.x[:-1], columns=list(STATE_NAMES))
+                tr[list(INPUT_NAMES)] = res.u
+                tr[[f"{s}_ref" for s in STATE_NAMES]] = refs.x_ref[:-1]
+                tr[[f"{s}_next" for s in STATE_NAMES]] = res.x[1:]
+                tr.insert(0, "step", np.arange(n))
+                tr.insert(0, "controller", name)
+                tr.insert(0, "draw", draw)
+                tr.insert(0, "date", date.isoformat())
+                tr.insert(0, "uncertainty", level)
+                trajs.append(tr)
+    return runs, trajs
+
+
+def _paired(g: pd.DataFrame, a: str, b: str, col: str) -> tuple[float, float]:
+    """Mean and 95 % CI half-width of b - a in ``col``, paired by (date, draw)."""
+    va = g[g["controller"] == a].sort_values(["date", "draw"])[col].to_numpy()
+    vb = g[g["controller"] == b].sort_values(["date", "draw"])[col].to_numpy()
+    return mean_ci(vb - va)
+
+
 def summarise(runs: pd.DataFrame) -> dict[str, Any]:
-    """Per level and controller: mean and CI95 of the report columns; paired S difference."""
+    """Per level and controller: mean and CI95 of the report columns; paired differences.
+
+    ``paired_S_diff_eur``: network - NMPC on the static plan; with re-planning also
+    ``paired_S_diff_replan_eur`` (network - NMPC, both re-planning) and ``replan_gain``: re-planned
+    minus static, per controller, for S and the violation minutes.
+    """
     out: dict[str, Any] = {}
     for level, g in runs.groupby("uncertainty"):
         entry: dict[str, Any] = {}
-        for name in CONTROLLERS:
+        present = [c for c in CONTROLLERS if (g["controller"] == c).any()]
+        for name in present:
             sub = g[g["controller"] == name]
             stats = {}
             for col in REPORT:
@@ -220,25 +294,31 @@ def summarise(runs: pd.DataFrame) -> dict[str, Any]:
                     stats[f"{col}_ci95"] = ci
             stats["runs"] = len(sub)
             entry[name] = stats
-        a = g[g["controller"] == "nmpc"].sort_values(["date", "draw"])["S_eur"].to_numpy()
-        b = g[g["controller"] == "network"].sort_values(["date", "draw"])["S_eur"].to_numpy()
-        m, ci = mean_ci(b - a)
-        entry["paired_S_diff_eur"] = m
-        entry["paired_S_diff_ci95"] = ci
-        entry["S_ratio"] = float(b.mean() / a.mean()) if a.mean() != 0 else float("nan")
+        entry["paired_S_diff_eur"], entry["paired_S_diff_ci95"] = _paired(g, "nmpc", "network", "S_eur")
+        a, b = entry["nmpc"]["S_eur"], entry["network"]["S_eur"]
+        entry["S_ratio"] = float(b / a) if a != 0 else float("nan")
         entry["speedup"] = entry["nmpc"]["step_ms_mean"] / entry["network"]["step_ms_mean"]
+        if "nmpc_replan" in present:
+            entry["paired_S_diff_replan_eur"], entry["paired_S_diff_replan_ci95"] = _paired(
+                g, "nmpc_replan", "network_replan", "S_eur")
+            entry["replan_gain"] = {
+                name: {col: dict(zip(("mean", "ci95"), _paired(g, name, f"{name}_replan", col), strict=True))
+                       for col in ("S_eur", "soft_violation_min", "hard_violation_min")}
+                for name in ("nmpc", "network")}
         out[f"{level:g}"] = entry
     return out
 
 
 def markdown(summary: dict[str, Any], runs: pd.DataFrame) -> str:
-    """Tables I and II of the paper, as measured here."""
+    """Tables I and II of the paper, as measured here (and static against re-planned, if run)."""
     lines = ["| uncertainty | controller | S [EUR] | L [EUR] | V [EUR] | soft viol. [min] | hard viol. [min] | "
              "step mean [ms] | step SD [ms] | fallbacks | runs |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for level, entry in summary.items():
         if not isinstance(entry, dict):
             continue
         for name in CONTROLLERS:
+            if name not in entry:
+                continue
             s = entry[name]
             ci = s.get("S_eur_ci95", float("nan"))
             lines.append(f"| {float(level) * 100:g} % | {name} | {s['S_eur']:.2f} ± {ci:.2f} | {s['L_eur']:.2f} | "
@@ -251,6 +331,18 @@ def markdown(summary: dict[str, Any], runs: pd.DataFrame) -> str:
         if isinstance(entry, dict):
             lines.append(f"| {float(level) * 100:g} % | {entry['paired_S_diff_eur']:.2f} ± "
                          f"{entry['paired_S_diff_ci95']:.2f} | {entry['S_ratio']:.4f} | {entry['speedup']:.0f}x |")
+    if any(isinstance(e, dict) and "replan_gain" in e for e in summary.values()):
+        lines += ["", "| uncertainty | controller | re-planned - static: S [EUR] | soft viol. [min] | hard viol. [min] | "
+                  "re-plans/day | re-plan time [s/day] |", "|---|---|---|---|---|---|---|"]
+        for level, entry in summary.items():
+            if not (isinstance(entry, dict) and "replan_gain" in entry):
+                continue
+            for name, gain in entry["replan_gain"].items():
+                r = entry[f"{name}_replan"]
+                cells = [f"{gain[c]['mean']:+.2f} ± {gain[c]['ci95']:.2f}" for c in
+                         ("S_eur", "soft_violation_min", "hard_violation_min")]
+                lines.append(f"| {float(level) * 100:g} % | {name} | {' | '.join(cells)} | {r['replans']:.0f} | "
+                             f"{r['replan_s']:.1f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -1,0 +1,146 @@
+"""Re-planning in the closed loop: the day's economic OCP re-solved from the measured state.
+
+Every ``replan.every_s`` [s] (a multiple of the plan step) the controller re-solves the rest of
+the day (a shrinking horizon: the intervals up to midnight, ``DayPlanner.solve_rest``) from the
+plant state it measures, under the forecast corrected by the forecast error it measures now.
+Both the NMPC and the network then track the newest plan.
+
+Why a shrinking horizon and not a rolling 24 h one: it is the day's problem re-solved with what
+is known now, so with a perfect forecast and perfect tracking it returns the static plan's own
+tail (Bellman's principle; ``tests/test_replan.py`` checks it), and re-planning changes the
+outcome only through what the static plan could not know.  A rolling horizon would change the
+problem (tomorrow's weather, no end of day) even when nothing went wrong.
+
+Forecast correction (``replan.forecast = "persist"``): the controller measures the current
+weather d_k, hence the current normalised error e_k = (d_k - f_k) / s_k (the error model's
+scale s, ``ghcli.uncertainty``), and expects it to decay as the error model says:
+E[e(t_k + tau)] = rho(tau) e_k with rho = exp(-tau / error_tau_s) for the correlated model and
+rho = 0 (after the current step) for independent noise.  The corrected forecast is
+f(t) + rho(t - t_k) e_k s(t), clipped to the physical ranges.  ``"none"`` re-plans under the
+original forecast (only the state is new).
+
+Each re-plan is warm-started (primal and dual) from the previous plan, shifted by the plan steps
+elapsed.  The first one starts from the static plan's own solution, computed once per day and
+process by the same shrinking-horizon NLP over the whole day (it reproduces the stored plan).
+A re-plan that fails keeps the current plan (recorded in ``records``, never fatal).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ghcli.closed_loop import references
+from ghcli.config import Config
+from ghcli.model import h_sat_exact
+from ghcli.ocp import DayPlanner
+
+_BASE: dict[tuple, dict[str, np.ndarray]] = {}  # (date, x0, planner id): primal-dual point of the full day
+
+
+def error_scale(d: np.ndarray, T_floor: float) -> np.ndarray:
+    """The error model's scale s (n, 4): |d| per channel, max(|T_out|, T_floor) for T_out."""
+    s = np.abs(np.atleast_2d(d)).astype(float)
+    s[:, 0] = np.maximum(s[:, 0], T_floor)
+    return s
+
+
+def corrected_forecast(cfg: Config, f: np.ndarray, d_now: np.ndarray, f_now: np.ndarray, lead_s: np.ndarray,
+                       mode: str = "persist") -> np.ndarray:
+    """The forecast f (m, 4) at lead times ``lead_s`` (m,) [s] after now, corrected by the error
+    measured now (actual ``d_now`` against forecast ``f_now``, both (4,)), as the module explains."""
+    f = np.asarray(f, float)
+    if mode == "none":
+        return f.copy()
+    w = cfg.weather
+    s_now = error_scale(f_now, w.error_T_floor)[0]
+    e_now = np.divide(np.asarray(d_now, float) - f_now, s_now, out=np.zeros(4), where=s_now > 1e-9)
+    e_now = np.clip(e_now, -1.0, 1.0)  # a 100 % error bound: the scale is near zero at dusk and dawn
+    lead = np.asarray(lead_s, float)
+    if w.error_model == "correlated":
+        rho = np.exp(-lead / w.error_tau_s)
+    else:
+        rho = (lead <= 0).astype(float)
+    d = f + rho[:, None] * e_now[None, :] * error_scale(f, w.error_T_floor)
+    d[:, 1] = np.maximum(d[:, 1], 0.0)
+    d[:, 3] = np.maximum(d[:, 3], 0.0)
+    d[:, 2] = np.clip(d[:, 2], 0.0, h_sat_exact(d[:, 0]))
+    return d
+
+
+@dataclass
+class ReplanRecord:
+    """One re-plan: control step, plan steps left, IPOPT status and iterations, solve time [s]."""
+
+    step: int
+    remaining: int
+    status: str
+    success: bool
+    iterations: int
+    solve_s: float
+
+
+@dataclass
+class Replanner:
+    """Re-plans one closed-loop day; call it at every control step (``run_loop``'s ``replan``).
+
+    ``plan_x`` (N+1, 4), ``plan_u`` (N, 4): the static plan; ``d_plan`` (N, 4): the day's forecast
+    at the plan step; ``n``: control steps in the day.
+    """
+
+    cfg: Config
+    planner: DayPlanner
+    date: dt.date
+    plan_x: np.ndarray
+    plan_u: np.ndarray
+    d_plan: np.ndarray
+    n: int
+    records: list[ReplanRecord] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        c, p = self.cfg, self.cfg.plan
+        self.every = int(round(c.replan.every_s / c.nmpc.dt))  # control steps between re-plans
+        self.ratio = int(round(p.dt / c.nmpc.dt))  # control steps per plan step
+        self.warm: dict[str, np.ndarray] | None = None
+        self.warm_at = 0  # plan step at which ``warm`` starts
+
+    def base(self) -> dict[str, np.ndarray]:
+        """The primal-dual solution of the whole day from the plan's x0 (the static plan), once per process."""
+        k = (self.date, tuple(np.round(self.plan_x[0], 9)), id(self.planner), self.d_plan.tobytes())
+        if k not in _BASE:
+            while len(_BASE) >= 16:
+                _BASE.pop(next(iter(_BASE)))
+            self.planner.solve(self.plan_x[0], self.d_plan)
+            _BASE[k] = self.planner.last
+        return _BASE[k]
+
+    def __call__(self, k: int, x: np.ndarray, d_now: np.ndarray, f_now: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """At control step ``k`` with measured state ``x`` (4,), weather ``d_now`` and its forecast
+        ``f_now``: the new references (x_ref (n-k+1, 4), u_ref (n-k, 4)) from step k on, or None."""
+        if k == 0 or self.every <= 0 or k % self.every:
+            return None
+        j = k // self.ratio  # plan steps elapsed
+        N = self.planner.N
+        if j >= N:
+            return None
+        if self.warm is None:
+            self.warm, self.warm_at = self.base(), 0
+        lead = (np.arange(j, N) - j) * self.cfg.plan.dt
+        d = corrected_forecast(self.cfg, self.d_plan[j:], d_now, f_now, lead, self.cfg.replan.forecast)
+        sol = self.planner.solve_rest(np.asarray(x, float), d, warm=self.planner.shifted(self.warm, j - self.warm_at))
+        self.records.append(ReplanRecord(k, N - j, sol.status, sol.success, sol.iterations, sol.solve_s))
+        if not sol.success:
+            return None
+        self.warm, self.warm_at = self.planner.last, j
+        refs = references(sol.x, sol.u, d, self.cfg.plan.dt, self.cfg.nmpc.dt, self.n - k)
+        return refs.x_ref, refs.u_ref
+
+    def summary(self) -> dict[str, float]:
+        """Re-plans made, failed, IPOPT iterations and solve time [s] over the day."""
+        r = self.records
+        return {"replans": len(r), "replan_failures": sum(not x.success for x in r),
+                "replan_iterations": float(sum(x.iterations for x in r)),
+                "replan_s": float(sum(x.solve_s for x in r)),
+                "replan_s_max": float(max((x.solve_s for x in r), default=0.0))}
