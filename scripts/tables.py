@@ -5,7 +5,9 @@
 KEY (a prefix of at least 6 hex digits) is an ``ghcli evaluate`` artifact; KEY2, if given, the same
 network evaluated with ``weather.error_model = "independent"``.  Prints the main table (S, L, V,
 violations, fallbacks, step time), the paired differences, the parts of L next to V, and the
-two-error-model table next to the paper's Table I.
+two-error-model table next to the paper's Table I; for an evaluation with ``--replan-every``, also
+static against re-planned per controller (paired, with violation minutes and re-planning time) and
+all four controllers under both error models next to Table I.
 """
 
 from __future__ import annotations
@@ -86,6 +88,48 @@ def models_table(cor: pd.DataFrame, ind: pd.DataFrame) -> str:
     return "\n".join(out)
 
 
+def _pair(g: pd.DataFrame, a: str, b: str, col: str) -> np.ndarray:
+    va = g[g["controller"] == a].sort_values(["date", "draw"])[col].to_numpy()
+    vb = g[g["controller"] == b].sort_values(["date", "draw"])[col].to_numpy()
+    return vb - va
+
+
+def replan_table(df: pd.DataFrame) -> str:
+    """Static against re-planned, per level and controller: S, paired gain, violation minutes, re-plan time."""
+    out = ["| uncertainty | controller | S static | S re-planned | re-planned - static (paired) | soft min static -> re | "
+           "hard min static -> re | re-plans/day, failed | re-plan solve [s/day] |", "|---|---|---|---|---|---|---|---|---|"]
+    for level, g in df.groupby("uncertainty"):
+        for name, label in (("nmpc", "NMPC"), ("network", "network")):
+            st, re = g[g["controller"] == name], g[g["controller"] == f"{name}_replan"]
+            if re.empty:
+                continue
+            d = _pair(g, name, f"{name}_replan", "S_eur")
+            out.append(f"| {level * 100:g} % | {label} | {st['S_eur'].mean():.2f} ± {ci95(st['S_eur'].to_numpy()):.2f} | "
+                       f"{re['S_eur'].mean():.2f} ± {ci95(re['S_eur'].to_numpy()):.2f} | {d.mean():+.2f} ± {ci95(d):.2f} | "
+                       f"{st['soft_violation_min'].mean():.0f} -> {re['soft_violation_min'].mean():.0f} | "
+                       f"{st['hard_violation_min'].mean():.1f} -> {re['hard_violation_min'].mean():.1f} | "
+                       f"{re['replans'].mean():.0f}, {re['replan_failures'].sum():.0f} | "
+                       f"{re['replan_s'].mean():.1f} (max one {re['replan_s_max'].max():.1f} s) |")
+        if (g["controller"] == "nmpc_replan").any():
+            d = _pair(g, "nmpc_replan", "network_replan", "S_eur")
+            out.append(f"| {level * 100:g} % | network - NMPC, re-planned | | | {d.mean():+.2f} ± {ci95(d):.2f} | | | | |")
+    return "\n".join(out)
+
+
+def replan_models_table(cor: pd.DataFrame, ind: pd.DataFrame) -> str:
+    """S of the four controllers under both error models, next to the paper's Table I."""
+    names = ("nmpc", "nmpc_replan", "network", "network_replan")
+    head = " | ".join(f"{m}: {n}" for m in ("corr.", "indep.") for n in ("NMPC", "NMPC re", "net", "net re"))
+    out = [f"| uncertainty | {head} | paper NMPC | paper DNN |", "|---|" + "---|" * 10]
+    for i, (level, g) in enumerate(cor.groupby("uncertainty")):
+        h = ind[ind["uncertainty"] == level]
+        cells = [f"{f[f['controller'] == n]['S_eur'].mean():.1f}" if (f["controller"] == n).any() else "-"
+                 for f in (g, h) for n in names]
+        out.append(f"| {level * 100:g} % | " + " | ".join(cells) + f" | {PAPER_S['nmpc'][i]:.2f} | "
+                   f"{PAPER_S['network'][i]:.2f} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("key")
@@ -97,12 +141,18 @@ def main() -> None:
     print(main_table(df), "\n")
     print(paired(df), "\n")
     print(l_over_v(df), "\n")
+    replanned = (df["controller"] == "nmpc_replan").any()
+    if replanned:
+        print(replan_table(df), "\n")
     if args.independent:
         ind = runs(store, args.independent)
         print(main_table(ind), "\n")
         print(paired(ind), "\n")
         print(l_over_v(ind), "\n")
-        print(models_table(df, ind))
+        print(models_table(df, ind), "\n")
+        if replanned:
+            print(replan_table(ind), "\n")
+            print(replan_models_table(df, ind))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,128 @@
+"""Re-planning: the shrinking-horizon planner, the forecast correction and the closed loop with re-plans."""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+
+import numpy as np
+import pytest
+
+from ghcli import replan as rp_mod
+from ghcli.config import Config
+from ghcli.context import RunContext
+from ghcli.errors import GhcliError
+from ghcli.config import apply_overrides
+from ghcli.replan import corrected_forecast
+from ghcli.simulate import controller, planner, record, replanner, simulate_day
+from ghcli.weather import day_weather
+from tests.conftest import replace
+
+DAY = dt.date(2001, 7, 10)
+
+
+@pytest.fixture(scope="module")
+def setup(small_cfg, shared_store):
+    cfg = replace(small_cfg, "replan", every_s=600.0)
+    rec = record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    _, d = day_weather(rec, DAY, cfg.plan.dt, cfg.plan.n_steps)
+    sol = planner(cfg, shared_store).solve(np.array(cfg.plan.x0), d)
+    assert sol.success
+    return cfg, rec, d, sol, replanner(cfg, shared_store), controller(cfg, shared_store)
+
+
+def test_shrinking_planner_over_the_whole_day_is_the_static_plan(setup):
+    cfg, _, d, sol, R, _ = setup
+    full = R.solve(np.array(cfg.plan.x0), d)
+    assert full.success
+    assert np.max(np.abs(full.x - sol.x)) < 1e-6
+    assert abs(full.objective - sol.objective) < 1e-6
+
+
+def test_replan_from_the_plans_own_state_returns_its_tail(setup):
+    """Bellman: with the same forecast and the plan's own state at step j, the rest of the day is the plan's tail."""
+    cfg, _, d, sol, R, _ = setup
+    R.solve(np.array(cfg.plan.x0), d)
+    for j in (12, 150):
+        rest = R.solve_rest(sol.x[j], d[j:], warm=R.shifted(R.last, j))
+        assert rest.success and rest.x.shape == (289 - j, 4) and rest.u.shape == (288 - j, 4)
+        err = np.max(np.abs(rest.x - sol.x[j:]), axis=0)
+        assert np.all(err[:3] < [0.05, 2.0, 0.2]), err
+
+
+def test_solve_rest_needs_the_shrinking_planner(setup, shared_store):
+    cfg, _, d, sol, _, _ = setup
+    with pytest.raises(ValueError):
+        planner(cfg, shared_store).solve_rest(sol.x[10], d[10:])
+
+
+def test_corrected_forecast_persists_the_measured_error():
+    cfg = Config()
+    f = np.tile([10.0, 400.0, 8.0, 300.0], (13, 1))
+    d_now = np.array([12.0, 420.0, 7.0, 240.0])
+    lead = np.arange(13) * 300.0
+    c = corrected_forecast(cfg, f, d_now, f[0], lead)
+    assert np.allclose(c[0], d_now)  # now: what is measured
+    rho = np.exp(-lead / cfg.weather.error_tau_s)
+    assert np.allclose(c[:, 3] - f[:, 3], rho * (240.0 - 300.0))  # then the error decays with the correlation time
+    ind = corrected_forecast(replace(cfg, "weather", error_model="independent"), f, d_now, f[0], lead)
+    assert np.allclose(ind[0], d_now) and np.allclose(ind[1:], f[1:])  # white noise: nothing persists
+    assert np.allclose(corrected_forecast(cfg, f, d_now, f[0], lead, mode="none"), f)
+    night = corrected_forecast(cfg, np.zeros((3, 4)) + [5, 400, 5, 0], np.array([5, 400, 5, 0.0]),
+                               np.array([5, 400, 5, 0.0]), lead[:3])
+    assert np.all(np.isfinite(night)) and np.all(night[:, 3] == 0)
+
+
+def test_loop_starts_each_replan_from_the_measured_state_and_is_reproducible(setup):
+    cfg, rec, d, sol, R, C = setup
+    n = 60
+    kicks = {20: np.array([1.5, 60.0, -5.0, 0.0])}  # the plant leaves the plan: the re-plan at 20 must start there
+    a = simulate_day(cfg, rec, DAY, sol.x, sol.u, C, 0.3, 0, n, kicks=kicks, replanner=R)
+    assert a.replan["replans"] == 5 and a.replan["replan_failures"] == 0
+    x, xr = a.result.x, a.result.x_ref
+    for k in (10, 20, 30, 40, 50):
+        assert np.allclose(xr[k], x[k], atol=1e-6), k  # the new plan's first state is the measured one
+    static = simulate_day(cfg, rec, DAY, sol.x, sol.u, C, 0.3, 0, n, kicks=kicks)
+    assert np.abs(static.refs.x_ref[20] - x[20]).max() > 1.0  # the old plan's is not
+    rp_mod._BASE.clear()  # the warm start of the first re-plan recomputed: the same trajectory
+    b = simulate_day(cfg, rec, DAY, sol.x, sol.u, C, 0.3, 0, n, kicks=kicks, replanner=R)
+    assert np.array_equal(a.result.x, b.result.x) and np.array_equal(a.result.u, b.result.u)
+
+
+def test_replanning_off_is_the_static_loop(setup):
+    cfg, rec, d, sol, R, C = setup
+    off = replace(cfg, "replan", every_s=0.0)
+    a = simulate_day(off, rec, DAY, sol.x, sol.u, C, 0.2, 1, 40, replanner=R)
+    b = simulate_day(off, rec, DAY, sol.x, sol.u, C, 0.2, 1, 40)
+    assert a.replan == {} and np.array_equal(a.result.x, b.result.x) and np.array_equal(a.result.u, b.result.u)
+
+
+def test_evaluate_runs_static_and_replanned_side_by_side(small_ctx, small_policy):
+    from stages import evaluate
+
+    on = RunContext(config=replace(small_ctx.config, "replan", every_s=900.0), store=small_ctx.store, quiet=True)
+    a = evaluate.run(small_ctx, [0.3], date="2001-07-10", jobs=1)
+    b = evaluate.run(on, [0.3], date="2001-07-10", jobs=1)
+    assert a.key != b.key
+    ra = evaluate_rows(small_ctx, a)
+    rb = evaluate_rows(on, b)
+    assert set(rb["controller"]) == {"nmpc", "network", "nmpc_replan", "network_replan"}
+    static = rb[rb["controller"].isin(["nmpc", "network"])].reset_index(drop=True)
+    cols = ["controller", "S_eur", "L_eur", "V_eur", "soft_violation_min"]
+    assert static[cols].equals(ra[cols].reset_index(drop=True))  # re-planning off: today's results
+    assert (rb[rb["controller"] == "nmpc_replan"]["replans"] == 3).all()  # 60 steps, every 15 min
+    gain = b.metrics["0.3"]["replan_gain"]["nmpc"]["S_eur"]["mean"]
+    row = rb.set_index("controller")
+    assert gain == pytest.approx(row.loc["nmpc_replan", "S_eur"] - row.loc["nmpc", "S_eur"])
+
+
+def evaluate_rows(ctx, res):
+    import pandas as pd
+
+    return pd.read_parquet(res.artifacts[0])
+
+
+def test_replan_period_must_be_a_multiple_of_the_plan_step():
+    with pytest.raises(GhcliError, match="replan.every_s"):
+        apply_overrides(Config(), {"replan": {"every_s": 1000.0}})
+    assert dataclasses.replace(Config()).replan.every_s == 0.0
