@@ -210,6 +210,8 @@ class ReplanConfig:
                          "static and re-planned side by side", **NONNEG, hi=86400.0)
     forecast: str = par("persist", "-", "forecast a re-plan uses: persist (the error measured now decays as the "
                         "error model says) or none (the original forecast)")
+    min_error: float = par(0.0, "-", "re-plan at a due time only if the forecast error measured now, |d - f| / s "
+                           "(largest channel, the error model's scale), is at least this; 0 = always", **NONNEG, hi=1.0)
 
 
 @dataclass(frozen=True)

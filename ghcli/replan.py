@@ -22,7 +22,9 @@ original forecast (only the state is new).
 Each re-plan is warm-started (primal and dual) from the previous plan, shifted by the plan steps
 elapsed.  The first one starts from the static plan's own solution, computed once per day and
 process by the same shrinking-horizon NLP over the whole day (it reproduces the stored plan).
-A re-plan that fails keeps the current plan (recorded in ``records``, never fatal).
+A re-plan that fails keeps the current plan (recorded in ``records``, never fatal).  With
+``replan.min_error`` > 0 a due re-plan is skipped while the forecast error measured now is below
+that (largest channel of |d - f| / s): the plan is kept where the forecast holds.
 """
 
 from __future__ import annotations
@@ -47,6 +49,13 @@ def error_scale(d: np.ndarray, T_floor: float) -> np.ndarray:
     return s
 
 
+def measured_error(cfg: Config, d_now: np.ndarray, f_now: np.ndarray) -> np.ndarray:
+    """The normalised forecast error e = (d - f) / s (4,) measured now, 0 where the scale vanishes, within [-1, 1]."""
+    s_now = error_scale(f_now, cfg.weather.error_T_floor)[0]
+    e = np.divide(np.asarray(d_now, float) - f_now, s_now, out=np.zeros(4), where=s_now > 1e-9)
+    return np.clip(e, -1.0, 1.0)  # a 100 % error bound: the scale is near zero at dusk and dawn
+
+
 def corrected_forecast(cfg: Config, f: np.ndarray, d_now: np.ndarray, f_now: np.ndarray, lead_s: np.ndarray,
                        mode: str = "persist") -> np.ndarray:
     """The forecast f (m, 4) at lead times ``lead_s`` (m,) [s] after now, corrected by the error
@@ -55,9 +64,7 @@ def corrected_forecast(cfg: Config, f: np.ndarray, d_now: np.ndarray, f_now: np.
     if mode == "none":
         return f.copy()
     w = cfg.weather
-    s_now = error_scale(f_now, w.error_T_floor)[0]
-    e_now = np.divide(np.asarray(d_now, float) - f_now, s_now, out=np.zeros(4), where=s_now > 1e-9)
-    e_now = np.clip(e_now, -1.0, 1.0)  # a 100 % error bound: the scale is near zero at dusk and dawn
+    e_now = measured_error(cfg, d_now, f_now)
     lead = np.asarray(lead_s, float)
     if w.error_model == "correlated":
         rho = np.exp(-lead / w.error_tau_s)
@@ -105,6 +112,7 @@ class Replanner:
         self.ratio = int(round(p.dt / c.nmpc.dt))  # control steps per plan step
         self.warm: dict[str, np.ndarray] | None = None
         self.warm_at = 0  # plan step at which ``warm`` starts
+        self.skipped = 0  # due re-plans skipped because the measured error was below replan.min_error
 
     def base(self) -> dict[str, np.ndarray]:
         """The primal-dual solution of the whole day from the plan's x0 (the static plan), once per process."""
@@ -125,6 +133,9 @@ class Replanner:
         N = self.planner.N
         if j >= N:
             return None
+        if np.max(np.abs(measured_error(self.cfg, d_now, f_now))) < self.cfg.replan.min_error:
+            self.skipped += 1  # the forecast holds: keep the plan
+            return None
         if self.warm is None:
             self.warm, self.warm_at = self.base(), 0
         lead = (np.arange(j, N) - j) * self.cfg.plan.dt
@@ -140,7 +151,7 @@ class Replanner:
     def summary(self) -> dict[str, float]:
         """Re-plans made, failed, IPOPT iterations and solve time [s] over the day."""
         r = self.records
-        return {"replans": len(r), "replan_failures": sum(not x.success for x in r),
+        return {"replans": len(r), "replans_skipped": self.skipped, "replan_failures": sum(not x.success for x in r),
                 "replan_iterations": float(sum(x.iterations for x in r)),
                 "replan_s": float(sum(x.solve_s for x in r)),
                 "replan_s_max": float(max((x.solve_s for x in r), default=0.0))}

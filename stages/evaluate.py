@@ -48,7 +48,7 @@ READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", 
          "dataset.steps_per_day", "evaluate", "replan")
 UPSTREAM = ("train", "weather")
 CONTROLLERS = ("nmpc", "network", "nmpc_replan", "network_replan")  # the last two with replan.every_s > 0
-REPLAN_REPORT = ("replans", "replan_failures", "replan_iterations", "replan_s", "replan_s_max")
+REPLAN_REPORT = ("replans", "replans_skipped", "replan_failures", "replan_iterations", "replan_s", "replan_s_max")
 REPORT = ("S_eur", "L_eur", "V_eur", "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg", "soft_violation_min",
           "hard_violation_min", "rmse_T", "rmse_C", "rmse_RH", "step_ms_mean", "step_ms_sd", "step_ms_median",
           "step_ms_p95", "step_ms_max", "fallbacks", "clipped_steps", "failures", *REPLAN_REPORT)

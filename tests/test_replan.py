@@ -126,3 +126,12 @@ def test_replan_period_must_be_a_multiple_of_the_plan_step():
     with pytest.raises(GhcliError, match="replan.every_s"):
         apply_overrides(Config(), {"replan": {"every_s": 1000.0}})
     assert dataclasses.replace(Config()).replan.every_s == 0.0
+
+
+def test_a_due_replan_is_skipped_while_the_forecast_holds(setup):
+    cfg, rec, d, sol, R, C = setup
+    held = replace(cfg, "replan", every_s=600.0, min_error=1.0)  # no error reaches 100 %: every re-plan skipped
+    a = simulate_day(held, rec, DAY, sol.x, sol.u, C, 0.1, 0, 40, replanner=R)
+    b = simulate_day(held, rec, DAY, sol.x, sol.u, C, 0.1, 0, 40)
+    assert a.replan["replans"] == 0 and a.replan["replans_skipped"] == 3
+    assert np.array_equal(a.result.x, b.result.x) and np.array_equal(a.result.u, b.result.u)
