@@ -210,8 +210,10 @@ class ReplanConfig:
                          "static and re-planned side by side", **NONNEG, hi=86400.0)
     forecast: str = par("persist", "-", "forecast a re-plan uses: persist (the error measured now decays as the "
                         "error model says) or none (the original forecast)")
-    min_error: float = par(0.0, "-", "re-plan at a due time only if the forecast error measured now, |d - f| / s "
-                           "(largest channel, the error model's scale), is at least this; 0 = always", **NONNEG, hi=1.0)
+    min_error: float = par(0.05, "-", "re-plan at a due time only if the forecast error measured now, |d - f| / s "
+                           "(largest channel, the error model's scale), is at least this, so that a plan is kept "
+                           "where the forecast holds (at 1 % error: every re-plan skipped); 0 = always (at 1 % it "
+                           "gained 1.11 EUR/day from absorbing the NMPC's tracking errors, README)", "A", **NONNEG, hi=1.0)
 
 
 @dataclass(frozen=True)
