@@ -297,6 +297,7 @@ def nmpc(
     date: DateOpt,
     uncertainty: Annotated[str, typer.Option("--uncertainty", help="Forecast error level as a fraction in [0, 1] (0.1 = 10 %).")] = "0",
     seed: SeedOpt = None, weather: WeatherOpt = None, plot: PlotOpt = None,
+    replan_every: Annotated[float | None, typer.Option("--replan-every", help="Re-plan the rest of the day from the measured state every this many seconds (a multiple of plan.dt = 300 s, e.g. 3600); 0 = off [default: config replan.every_s = 0].")] = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
     """Run one day of the closed loop: tracking NMPC every 60 s (N = 5) on the CVODES plant.
@@ -313,14 +314,15 @@ def nmpc(
         if len(levels) != 1:
             raise GhcliError(f"--uncertainty {uncertainty!r}: nmpc runs one level (evaluate compares several)")
         day, png = parse_date(date), _plot_path(plot)
-        ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather))
+        ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
+                       replan__every_s=("--replan-every", replan_every))
         return stage.run(ctx, day, levels[0], png)
 
     res = _guard(go)
     _emit(res, as_json, "nmpc", ["date", "uncertainty", "steps", "failures", "fallbacks", "rmse_T", "rmse_C", "rmse_RH",
                                  "S_eur", "L_eur", "V_eur", "soft_violation_min", "hard_violation_min",
                                  "solve_ms_mean", "solve_ms_sd", "solve_ms_median", "solve_ms_p95", "solve_ms_max",
-                                 "solver_ms_median"])
+                                 "solver_ms_median", "replans", "replans_skipped", "replan_failures", "replan_s"])
 
 
 MonthsOpt = Annotated[float | None, typer.Option("--months", help="Months of days to label (30.44 d each, at most the record's length) [default: config dataset.months = 8].")]

@@ -15,7 +15,7 @@ from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
 from ghcli.errors import GhcliError
 from ghcli.interrupt import interruptible
-from ghcli.simulate import controller, simulate_day
+from ghcli.simulate import controller, replanner, simulate_day
 from ghcli.keys import stage_key
 from ghcli.weather import resolve_day
 from stages import STAGE_VERSIONS
@@ -24,7 +24,8 @@ from stages import weather as weather_stage
 
 STAGE = "nmpc"
 VERSION = STAGE_VERSIONS[STAGE]
-READS = ("model", "bounds", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed", "dataset.steps_per_day")
+READS = ("model", "bounds", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed", "dataset.steps_per_day",
+         "replan")  # the re-planner's NLP reads what the upstream plan's key covers
 UPSTREAM = ("plan",)
 
 
@@ -61,7 +62,8 @@ def key(ctx: RunContext, plan_key: str, date: dt.date, level: float) -> str:
 
 
 def run(ctx: RunContext, date: dt.date, level: float, plot: Path | None = None) -> StageResult:
-    """Simulate the 1440-step closed loop of ``date`` at forecast-error ``level``."""
+    """Simulate the 1440-step closed loop of ``date`` at forecast-error ``level`` (re-planning every
+    ``replan.every_s`` if that is set)."""
     cfg = ctx.config
     rec = weather_stage.record(ctx)
     resolve_day(rec, date)
@@ -81,8 +83,9 @@ def run(ctx: RunContext, date: dt.date, level: float, plot: Path | None = None) 
                 guard.check()
                 prog.advance(task)
 
+            rp = replanner(cfg, ctx.store, ctx.store.notice) if cfg.replan.every_s > 0 else None
             day = simulate_day(cfg, rec, date, plan.x, plan.u, controller(cfg, ctx.store, ctx.store.notice), level, 0, n,
-                               on_step=on_step)
+                               on_step=on_step, replanner=rp)
         res, refs = day.result, day.refs
         t0 = resolve_day(rec, date)
         times = t0 + (np.arange(n) * cfg.nmpc.dt).astype("timedelta64[s]")
@@ -90,6 +93,7 @@ def run(ctx: RunContext, date: dt.date, level: float, plot: Path | None = None) 
         m = summarise(cfg, res.x, res.u, refs.x_ref, res.info, "wall_ms")
         m.update(timing_stats(res.info["solver_ms"], "solver_ms"))
         m.update({"date": date.isoformat(), "uncertainty": level, "fallbacks": int(res.info["fallback"].sum())})
+        m.update(day.replan)
         payload = {"version": VERSION, "date": date.isoformat(), "level": level, "seed": cfg.seed,
                    "weather": rec.name, "weather_key": weather_stage.key(ctx, rec, 300)}
         art = ctx.store.put(STAGE, k, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
@@ -103,6 +107,10 @@ def run(ctx: RunContext, date: dt.date, level: float, plot: Path | None = None) 
         u = df[["u_V", "u_C", "u_Qh", "u_Qc"]].to_numpy()
         hours = np.arange(len(x)) * cfg.nmpc.dt / 3600
         hp = np.arange(len(plan.x)) * cfg.plan.dt / 3600
-        plot_day(plot, cfg, hours, {"NMPC": (x, u)}, plan.x, hp, f"NMPC {date}, uncertainty {level:g}")
+        runs = {"NMPC": (x, u)}
+        if cfg.replan.every_s > 0:  # the reference each step tracked: the newest plan's
+            runs["re-planned reference"] = (df[["T_ref", "C_ref", "RH_ref", "B_ref"]].to_numpy(), np.full((0, 4), np.nan))
+        plot_day(plot, cfg, hours, runs, plan.x, hp, f"NMPC {date}, uncertainty {level:g}"
+                 + (f", re-planned every {cfg.replan.every_s / 3600:g} h" if cfg.replan.every_s > 0 else ""))
         artifacts.append(str(plot))
     return StageResult(STAGE, k, cached, artifacts, art.meta["metrics"])

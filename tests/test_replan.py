@@ -135,3 +135,16 @@ def test_a_due_replan_is_skipped_while_the_forecast_holds(setup):
     b = simulate_day(held, rec, DAY, sol.x, sol.u, C, 0.1, 0, 40)
     assert a.replan["replans"] == 0 and a.replan["replans_skipped"] == 3
     assert np.array_equal(a.result.x, b.result.x) and np.array_equal(a.result.u, b.result.u)
+
+
+def test_nmpc_stage_replans_and_plots(runner, small_toml, tmp_path):
+    from tests.conftest import invoke_json
+
+    cache = str(tmp_path / "cache")
+    args = ["nmpc", "--date", "2001-07-10", "--uncertainty", "0.3", "--config", str(small_toml), "--cache-dir", cache]
+    static = invoke_json(runner, args)
+    png = tmp_path / "day.png"
+    re = invoke_json(runner, [*args, "--replan-every", "900", "--plot", str(png)])
+    assert static["key"] != re["key"] and "replans" not in static["metrics"]
+    assert re["metrics"]["replans"] == 3 and re["metrics"]["replan_failures"] == 0  # 60 steps, every 15 min
+    assert png.stat().st_size > 10_000
