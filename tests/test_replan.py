@@ -137,10 +137,10 @@ def test_a_due_replan_is_skipped_while_the_forecast_holds(setup):
     assert np.array_equal(a.result.x, b.result.x) and np.array_equal(a.result.u, b.result.u)
 
 
-def test_nmpc_stage_replans_and_plots(runner, small_toml, tmp_path):
+def test_nmpc_stage_replans_and_plots(runner, small_toml, shared_store, tmp_path):
     from tests.conftest import invoke_json
 
-    cache = str(tmp_path / "cache")
+    cache = str(shared_store.root)  # its compiled solvers are reused
     args = ["nmpc", "--date", "2001-07-10", "--uncertainty", "0.3", "--config", str(small_toml), "--cache-dir", cache]
     static = invoke_json(runner, args)
     png = tmp_path / "day.png"
