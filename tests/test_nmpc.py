@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import dataclasses
 
 import numpy as np
@@ -106,7 +108,12 @@ def test_nmpc_stage_tracks_and_is_reproducible(runner, tmp_path):
     toml.write_text("[dataset]\nsteps_per_day = 180\n")
     args = ["nmpc", "--date", "2001-07-15", "--uncertainty", "0", "--config", str(toml)]
     a = invoke_json(runner, [*args, "--cache-dir", str(tmp_path / "a")])
+    # a second store with only the compiled solvers of the first (compiling them again costs 30 s):
+    # weather, plan and closed loop computed afresh
+    shutil.copytree(tmp_path / "a", tmp_path / "b", ignore=lambda d, names: [n for n in names if n in ("weather", "plan", "nmpc")])
+    assert not (tmp_path / "b" / "plan").exists() and (tmp_path / "b" / "solver").is_dir()
     b = invoke_json(runner, [*args, "--cache-dir", str(tmp_path / "b")])
+    assert not b["cached"]
     m = a["metrics"]
     assert m["steps"] == 180 and m["failures"] == 0
     assert m["rmse_T"] < 0.5 and m["rmse_C"] < 30 and m["rmse_RH"] < 3
