@@ -23,7 +23,8 @@ from ghcli.economics import score
 from ghcli.nmpc import TrackingNmpc
 from ghcli.simulate import controller, record, simulate_day
 from ghcli.store import Store
-from stages import evaluate, plan as plan_stage
+from stages import evaluate
+from stages import plan as plan_stage
 
 
 def main() -> None:

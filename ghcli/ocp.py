@@ -185,9 +185,7 @@ class DayPlanner:
         N, e = self.N, self.cfg.economics
         if prices is None:
             prices = (e.p_E, e.p_C, e.p_y)
-        x_guess = np.tile(np.asarray(x0) / X_SCALE, N + 1)  # x0 tiled: measured better than a simulated guess
-        xc_guess = np.tile(np.asarray(x0) / X_SCALE, self._deg * N)
-        w0 = np.concatenate([x_guess, xc_guess, np.full(NU * N, 0.05), np.zeros(3 * (N + 1) + self._n_soft)])
+        w0 = self._cold_guess(x0)
         p = np.concatenate([x0, np.asarray(d, float).ravel(), prices])  # vec(D) stacks d_0, d_1, ...
         bounds = {"lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
         p = np.append(p, self.cfg.model.gamma)
@@ -203,6 +201,13 @@ class DayPlanner:
         solve_s = time.perf_counter() - t0
         self.last = {k: np.asarray(sol[k], float).ravel().copy() for k in ("x", "lam_x", "lam_g")}
         return self._solution(sol, solver.stats(), solve_s)
+
+    def _cold_guess(self, x0: np.ndarray) -> np.ndarray:
+        """The cold starting point: x0 tiled over the nodes (measured better than a simulated guess),
+        small inputs, zero slacks."""
+        N, xs = self.N, np.asarray(x0) / X_SCALE
+        return np.concatenate([np.tile(xs, N + 1), np.tile(xs, self._deg * N), np.full(NU * N, 0.05),
+                               np.zeros(3 * (N + 1) + self._n_soft)])
 
     def blocks(self) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
         """(rows, columns) of the blocks of the decision vector and of the constraints, in order; each
@@ -257,10 +262,7 @@ class DayPlanner:
         t0 = time.perf_counter()
         if warm is None:
             solver = self.solver
-            xs = np.asarray(x0) / X_SCALE
-            w0 = np.concatenate([np.tile(xs, N + 1), np.tile(xs, self._deg * N), np.full(NU * N, 0.05),
-                                 np.zeros(3 * (N + 1) + self._n_soft)])
-            sol = solver(x0=np.clip(w0, lbx, ubx), p=p, **bounds)
+            sol = solver(x0=np.clip(self._cold_guess(x0), lbx, ubx), p=p, **bounds)
         else:
             solver = self.warm_solver()
             sol = solver(x0=np.clip(warm["x"], lbx, ubx), lam_x0=warm["lam_x"], lam_g0=warm["lam_g"], p=p, **bounds)

@@ -108,8 +108,8 @@ class Replanner:
 
     def __post_init__(self) -> None:
         c, p = self.cfg, self.cfg.plan
-        self.every = int(round(c.replan.every_s / c.nmpc.dt))  # control steps between re-plans
-        self.ratio = int(round(p.dt / c.nmpc.dt))  # control steps per plan step
+        self.every = round(c.replan.every_s / c.nmpc.dt)  # control steps between re-plans
+        self.ratio = round(p.dt / c.nmpc.dt)  # control steps per plan step
         self.warm: dict[str, np.ndarray] | None = None
         self.warm_at = 0  # plan step at which ``warm`` starts
         self.skipped = 0  # due re-plans skipped because the measured error was below replan.min_error

@@ -26,7 +26,6 @@ from ghcli.plant import Plant
 from ghcli.store import Store
 from ghcli.weather import WeatherRecord, load_weather
 
-
 _PLANNERS: dict[tuple, DayPlanner] = {}
 
 

@@ -19,22 +19,20 @@ import pandas as pd
 import pyarrow as pa
 
 from ghcli.closed_loop import timing_stats, tracking_rmse
+from ghcli.config import Config
 from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
 from ghcli.errors import GhcliError
 from ghcli.export import ExtensionPolicy, compile_extension, compiler
-from ghcli.model import INPUT_NAMES, STATE_NAMES
 from ghcli.interrupt import interruptible
+from ghcli.keys import stage_key
+from ghcli.model import INPUT_NAMES, STATE_NAMES
 from ghcli.network_controller import NetworkController
-from ghcli.config import Config
-from ghcli.export import ExtensionPolicy
+from ghcli.nmpc import TrackingNmpc
+from ghcli.policy import NumpyPolicy, PolicyWeights
 from ghcli.simulate import controller, controller_library, replanner, replanner_library, simulate_day
 from ghcli.simulate import record as sim_record
 from ghcli.store import Store
-from ghcli.weather import BUNDLED
-from ghcli.nmpc import TrackingNmpc
-from ghcli.policy import NumpyPolicy, PolicyWeights
-from ghcli.keys import stage_key
 from ghcli.weather import parse_date, resolve_day
 from stages import STAGE_VERSIONS
 from stages import generate as generate_stage
@@ -147,15 +145,10 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
 
 def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float], seeds: int, safety: bool,
              weights: PolicyWeights, train_art: Any, key: str, policy_override: Any, jobs: int = 1) -> Any:
-    import dataclasses
-
     from joblib import Parallel, delayed, parallel_config
     from rich.progress import Progress
 
-    cfg = ctx.config
-    src = cfg.weather.source
-    src = src if src in BUNDLED else str(Path(src).resolve())  # workers may run elsewhere
-    cfg = dataclasses.replace(cfg, weather=dataclasses.replace(cfg.weather, source=src))
+    cfg = generate_stage.worker_config(ctx.config)
     controller_library(cfg, ctx.store, ctx.store.notice)  # compiled once here, not in every worker
     if cfg.replan.every_s > 0:
         replanner_library(cfg, ctx.store, ctx.store.notice)

@@ -132,6 +132,16 @@ def check_args(jobs: int, backend: str = "loky", address: str | None = None) -> 
         raise GhcliError("--backend dask needs --address tcp://host:port")
 
 
+def worker_config(cfg: Config) -> Config:
+    """``cfg`` for worker processes: a weather file given by a relative path made absolute (workers may
+    run in another folder or on another host); bundled names stay names."""
+    import dataclasses
+
+    src = cfg.weather.source
+    src = src if src in BUNDLED else str(Path(src).resolve())
+    return dataclasses.replace(cfg, weather=dataclasses.replace(cfg.weather, source=src))
+
+
 def plan_days(ctx: RunContext) -> tuple[WeatherRecord, list[dt.date]]:
     """The record and the days ``dataset.start`` + ``dataset.months`` select; an error if it does not cover them."""
     rec = weather_stage.record(ctx)
@@ -140,17 +150,20 @@ def plan_days(ctx: RunContext) -> tuple[WeatherRecord, list[dt.date]]:
 
 def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | None = None) -> StageResult:
     """Label ``dataset.months`` of days from ``dataset.start`` with ``jobs`` worker processes."""
-    import dataclasses
-
     from joblib import Parallel, delayed, parallel_config
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     check_args(jobs, backend, address)
     cfg = ctx.config
     rec, todo_days = plan_days(ctx)
-    src = cfg.weather.source
-    src = src if src in BUNDLED else str(Path(src).resolve())  # workers may run elsewhere
-    cfg = dataclasses.replace(cfg, weather=dataclasses.replace(cfg.weather, source=src))
+    cfg = worker_config(cfg)
     keys = [shard_key(ctx, rec, d) for d in todo_days]
     dkey = dataset_key(ctx, keys)
     t0 = time.perf_counter()

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import shutil
-
 import dataclasses
+import shutil
 
 import numpy as np
 import pandas as pd
@@ -15,8 +14,8 @@ from ghcli.closed_loop import day_inputs, run_loop
 from ghcli.config import Config
 from ghcli.nmpc import TrackingNmpc
 from ghcli.plant import Plant
-from ghcli.weather import load_weather
 from ghcli.simulate import planner
+from ghcli.weather import load_weather
 from tests.regen_golden import DATE, GOLDEN, golden_loop
 
 

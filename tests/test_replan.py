@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 
 from ghcli import replan as rp_mod
-from ghcli.config import Config
+from ghcli.config import Config, apply_overrides
 from ghcli.context import RunContext
 from ghcli.errors import GhcliError
-from ghcli.config import apply_overrides
 from ghcli.replan import corrected_forecast
 from ghcli.simulate import controller, planner, record, replanner, simulate_day
 from ghcli.weather import day_weather
@@ -74,7 +73,7 @@ def test_corrected_forecast_persists_the_measured_error():
 
 
 def test_loop_starts_each_replan_from_the_measured_state_and_is_reproducible(setup):
-    cfg, rec, d, sol, R, C = setup
+    cfg, rec, _, sol, R, C = setup
     n = 60
     kicks = {20: np.array([1.5, 60.0, -5.0, 0.0])}  # the plant leaves the plan: the re-plan at 20 must start there
     a = simulate_day(cfg, rec, DAY, sol.x, sol.u, C, 0.3, 0, n, kicks=kicks, replanner=R)
@@ -90,7 +89,7 @@ def test_loop_starts_each_replan_from_the_measured_state_and_is_reproducible(set
 
 
 def test_replanning_off_is_the_static_loop(setup):
-    cfg, rec, d, sol, R, C = setup
+    cfg, rec, _, sol, R, C = setup
     off = replace(cfg, "replan", every_s=0.0)
     a = simulate_day(off, rec, DAY, sol.x, sol.u, C, 0.2, 1, 40, replanner=R)
     b = simulate_day(off, rec, DAY, sol.x, sol.u, C, 0.2, 1, 40)
@@ -104,8 +103,8 @@ def test_evaluate_runs_static_and_replanned_side_by_side(small_ctx, small_policy
     a = evaluate.run(small_ctx, [0.3], date="2001-07-10", jobs=1)
     b = evaluate.run(on, [0.3], date="2001-07-10", jobs=1)
     assert a.key != b.key
-    ra = evaluate_rows(small_ctx, a)
-    rb = evaluate_rows(on, b)
+    ra = evaluate_rows(a)
+    rb = evaluate_rows(b)
     assert set(rb["controller"]) == {"nmpc", "network", "nmpc_replan", "network_replan"}
     static = rb[rb["controller"].isin(["nmpc", "network"])].reset_index(drop=True)
     cols = ["controller", "S_eur", "L_eur", "V_eur", "soft_violation_min"]
@@ -116,7 +115,7 @@ def test_evaluate_runs_static_and_replanned_side_by_side(small_ctx, small_policy
     assert gain == pytest.approx(row.loc["nmpc_replan", "S_eur"] - row.loc["nmpc", "S_eur"])
 
 
-def evaluate_rows(ctx, res):
+def evaluate_rows(res):
     import pandas as pd
 
     return pd.read_parquet(res.artifacts[0])
@@ -129,7 +128,7 @@ def test_replan_period_must_be_a_multiple_of_the_plan_step():
 
 
 def test_a_due_replan_is_skipped_while_the_forecast_holds(setup):
-    cfg, rec, d, sol, R, C = setup
+    cfg, rec, _, sol, R, C = setup
     held = replace(cfg, "replan", every_s=600.0, min_error=1.0)  # no error reaches 100 %: every re-plan skipped
     a = simulate_day(held, rec, DAY, sol.x, sol.u, C, 0.1, 0, 40, replanner=R)
     b = simulate_day(held, rec, DAY, sol.x, sol.u, C, 0.1, 0, 40)
