@@ -32,6 +32,23 @@ class Controller(Protocol):
     def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> Any: ...
 
 
+class MinimumInput:
+    """``inner`` with every command below ``u_min`` (a fraction of full scale, per input) applied as 0:
+    the actuator's minimum part load (``evaluate.min_input``), the same for whichever controller it wraps.
+    The step's other facts (timing, success, fallbacks) are the inner controller's."""
+
+    def __init__(self, inner: Controller, u_min: float) -> None:
+        self.inner, self.u_min = inner, float(u_min)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> Any:
+        res = self.inner.step(x, xref, uref, d)
+        res.u = np.where(np.asarray(res.u, float) < self.u_min, 0.0, res.u)
+        return res
+
+
 @dataclass
 class References:
     """The plan resampled to the control step: x_ref (n+1, 4), u_ref (n, 4), forecast d (n, 4)."""

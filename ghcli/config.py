@@ -179,12 +179,16 @@ class TrainConfig:
 
     hidden: tuple[int, ...] = par((26, 26, 26, 26, 26), "-", "hidden widths: 5 x 26 = 3,358 params, 13.4 kB fp32", lo=1, hi=4096)
     activation: str = par("relu", "-", "relu, tanh or gelu")
-    lr: float = par(1e-3, "-", "Adam learning rate", **POS, hi=1.0)
-    batch_size: int = par(512, "-", "batch size", lo=1, hi=1 << 24)
-    max_epochs: int = par(400, "-", "epoch limit", lo=1, hi=100000)
-    patience: int = par(40, "-", "early-stopping patience [epochs]", lo=1)
-    lr_patience: int = par(10, "-", "epochs without improvement before the learning rate is reduced", lo=0)
-    lr_factor: float = par(0.5, "-", "learning-rate reduction factor on a plateau", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
+    schedule: str = par("onecycle", "-", "learning-rate schedule: onecycle (warm-up to lr, cosine down to ~0 over "
+                        "max_epochs; the best epoch on validation is kept; 120 epochs: test MSE 1.18e-3 in 90 s on the "
+                        "8-month dataset against 1.22e-3 in 214 s with plateau) or plateau (lr cut by lr_factor after "
+                        "lr_patience epochs without improvement, early stop after patience)", "A")
+    lr: float = par(5e-3, "-", "Adam learning rate (onecycle: its peak)", **POS, hi=1.0)
+    batch_size: int = par(512, "-", "batch size (2048 was faster per epoch but reached a worse validation MSE)", lo=1, hi=1 << 24)
+    max_epochs: int = par(120, "-", "epochs (onecycle: the schedule's length; plateau: the limit)", lo=1, hi=100000)
+    patience: int = par(40, "-", "early-stopping patience [epochs] (schedule = plateau)", lo=1)
+    lr_patience: int = par(10, "-", "epochs without improvement before the learning rate is reduced (schedule = plateau)", lo=0)
+    lr_factor: float = par(0.5, "-", "learning-rate reduction factor on a plateau (schedule = plateau)", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
     val_fraction: float = par(0.2, "-", "fraction of days held out (split by day)", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
     max_bytes: int = par(14000, "B", "memory budget for the search (fp32)", lo=1)
     loss: str = par("applied", "-", "applied: squared error of the clipped input u = clip(net, 0, 1), free beyond a bound the label sits on; mse: plain MSE", "A")
@@ -199,6 +203,11 @@ class EvalConfig:
     days: int = par(10, "-", "number of held-out days", lo=1, hi=366)
     seeds: int = par(1, "-", "noise draws per day", lo=1, hi=1000)
     safety: bool = par(True, "-", "one-step model check before applying the network's u")
+    min_input: float = par(0.05, "-", "actuator minimum of the evaluation, for both controllers alike: a command "
+                           "below this fraction of full scale is applied as 0 (heat pumps, chillers, dosing "
+                           "valves and vent motors do not run at a few % of capacity). Chosen on the network's "
+                           "validation days (benchmarks/min_input.py): both controllers spend money on commands "
+                           "below 5 %; 0 = the raw commands", "A", lo=0.0, hi=0.5)
 
 
 @dataclass(frozen=True)
@@ -241,7 +250,7 @@ class Config:
         return self.to_dict()[name]
 
 
-_CHOICES = {("weather", "error_model"): {"correlated", "independent"}, ("model", "heater"): {"heat_pump", "gas"}, ("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("plan", "soft_penalty"): {"slack", "smooth"}, ("replan", "forecast"): {"persist", "none"}, ("train", "activation"): {"relu", "tanh", "gelu"},
+_CHOICES = {("weather", "error_model"): {"correlated", "independent"}, ("model", "heater"): {"heat_pump", "gas"}, ("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("plan", "soft_penalty"): {"slack", "smooth"}, ("replan", "forecast"): {"persist", "none"}, ("train", "activation"): {"relu", "tanh", "gelu"}, ("train", "schedule"): {"onecycle", "plateau"},
             ("train", "loss"): {"applied", "mse"}}
 
 

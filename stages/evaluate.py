@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from ghcli.closed_loop import timing_stats, tracking_rmse
+from ghcli.closed_loop import MinimumInput, timing_stats, tracking_rmse
 from ghcli.config import Config
 from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
@@ -186,6 +186,7 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
     runs_df = pd.DataFrame(runs)
     summary = summarise(runs_df)
     summary["policy_path"] = path
+    summary["min_input"] = cfg.evaluate.min_input
     md = markdown(summary, runs_df)
     payload = {"version": VERSION, "levels": levels, "dates": [d.isoformat() for d in dates], "seeds": seeds,
                "weather": rec.name, "weather_key": weather_stage.key(ctx, rec, 300),
@@ -225,6 +226,8 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
     else:
         policy = ExtensionPolicy(Path(ext)) if ext is not None else NumpyPolicy(weights)
     net = NetworkController(cfg, policy, ref, safety, fallback)
+    if cfg.evaluate.min_input > 0:  # the actuators' minimum part load, for both controllers alike
+        nmpc, net = MinimumInput(nmpc, cfg.evaluate.min_input), MinimumInput(net, cfg.evaluate.min_input)
     rp = replanner(cfg, store) if cfg.replan.every_s > 0 else None
     variants = [(name, ctrl, None) for name, ctrl in (("nmpc", nmpc), ("network", net))]
     if rp is not None:
@@ -336,6 +339,9 @@ def markdown(summary: dict[str, Any], runs: pd.DataFrame) -> str:
                          ("S_eur", "soft_violation_min", "hard_violation_min")]
                 lines.append(f"| {float(level) * 100:g} % | {name} | {' | '.join(cells)} | {r['replans']:.0f} | "
                              f"{r['replan_s']:.1f} |")
+    u_min = summary.get("min_input", 0.0)
+    lines += ["", f"Actuator minimum (both controllers): commands below {u_min:g} of full scale applied as 0."
+              if u_min else "Raw commands applied (no actuator minimum)."]
     return "\n".join(lines) + "\n"
 
 

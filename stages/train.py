@@ -68,8 +68,8 @@ def applied_loss(pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, tc: TrainConfig, seed: int,
         hidden: tuple[int, ...], activation: str, progress: Any = None) -> tuple[PolicyNet, list[dict[str, float]]]:
-    """Adam on ``tc.loss`` with early stopping on the validation MSE of the applied (clipped)
-    input; returns the best network and its history."""
+    """Adam on ``tc.loss`` under ``tc.schedule``, keeping the epoch with the best validation MSE of the
+    applied (clipped) input (plateau: with early stopping); returns that network and the history."""
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
     net = PolicyNet(hidden, activation)
@@ -78,7 +78,12 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
     net.mean.copy_(torch.from_numpy(mean.astype(np.float32)))
     net.std.copy_(torch.from_numpy(std.astype(np.float32)))
     opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=tc.lr_factor, patience=tc.lr_patience)
+    one_cycle = tc.schedule == "onecycle"
+    if one_cycle:  # stepped every batch: warm-up over the first 15 %, then cosine annealing to lr / 1e5
+        steps = tc.max_epochs * -(-len(x_tr) // tc.batch_size)
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc.lr, total_steps=steps + 1, pct_start=0.15)
+    else:
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=tc.lr_factor, patience=tc.lr_patience)
     X, Y = torch.from_numpy(x_tr.astype(np.float32)), torch.from_numpy(y_tr.astype(np.float32))
     Xv, Yv = torch.from_numpy(x_va.astype(np.float32)), torch.from_numpy(y_va.astype(np.float32))
     gen = torch.Generator().manual_seed(seed)
@@ -94,9 +99,12 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
             loss = loss_fn(net(X[idx]), Y[idx])
             loss.backward()
             opt.step()
+            if one_cycle:
+                sched.step()
             total += float(loss.detach()) * len(idx)
         val = evaluate_mse(net, Xv, Yv)
-        sched.step(val)
+        if not one_cycle:
+            sched.step(val)
         history.append({"epoch": epoch + 1, "train_loss": total / len(X), "val_mse": val,
                         "lr": opt.param_groups[0]["lr"]})
         if progress is not None:
@@ -106,7 +114,7 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
         else:
             bad += 1
-            if bad >= tc.patience:
+            if bad >= tc.patience and not one_cycle:
                 break
     net.load_state_dict(best_state)
     return net.eval(), history

@@ -54,6 +54,24 @@ def test_same_seed_same_table(small_ctx, small_policy, result):
     pd.testing.assert_frame_equal(a[cols], b[cols])
 
 
+def test_actuator_minimum_for_both_controllers(small_ctx, small_policy, result):
+    import dataclasses
+
+    cols = ["u_V", "u_C", "u_Qh", "u_Qc"]
+    u_min = small_ctx.config.evaluate.min_input
+    assert u_min > 0  # the default
+    tr = pd.read_parquet(result.artifacts[1])
+    for name in ("nmpc", "network"):
+        u = tr[tr["controller"] == name][cols].to_numpy()
+        assert np.all((u == 0) | (u >= u_min)), name  # nothing below the actuator minimum is applied
+    raw_ctx = dataclasses.replace(small_ctx, config=dataclasses.replace(
+        small_ctx.config, evaluate=dataclasses.replace(small_ctx.config.evaluate, min_input=0.0)))
+    raw = evaluate.run(raw_ctx, [0.01, 0.1])
+    assert raw.key != result.key
+    u0 = pd.read_parquet(raw.artifacts[1])[cols].to_numpy()
+    assert np.any((u0 > 0) & (u0 < u_min))  # the raw commands do go below it, so the check above could fail
+
+
 def test_safety_layer_catches_a_nonsense_network(small_ctx, small_policy):
     def all_heat(w):
         return np.array([0.0, 0.0, 1.0, 0.0])

@@ -163,6 +163,8 @@ BAD_ARGS = [
     (["evaluate", "--jobs", "0"], "--jobs 0"),
     (["evaluate", "--replan-every", "1000"], "--replan-every 1000.0: replan.every_s must be a multiple of plan.dt"),
     (["evaluate", "--replan-every", "-3600"], "replan.every_s must lie in [0, 86400]"),
+    (["evaluate", "--min-input", "0.9"], "--min-input 0.9: evaluate.min_input must lie in [0, 0.5]"),
+    (["evaluate", "--min-input", "nan"], "evaluate.min_input must be a finite number"),
     (["plan", "--date", "2001-05-01", "--plot", "f.txt"], "--plot 'f.txt': expected a .png file name"),
     (["plan", "--date", "2001-13-01"], "not a calendar date"),
     (["plan", "--date", "yesterday"], "not a calendar date"),

@@ -72,7 +72,7 @@ def leaf_fields(cfg: Config) -> list[str]:
     return out
 
 
-CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activation": "tanh", "train.loss": "mse",
+CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activation": "tanh", "train.loss": "mse", "train.schedule": "plateau",
            "dataset.start": "03-02", "weather.error_model": "independent",
            "model.heater": "gas", "plan.soft_penalty": "slack", "replan.forecast": "none", "replan.every_s": 3600.0}
 

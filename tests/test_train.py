@@ -120,6 +120,10 @@ def test_train_metrics_and_split(small_policy, small_ctx, small_dataset):
     hist = small_policy.table("history.parquet").to_pandas()
     assert hist["train_loss"].min() < 0.95 * hist["train_loss"].iloc[0]  # 40 Adam steps on one batch
     assert m["val_mse"] == pytest.approx(float(hist["val_mse"].min()))
+    tc = small_ctx.config.train
+    assert tc.schedule == "onecycle" and len(hist) == tc.max_epochs  # the whole schedule runs, no early stop
+    lr = hist["lr"].to_numpy()  # warm-up to the peak, then annealed far below the start
+    assert lr.max() <= tc.lr * (1 + 1e-9) and lr.argmax() not in (0, len(lr) - 1) and lr[-1] < 1e-3 * lr[0]
     assert 0 <= m["test_mse"] <= 1
 
 

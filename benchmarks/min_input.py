@@ -1,0 +1,94 @@
+"""Choose the evaluation's actuator minimum (``evaluate.min_input``) on the network's validation days.
+
+Both controllers, the NMPC and the network, run every validation day of the network (days it was not
+trained or tested on: the 10 % of the non-test days its early stopping watched) at each error level,
+with commands below u_min applied as 0, for each u_min of the sweep; prints the mean S per level,
+controller and u_min, and the paired network - NMPC difference.  The evaluation's held-out test days
+are not used, so the choice does not look at the figures it is judged by.
+
+Usage:  python benchmarks/min_input.py --cache-dir cache --model KEY [--levels 0.01,0.1,0.2,0.3]
+        [--sweep 0,0.02,0.05,0.1] [--jobs 2] [--out results.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+
+import numpy as np
+import pandas as pd
+from joblib import Parallel, delayed
+
+from ghcli.closed_loop import MinimumInput
+from ghcli.config import Config
+from ghcli.context import RunContext
+from ghcli.economics import score
+from ghcli.network_controller import NetworkController
+from ghcli.nmpc import TrackingNmpc
+from ghcli.policy import NumpyPolicy
+from ghcli.simulate import controller, controller_library, simulate_day
+from ghcli.simulate import record as sim_record
+from ghcli.store import Store
+from stages import generate, train
+from stages import plan as plan_stage
+from stages import weather as weather_stage
+
+
+def _day(root: str, model: str, date: dt.date, level: float, sweep: list[float]) -> list[dict]:
+    cfg = generate.worker_config(Config())
+    store = Store(root)
+    ctx = RunContext(config=cfg, store=store, quiet=True)
+    plan = plan_stage.get(ctx, weather_stage.record(ctx), date)[0]
+    rec = sim_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    weights = train.load_weights(store.get(train.STAGE, model))
+    lib = controller_library(cfg, store)
+    rows = []
+    for u_min in sweep:
+        for name in ("nmpc", "network"):
+            if name == "nmpc":
+                ctrl = controller(cfg, store)
+            else:
+                ctrl = NetworkController(cfg, NumpyPolicy(weights), NumpyPolicy(weights), cfg.evaluate.safety,
+                                         TrackingNmpc(cfg, library=lib))
+            run = simulate_day(cfg, rec, date, plan.x, plan.u, MinimumInput(ctrl, u_min), level, 0,
+                               cfg.dataset.steps_per_day)
+            m = score(run.result.x, run.result.u, cfg.nmpc.dt, cfg)
+            rows.append({"date": date.isoformat(), "level": level, "u_min": u_min, "controller": name,
+                         "S_eur": m["S_eur"], "L_eur": m["L_eur"], "soft_violation_min": m["soft_violation_min"]})
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cache-dir", default="cache")
+    ap.add_argument("--model", required=True, help="train key (or prefix)")
+    ap.add_argument("--levels", default="0.01,0.1,0.2,0.3")
+    ap.add_argument("--sweep", default="0,0.02,0.05,0.1")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--out")
+    args = ap.parse_args()
+    store = Store(args.cache_dir)
+    art = store.get(train.STAGE, store.resolve(train.STAGE, args.model, "--model"))
+    rows = generate.load_rows(store, art.meta["payload"]["dataset"])
+    _, val, _ = train.split_days(rows["day"].to_numpy(), Config().seed, Config().train.val_fraction)
+    days = [dt.date.fromisoformat(d) for d in sorted(val)]
+    levels = [float(v) for v in args.levels.split(",")]
+    sweep = [float(v) for v in args.sweep.split(",")]
+    root = str(store.root.resolve())
+    parts = Parallel(n_jobs=args.jobs)(delayed(_day)(root, art.key, d, lv, sweep) for d in days for lv in levels)
+    df = pd.DataFrame([r for p in parts for r in p])
+    s = df.pivot_table(index=["level", "u_min", "date"], columns="controller", values="S_eur")
+    s["diff"] = s["network"] - s["nmpc"]
+    g = s.groupby(level=["level", "u_min"])
+    out = g.mean().rename(columns=lambda c: f"{c}_mean").join(
+        g["diff"].agg(lambda v: 1.96 * np.std(v, ddof=1) / np.sqrt(len(v))).rename("diff_ci95"))
+    print(f"{len(days)} validation days: {', '.join(d.isoformat() for d in days)}")
+    print(out.round(3).to_string())
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"days": [d.isoformat() for d in days], "rows": df.to_dict("records")}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
