@@ -1,10 +1,10 @@
-"""Choose the evaluation's actuator minimum (``evaluate.min_input``) on the network's validation days.
+"""What an actuator minimum (``evaluate.min_input``) does, measured on the network's validation days.
 
 Both controllers, the NMPC and the network, run every validation day of the network (days it was not
 trained or tested on: the 10 % of the non-test days its early stopping watched) at each error level,
 with commands below u_min applied as 0, for each u_min of the sweep; prints the mean S per level,
 controller and u_min, and the paired network - NMPC difference.  The evaluation's held-out test days
-are not used, so the choice does not look at the figures it is judged by.
+are not used, so a choice made from it does not look at the figures it is judged by.
 
 Usage:  python benchmarks/min_input.py --cache-dir cache --model KEY [--levels 0.01,0.1,0.2,0.3]
         [--sweep 0,0.02,0.05,0.1] [--jobs 2] [--out results.json]
@@ -85,6 +85,9 @@ def main() -> None:
         g["diff"].agg(lambda v: 1.96 * np.std(v, ddof=1) / np.sqrt(len(v))).rename("diff_ci95"))
     print(f"{len(days)} validation days: {', '.join(d.isoformat() for d in days)}")
     print(out.round(3).to_string())
+    soft = df.pivot_table(index=["level", "u_min"], columns="controller", values="soft_violation_min")
+    print("minutes outside the soft band per day:")
+    print(soft.round(1).to_string())
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"days": [d.isoformat() for d in days], "rows": df.to_dict("records")}, f, indent=1)

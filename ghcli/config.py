@@ -192,6 +192,9 @@ class TrainConfig:
     val_fraction: float = par(0.2, "-", "fraction of days held out (split by day)", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
     max_bytes: int = par(14000, "B", "memory budget for the search (fp32)", lo=1)
     loss: str = par("applied", "-", "applied: squared error of the clipped input u = clip(net, 0, 1), free beyond a bound the label sits on; mse: plain MSE", "A")
+    refit_epochs: int = par(60, "-", "epochs of the refit after a DAgger round, continuing from the network that drove "
+                            "(a one-cycle of this length at refit_lr); 0 = refit from scratch like the first fit", "A", lo=0, hi=100000)
+    refit_lr: float = par(2e-3, "-", "peak learning rate of the continued refit (refit_epochs > 0)", "A", **POS, hi=1.0)
     dagger_rounds: int = par(1, "-", "DAgger rounds: the network drives, the NMPC labels, retrain (0 = plain cloning)", lo=0, hi=20)
     dagger_fraction: float = par(0.6, "-", "share of the training days (seeded, new each round) the network drives in a DAgger round; 1.0 took training past 10 min", "A", lo=0.0, lo_open=True, hi=1.0)
 
@@ -203,11 +206,11 @@ class EvalConfig:
     days: int = par(10, "-", "number of held-out days", lo=1, hi=366)
     seeds: int = par(1, "-", "noise draws per day", lo=1, hi=1000)
     safety: bool = par(True, "-", "one-step model check before applying the network's u")
-    min_input: float = par(0.05, "-", "actuator minimum of the evaluation, for both controllers alike: a command "
-                           "below this fraction of full scale is applied as 0 (heat pumps, chillers, dosing "
-                           "valves and vent motors do not run at a few % of capacity). Chosen on the network's "
-                           "validation days (benchmarks/min_input.py): both controllers spend money on commands "
-                           "below 5 %; 0 = the raw commands", "A", lo=0.0, hi=0.5)
+    min_input: float = par(0.0, "-", "actuator minimum of the evaluation, for both controllers alike: a command "
+                           "below this fraction of full scale is applied as 0 (a heat pump's or chiller's minimum part "
+                           "load); 0 = the raw commands, the paper's setting. 0.05 raised S of both controllers "
+                           "on the validation days but quintupled the NMPC's soft-band minutes at 1 % "
+                           "(benchmarks/min_input.py, README)", "A", lo=0.0, hi=0.5)
 
 
 @dataclass(frozen=True)

@@ -411,7 +411,7 @@ def evaluate(
     date: Annotated[str | None, typer.Option("--date", help="Evaluate this one day instead (YYYY-MM-DD).")] = None,
     seeds: Annotated[int | None, typer.Option("--seeds", help="Noise draws per day, 1 to 1000 [default: config evaluate.seeds].")] = None,
     safety: Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC [default: on].")] = None,
-    min_input: Annotated[float | None, typer.Option("--min-input", help="Actuator minimum for both controllers, a fraction of full scale: commands below it are applied as 0; 0 = the raw commands [default: config evaluate.min_input = 0.05].")] = None,
+    min_input: Annotated[float | None, typer.Option("--min-input", help="Actuator minimum for both controllers, a fraction of full scale: commands below it are applied as 0; 0 = the raw commands [default: config evaluate.min_input = 0].")] = None,
     model: Annotated[str | None, typer.Option("--model", help="A trained network (train key or unique prefix) to evaluate as it is, e.g. in another climate with --weather; days are spread over the record (or --start/--months).")] = None,
     plot: Annotated[str | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
     jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes for the closed loops (one day each) and, if it must be generated, the dataset [default: all cores].")] = None,

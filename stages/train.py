@@ -8,6 +8,7 @@ thread, seeded generators, deterministic algorithms.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -67,16 +68,23 @@ def applied_loss(pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 
 def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, tc: TrainConfig, seed: int,
-        hidden: tuple[int, ...], activation: str, progress: Any = None) -> tuple[PolicyNet, list[dict[str, float]]]:
+        hidden: tuple[int, ...], activation: str, progress: Any = None,
+        init: PolicyNet | None = None) -> tuple[PolicyNet, list[dict[str, float]]]:
     """Adam on ``tc.loss`` under ``tc.schedule``, keeping the epoch with the best validation MSE of the
-    applied (clipped) input (plateau: with early stopping); returns that network and the history."""
+    applied (clipped) input (plateau: with early stopping); returns that network and the history.
+
+    ``init``: continue from this network (its weights and normalisation), else a fresh one normalised
+    on ``x_tr``."""
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
     net = PolicyNet(hidden, activation)
-    mean = x_tr.mean(0)
-    std = np.maximum(x_tr.std(0), 1e-6)
-    net.mean.copy_(torch.from_numpy(mean.astype(np.float32)))
-    net.std.copy_(torch.from_numpy(std.astype(np.float32)))
+    if init is not None:
+        net.load_state_dict(init.state_dict())
+    else:
+        mean = x_tr.mean(0)
+        std = np.maximum(x_tr.std(0), 1e-6)
+        net.mean.copy_(torch.from_numpy(mean.astype(np.float32)))
+        net.std.copy_(torch.from_numpy(std.astype(np.float32)))
     opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
     one_cycle = tc.schedule == "onecycle"
     if one_cycle:  # stepped every batch: warm-up over the first 15 %, then cosine annealing to lr / 1e5
@@ -203,9 +211,13 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
             x_tr = np.vstack([xy["train"][0], extra[list(W_NAMES)].to_numpy()])
             y_tr = np.vstack([xy["train"][1], extra[list(INPUT_NAMES)].to_numpy()])
             xy["train"] = (x_tr, y_tr)
-            task = prog.add_task(f"retraining after DAgger round {r + 1}", total=tc.max_epochs)
-            net, hist = fit(*xy["train"], *xy["val"], tc, cfg.seed, best_arch[0], best_arch[1],
-                            lambda e, v, t=task: prog.update(t, completed=e, description=f"epoch {e} val {v:.2e}"))
+            task = prog.add_task(f"retraining after DAgger round {r + 1}", total=tc.refit_epochs or tc.max_epochs)
+            tc_r, init = tc, None
+            if tc.refit_epochs > 0:  # continue from the network that drove, on a shorter, gentler cycle
+                tc_r, init = dataclasses.replace(tc, max_epochs=tc.refit_epochs, lr=tc.refit_lr), net
+            net, hist = fit(*xy["train"], *xy["val"], tc_r, cfg.seed, best_arch[0], best_arch[1],
+                            lambda e, v, t=task: prog.update(t, completed=e, description=f"epoch {e} val {v:.2e}"),
+                            init=init)
             val = min(h["val_mse"] for h in hist)
             phase_s["refit_s"] += time.perf_counter() - t2
             results.append({"hidden": str(list(best_arch[0])), "activation": best_arch[1],

@@ -58,18 +58,19 @@ def test_actuator_minimum_for_both_controllers(small_ctx, small_policy, result):
     import dataclasses
 
     cols = ["u_V", "u_C", "u_Qh", "u_Qc"]
-    u_min = small_ctx.config.evaluate.min_input
-    assert u_min > 0  # the default
-    tr = pd.read_parquet(result.artifacts[1])
+    assert small_ctx.config.evaluate.min_input == 0  # the default: raw commands
+    u_min = 0.05
+    on_ctx = dataclasses.replace(small_ctx, config=dataclasses.replace(
+        small_ctx.config, evaluate=dataclasses.replace(small_ctx.config.evaluate, min_input=u_min)))
+    on = evaluate.run(on_ctx, [0.01, 0.1])
+    assert on.key != result.key
+    tr = pd.read_parquet(on.artifacts[1])
     for name in ("nmpc", "network"):
         u = tr[tr["controller"] == name][cols].to_numpy()
         assert np.all((u == 0) | (u >= u_min)), name  # nothing below the actuator minimum is applied
-    raw_ctx = dataclasses.replace(small_ctx, config=dataclasses.replace(
-        small_ctx.config, evaluate=dataclasses.replace(small_ctx.config.evaluate, min_input=0.0)))
-    raw = evaluate.run(raw_ctx, [0.01, 0.1])
-    assert raw.key != result.key
-    u0 = pd.read_parquet(raw.artifacts[1])[cols].to_numpy()
+    u0 = pd.read_parquet(result.artifacts[1])[cols].to_numpy()
     assert np.any((u0 > 0) & (u0 < u_min))  # the raw commands do go below it, so the check above could fail
+    assert "Actuator minimum (both controllers): commands below 0.05" in open(on.artifacts[2]).read()
 
 
 def test_safety_layer_catches_a_nonsense_network(small_ctx, small_policy):

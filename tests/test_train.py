@@ -106,6 +106,14 @@ def test_training_is_deterministic(small_ctx, small_dataset):
     for (ka, va), (_, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert torch.equal(va, vb), ka
     assert any(not torch.equal(va, vc) for va, vc in zip(a.state_dict().values(), c.state_dict().values(), strict=True))
+    # the DAgger refit continues from a network: its normalisation is kept (not refitted to the new rows)
+    # and, at a vanishing learning rate, its weights barely move
+    d, _ = train.fit(x[60:], y[60:], x[:60], y[:60], dataclasses.replace(tc, max_epochs=1, lr=1e-12), 0,
+                     (26,) * 5, "relu", init=a)
+    assert torch.equal(d.mean, a.mean) and torch.equal(d.std, a.std)
+    assert not torch.equal(d.mean, torch.from_numpy(x[60:].mean(0).astype(np.float32)))
+    for (k, va), vd in zip(a.state_dict().items(), d.state_dict().values(), strict=True):
+        assert torch.allclose(va, vd, atol=1e-6), k
 
 
 def test_train_metrics_and_split(small_policy, small_ctx, small_dataset):
@@ -121,9 +129,11 @@ def test_train_metrics_and_split(small_policy, small_ctx, small_dataset):
     assert hist["train_loss"].min() < 0.95 * hist["train_loss"].iloc[0]  # 40 Adam steps on one batch
     assert m["val_mse"] == pytest.approx(float(hist["val_mse"].min()))
     tc = small_ctx.config.train
-    assert tc.schedule == "onecycle" and len(hist) == tc.max_epochs  # the whole schedule runs, no early stop
+    # the history is the refit's after the DAgger round: continued from the first network on its own cycle
+    assert tc.schedule == "onecycle" and tc.dagger_rounds == 1 and tc.refit_epochs > 0
+    assert len(hist) == tc.refit_epochs != tc.max_epochs  # the whole schedule runs, no early stop
     lr = hist["lr"].to_numpy()  # warm-up to the peak, then annealed far below the start
-    assert lr.max() <= tc.lr * (1 + 1e-9) and lr.argmax() not in (0, len(lr) - 1) and lr[-1] < 1e-3 * lr[0]
+    assert lr.max() <= tc.refit_lr * (1 + 1e-9) and lr.argmax() not in (0, len(lr) - 1) and lr[-1] < 1e-3 * lr[0]
     assert 0 <= m["test_mse"] <= 1
 
 
