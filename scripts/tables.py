@@ -19,14 +19,14 @@ import pandas as pd
 
 from ghcli.economics import PART_NAMES
 from ghcli.store import Store
+from stages.evaluate import mean_ci
 
 PAPER_S = {"nmpc": (113.33, 68.76, 76.44, 70.25), "network": (100.24, 103.08, 101.63, 99.21)}
-T975 = {9: 2.26, 10: 2.23, 19: 2.09, 20: 2.09, 29: 2.05, 30: 2.04}
 
 
 def ci95(v: np.ndarray) -> float:
-    n = len(v)
-    return float(T975.get(n - 1, 1.96) * v.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+    """Half-width of the 95 % CI of the mean, the evaluation's own (Student t for every sample size)."""
+    return mean_ci(np.asarray(v, float))[1]
 
 
 def runs(store: Store, prefix: str) -> pd.DataFrame:
