@@ -74,7 +74,8 @@ def leaf_fields(cfg: Config) -> list[str]:
 
 CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activation": "tanh", "train.loss": "mse", "train.schedule": "plateau",
            "dataset.start": "03-02", "weather.error_model": "independent",
-           "model.heater": "gas", "plan.soft_penalty": "slack", "replan.forecast": "none", "replan.every_s": 3600.0}
+           "model.heater": "gas", "plan.soft_penalty": "slack", "replan.forecast": "none", "replan.every_s": 3600.0,
+           "evaluate.min_input": 0.05}
 
 
 def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:
