@@ -42,15 +42,13 @@ def _day(root: str, model: str, date: dt.date, level: float, sweep: list[float])
     plan = plan_stage.get(ctx, weather_stage.record(ctx), date)[0]
     rec = sim_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     weights = train.load_weights(store.get(train.STAGE, model))
-    lib = controller_library(cfg, store)
+    policy = NumpyPolicy(weights)
+    ctrls = {"nmpc": controller(cfg, store),  # built once per day; the loop resets them for every run
+             "network": NetworkController(cfg, policy, policy, cfg.evaluate.safety,
+                                          TrackingNmpc(cfg, library=controller_library(cfg, store)))}
     rows = []
     for u_min in sweep:
-        for name in ("nmpc", "network"):
-            if name == "nmpc":
-                ctrl = controller(cfg, store)
-            else:
-                ctrl = NetworkController(cfg, NumpyPolicy(weights), NumpyPolicy(weights), cfg.evaluate.safety,
-                                         TrackingNmpc(cfg, library=lib))
+        for name, ctrl in ctrls.items():
             run = simulate_day(cfg, rec, date, plan.x, plan.u, MinimumInput(ctrl, u_min), level, 0,
                                cfg.dataset.steps_per_day)
             m = score(run.result.x, run.result.u, cfg.nmpc.dt, cfg)
