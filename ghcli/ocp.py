@@ -34,6 +34,12 @@ from ghcli.model import ND, NU, NX, build_collocation, build_rk4
 X_SCALE = np.array([10.0, 1000.0, 100.0, 1.0])
 WARM_MU_INIT = 1e-6  # barrier parameter at a primal-dual warm start (not a default: see benchmarks/bench_plan.py --warm)
 TAIL_SLACK = 1e3  # hard-bound slack fixed on the inactive tail of a re-plan [band widths]: never binding
+# MUMPS workspace beyond its estimate [%] (IPOPT's default 1000).  Only the workspace size: the factors and
+# iterates are the same (every plan of the 8-month dataset bit-identical), but a 10x workspace is fresh
+# memory on every factorisation (1.6 M page faults on 6 days, 12 % of the solve time in the kernel); at 100 %
+# it is reused (35 k faults) and a day solves about 10 % faster.  Too small a workspace is not an error:
+# IPOPT's MUMPS interface enlarges it and factorises again.
+MUMPS_MEM_PERCENT = 100
 WARM_PUSH = ("warm_start_bound_push", "warm_start_bound_frac", "warm_start_slack_bound_push",
              "warm_start_slack_bound_frac", "warm_start_mult_bound_push")
 
@@ -137,7 +143,7 @@ class DayPlanner:
         n_hard = 2 * 3 * (N + 1) + 2 * self._n_soft
         ipopt = {"print_level": 0, "max_iter": pc.max_iter, "tol": pc.tol, "sb": "yes", "linear_solver": "mumps",
                  "acceptable_tol": pc.acceptable_tol, "acceptable_iter": 3,
-                 "mu_init": pc.mu_init, "max_soc": pc.max_soc}
+                 "mu_init": pc.mu_init, "max_soc": pc.max_soc, "mumps_mem_percent": MUMPS_MEM_PERCENT}
         pvec = ca.vertcat(x0, ca.vec(D), prices, gam, *([ca.vec(act)] if shrinking else []))
         self._nlp_mx = {"x": w, "p": pvec, "f": J / 100.0, "g": ca.vertcat(*g, *hard)}
         self._opts = {"print_time": False, "ipopt": ipopt}

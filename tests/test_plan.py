@@ -124,6 +124,28 @@ def test_score_matches_planner_objective(solve, mode):
     assert s["L_penalty"] <= np.sum(cost_parts(sol.x[1:], sol.u, CFG.plan.dt, CFG, gamma=CFG.model.gamma)["L_penalty"])
 
 
+def test_mumps_workspace_margin_is_memory_only():
+    """The planner's MUMPS workspace margin (ocp.MUMPS_MEM_PERCENT, chosen against fresh memory at every
+    factorisation) changes no number: IPOPT's default margin gives the same plan, iterate for iterate."""
+    import casadi as ca
+
+    from ghcli.ocp import MUMPS_MEM_PERCENT
+
+    p = planner(CFG)
+    assert p._opts["ipopt"]["mumps_mem_percent"] == MUMPS_MEM_PERCENT < 1000  # two different settings compared
+    x0, d = np.asarray(CFG.plan.x0, float), _forecast(T_out=12.0, Q_peak=500.0, H_out=8.0)
+    a = p.solve(x0, d)
+    opts = {**p._opts, "ipopt": {**p._opts["ipopt"], "mumps_mem_percent": 1000}}
+    ours = p.solver
+    p.solver = ca.nlpsol("plan", "ipopt", p._nlp_sx, opts)
+    try:
+        b = p.solve(x0, d)
+    finally:
+        p.solver = ours
+    assert a.success and b.success and a.iterations == b.iterations > 10
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u) and a.objective == b.objective
+
+
 def test_compiled_planner_is_stored_once_and_agrees_with_the_in_process_one(solve, tmp_path):
     """The NLP compiled to C with the system compiler gives the in-process (SX) plan; the library is an
     artifact of the store, so a second planner (a new process) loads it instead of compiling."""
