@@ -37,7 +37,7 @@ TAIL_SLACK = 1e3  # hard-bound slack fixed on the inactive tail of a re-plan [ba
 # MUMPS workspace beyond its estimate [%] (IPOPT's default 1000).  Only the workspace size: the factors and
 # iterates are the same (every plan of the 8-month dataset bit-identical), but a 10x workspace is fresh
 # memory on every factorisation (1.6 M page faults on 6 days, 12 % of the solve time in the kernel); at 100 %
-# it is reused (35 k faults) and a day solves about 10 % faster.  Too small a workspace is not an error:
+# it is reused (35 k faults): one solve 4-15 % faster, the 8-month generation 545 s against 592 s.  Too small a workspace is not an error:
 # IPOPT's MUMPS interface enlarges it and factorises again.
 MUMPS_MEM_PERCENT = 100
 WARM_PUSH = ("warm_start_bound_push", "warm_start_bound_frac", "warm_start_slack_bound_push",
