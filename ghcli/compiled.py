@@ -63,33 +63,72 @@ def library(kind: str, cfg: Config, store: Store, generate: Callable[[Path], Non
             notice: Callable[[str], None] | None = None) -> Path | None:
     """The compiled solver ``kind`` ("plan", "replan" or "nmpc") for ``cfg`` from the store, compiled now if
     missing; None without a compiler or if compiling fails (the caller then builds it in-process)."""
-    what = {"plan": "the planner is built in-process (~7 s per process)",
-            "replan": "the re-planner is built in-process (~7 s per process)",
-            "nmpc": "the NMPC runs in CasADi's virtual machine (about 2-3x slower per step)"}[kind]
+    return libraries([(kind, cfg, generate)], store, notice)[kind]
+
+
+_FALLBACK = {"plan": "the planner is built in-process (~7 s per process)",
+             "replan": "the re-planner is built in-process (~7 s per process)",
+             "nmpc": "the NMPC runs in CasADi's virtual machine (about 2-3x slower per step)"}
+
+
+def libraries(requests: list[tuple[str, Config, Callable[[Path], None]]], store: Store,
+              notice: Callable[[str], None] | None = None) -> dict[str, Path | None]:
+    """``library`` for several solvers (kind, cfg, generate) at once: each missing one's C is generated
+    in turn and handed to the compiler at once, so that the compilers run side by side (the planner's
+    ~12 s and the NMPC's ~17 s take ~17 s on two cores instead of ~30 s).  The libraries are the same
+    as one at a time: same source, compiler and flags."""
     cc = compiler()
     if cc is None:
         if notice:
-            notice(f"no C compiler found (cc, gcc, clang): {what}")
-        return None
-    k = key(cfg, cc[1], kind)
-    art = store.get(STAGE, k)
-    if art is not None:
-        return art.file(LIBRARY[kind])
+            for kind, _, _ in requests:
+                notice(f"no C compiler found (cc, gcc, clang): {_FALLBACK[kind]}")
+        return {kind: None for kind, _, _ in requests}
+    out: dict[str, Path | None] = {}
+    keys = {kind: key(cfg, cc[1], kind) for kind, cfg, _ in requests}
     with tempfile.TemporaryDirectory(prefix="ghcli-cc-") as tmp:
-        src = Path(tmp) / f"{kind}.c"
-        generate(src)
-        lib = Path(tmp) / LIBRARY[kind]
+        running: dict[str, subprocess.Popen] = {}
         try:
-            subprocess.run([cc[0], *CFLAGS[kind], str(src), "-o", str(lib), "-lm"], check=True, capture_output=True,
-                           text=True, timeout=1800)
-        except (OSError, subprocess.SubprocessError) as exc:
-            if notice:
-                detail = (getattr(exc, "stderr", "") or str(exc)).strip()
-                notice(f"compiling the {kind} solver failed ({detail.splitlines()[-1] if detail else exc}); {what}")
-            return None
-        art = store.put(STAGE, k, {"version": VERSION, "kind": kind, "casadi": ca.__version__, "compiler": cc[1]},
-                        files={LIBRARY[kind]: lib.read_bytes()}, metrics={"bytes": lib.stat().st_size})
-    return art.file(LIBRARY[kind])
+            for kind, _, generate in requests:
+                art = store.get(STAGE, keys[kind])
+                if art is not None:
+                    out[kind] = art.file(LIBRARY[kind])
+                    continue
+                src = Path(tmp) / f"{kind}.c"
+                generate(src)
+                try:
+                    running[kind] = subprocess.Popen([cc[0], *CFLAGS[kind], str(src), "-o", str(Path(tmp) / LIBRARY[kind]),
+                                                      "-lm"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                except OSError as exc:
+                    _failed(kind, str(exc), notice)
+                    out[kind] = None
+            for kind, proc in running.items():
+                try:
+                    _, err = proc.communicate(timeout=1800)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    _, err = proc.communicate()
+                    err = (err or "") + "\ntimed out after 1800 s"
+                lib = Path(tmp) / LIBRARY[kind]
+                if proc.returncode != 0 or not lib.exists():
+                    _failed(kind, err or f"exit code {proc.returncode}", notice)
+                    out[kind] = None
+                    continue
+                art = store.put(STAGE, keys[kind], {"version": VERSION, "kind": kind, "casadi": ca.__version__,
+                                                    "compiler": cc[1]},
+                                files={LIBRARY[kind]: lib.read_bytes()}, metrics={"bytes": lib.stat().st_size})
+                out[kind] = art.file(LIBRARY[kind])
+        finally:
+            for proc in running.values():  # interrupted: no compiler left running
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+    return out
+
+
+def _failed(kind: str, detail: str, notice: Callable[[str], None] | None) -> None:
+    if notice:
+        lines = detail.strip().splitlines()
+        notice(f"compiling the {kind} solver failed ({lines[-1] if lines else 'no message'}); {_FALLBACK[kind]}")
 
 
 _CONVERGED = re.compile(r"if \(iter_count >= 0 && pr_inf < ([0-9.eE+-]+) && du_inf < ([0-9.eE+-]+)\) break;")

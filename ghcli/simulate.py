@@ -29,9 +29,22 @@ from ghcli.weather import WeatherRecord, load_weather
 _PLANNERS: dict[tuple, DayPlanner] = {}
 
 
+def compile_solvers(cfg: Config, store: Store, kinds: tuple[str, ...] = ("plan", "nmpc"),
+                    notice: Callable[[str], None] | None = None) -> dict[str, Path | None]:
+    """The solvers ``kinds`` ("plan", "replan", "nmpc") of ``cfg`` compiled in ``store``, the missing ones
+    now and side by side (``compiled.libraries``): a stage calls this once before its workers load them.
+    The NMPC is compiled only for ``nmpc.solver = "sqp"`` (None otherwise)."""
+    build = {"plan": lambda path: DayPlanner(cfg, solver=False).generate_c(path),
+             "replan": lambda path: DayPlanner(cfg, solver=False, shrinking=True).generate_c(path),
+             "nmpc": lambda path: TrackingNmpc(cfg).generate_c(path)}
+    wanted = [k for k in kinds if k != "nmpc" or cfg.nmpc.solver == "sqp"]
+    libs = compiled.libraries([(k, cfg, build[k]) for k in wanted], store, notice)
+    return {k: libs.get(k) for k in kinds}
+
+
 def planner_library(cfg: Config, store: Store, notice: Callable[[str], None] | None = None) -> Path | None:
     """The planner of ``cfg`` compiled to a shared library in ``store`` (compiled now if missing), or None."""
-    return compiled.library("plan", cfg, store, lambda path: DayPlanner(cfg, solver=False).generate_c(path), notice)
+    return compile_solvers(cfg, store, ("plan",), notice)["plan"]
 
 
 def planner(cfg: Config, store: Store | None = None, notice: Callable[[str], None] | None = None) -> DayPlanner:
@@ -48,8 +61,7 @@ def planner(cfg: Config, store: Store | None = None, notice: Callable[[str], Non
 
 def replanner_library(cfg: Config, store: Store, notice: Callable[[str], None] | None = None) -> Path | None:
     """The shrinking-horizon planner of ``cfg`` compiled in ``store`` (compiled now if missing), or None."""
-    return compiled.library("replan", cfg, store,
-                            lambda path: DayPlanner(cfg, solver=False, shrinking=True).generate_c(path), notice)
+    return compile_solvers(cfg, store, ("replan",), notice)["replan"]
 
 
 _REPLANNERS: dict[tuple, DayPlanner] = {}
@@ -68,9 +80,7 @@ _CONTROLLERS: dict[tuple, TrackingNmpc] = {}
 
 def controller_library(cfg: Config, store: Store, notice: Callable[[str], None] | None = None) -> Path | None:
     """The NMPC of ``cfg`` compiled to a shared library in ``store`` (compiled now if missing), or None."""
-    if cfg.nmpc.solver != "sqp":
-        return None
-    return compiled.library("nmpc", cfg, store, lambda path: TrackingNmpc(cfg).generate_c(path), notice)
+    return compile_solvers(cfg, store, ("nmpc",), notice)["nmpc"]
 
 
 def controller(cfg: Config, store: Store | None = None, notice: Callable[[str], None] | None = None) -> TrackingNmpc:

@@ -30,7 +30,7 @@ from ghcli.model import INPUT_NAMES, STATE_NAMES
 from ghcli.network_controller import NetworkController
 from ghcli.nmpc import TrackingNmpc
 from ghcli.policy import NumpyPolicy, PolicyWeights
-from ghcli.simulate import controller, controller_library, replanner, replanner_library, simulate_day
+from ghcli.simulate import compile_solvers, controller, controller_library, replanner, simulate_day
 from ghcli.simulate import record as sim_record
 from ghcli.store import Store
 from ghcli.weather import parse_date, resolve_day
@@ -149,9 +149,8 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
     from rich.progress import Progress
 
     cfg = generate_stage.worker_config(ctx.config)
-    controller_library(cfg, ctx.store, ctx.store.notice)  # compiled once here, not in every worker
-    if cfg.replan.every_s > 0:
-        replanner_library(cfg, ctx.store, ctx.store.notice)
+    compile_solvers(cfg, ctx.store, ("nmpc", "replan") if cfg.replan.every_s > 0 else ("nmpc",),
+                    ctx.store.notice)  # once here, side by side, not in every worker
     if policy_override is not None:
         ext, path = None, "override"
     elif compiler() is not None:

@@ -30,7 +30,7 @@ from ghcli.config import Config, parse_start
 from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
 from ghcli.keys import stage_key
-from ghcli.simulate import controller, controller_library, perturbation, planner_library, record, simulate_day
+from ghcli.simulate import compile_solvers, controller, perturbation, record, simulate_day
 from ghcli.store import Store
 from ghcli.weather import BUNDLED, NOMINAL_YEAR, WeatherRecord, resolve_day
 from stages import STAGE_VERSIONS
@@ -171,8 +171,7 @@ def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | No
     missing = [(d, k) for d, k in zip(todo_days, keys, strict=True) if found[k] is None]
     results: list[dict[str, Any]] = []
     if missing:
-        planner_library(cfg, ctx.store, notice=ctx.store.notice)  # compiled once here, not in every worker
-        controller_library(cfg, ctx.store, notice=ctx.store.notice)
+        compile_solvers(cfg, ctx.store, ("plan", "nmpc"), ctx.store.notice)  # once here, side by side, not in every worker
         steps = cfg.dataset.steps_per_day
         columns = [TextColumn("[bold]labelling"), BarColumn(), MofNCompleteColumn(), TextColumn("days"),
                    TextColumn("{task.fields[steps]:,} steps"), TimeElapsedColumn(), TextColumn("ETA"),

@@ -278,12 +278,11 @@ def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: in
 
     from joblib import Parallel, delayed
 
-    from ghcli.simulate import controller_library, planner_library
+    from ghcli.simulate import compile_solvers
     from stages.dagger import relabel_day
 
     cfg = dataset_weather(ctx, dataset_key)
-    planner_library(cfg, ctx.store, notice=ctx.store.notice)  # compiled once here, loaded by the workers
-    controller_library(cfg, ctx.store, notice=ctx.store.notice)
+    compile_solvers(cfg, ctx.store, ("plan", "nmpc"), ctx.store.notice)  # once here, loaded by the workers
     task = prog.add_task(f"DAgger round {round_ + 1}: network drives, NMPC labels", total=len(days))
     frames = []
     par = Parallel(n_jobs=min(len(days), os.cpu_count() or 1), return_as="generator")
