@@ -7,13 +7,15 @@ changes is one of:
   seed=S           the training seed (how far two equal fits lie apart)
   residual         the output is u_ref + net(w): the network learns the NMPC's correction to the plan
   weights=a:b:c:d  the squared error of u_V, u_C, u_Qh, u_Qc weighted (e.g. by what each costs)
+  power=p          the applied error to the power p instead of 2 (p = 1: absolute error, the median;
+                   energy is paid linearly in u), also for choosing the best epoch
 
 Then every variant's network and the NMPC drive each validation day (days neither trained nor
 tested on) at one error level, and the script prints the paired network - NMPC S gap [EUR/day] with
 its standard error, its share of the NMPC's mean S, the test MSE and the soft-band minutes.
 
 Usage:  python benchmarks/imitation_variants.py --cache-dir cache --model KEY
-        [--variants base,seed=1,residual,weights=1:1:2:4] [--level 0.01] [--jobs 2]
+        [--variants base,seed=1,residual,weights=1:1:2:4,power=1.5+seed=1] [--level 0.01] [--jobs 2]
 """
 
 from __future__ import annotations
@@ -52,19 +54,28 @@ class Variant:
     seed: int = 0
     residual: bool = False
     weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
+    power: float = 2.0
 
 
 def parse(spec: str) -> Variant:
+    """One variant: ``base`` or changes joined by ``+`` (e.g. ``power=1.5+seed=1``)."""
+    v = Variant(spec)
     if spec == "base":
-        return Variant(spec)
-    if spec == "residual":
-        return Variant(spec, residual=True)
-    key, _, value = spec.partition("=")
-    if key == "seed":
-        return Variant(spec, seed=int(value))
-    if key == "weights":
-        return Variant(spec, weights=tuple(float(v) for v in value.split(":")))
-    raise SystemExit(f"unknown variant {spec!r} (base, seed=S, residual, weights=a:b:c:d)")
+        return v
+    for part in spec.split("+"):
+        key, _, value = part.partition("=")
+        if key == "residual" and not value:
+            v = dataclasses.replace(v, residual=True)
+        elif key == "seed":
+            v = dataclasses.replace(v, seed=int(value))
+        elif key == "power":
+            v = dataclasses.replace(v, power=float(value))
+        elif key == "weights":
+            v = dataclasses.replace(v, weights=tuple(float(x) for x in value.split(":")))
+        else:
+            raise SystemExit(f"unknown variant {part!r} (base, seed=S, residual, weights=a:b:c:d, power=p; "
+                             "joined by +)")
+    return v
 
 
 class Residual(torch.nn.Module):
@@ -76,6 +87,15 @@ class Residual(torch.nn.Module):
 
     def forward(self, w: torch.Tensor) -> torch.Tensor:
         return self.net(w) + w[:, UREF]
+
+
+def applied_power(pred: torch.Tensor, y: torch.Tensor, power: float) -> torch.Tensor:
+    """``train.applied_loss`` with |error| ** power (power 2 is that loss exactly)."""
+    if power == 2.0:
+        return train.applied_loss(pred, y)
+    err = pred - y
+    free = ((y <= train.BOUND_TOL) & (err < 0)) | ((y >= 1 - train.BOUND_TOL) & (err > 0))
+    return torch.where(free, torch.zeros_like(err), err).abs().pow(power).mean()
 
 
 def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, tc, v: Variant) -> torch.nn.Module:
@@ -102,13 +122,13 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
             opt.zero_grad()
             # train.applied_loss per output, then weighted: weights of 1 give the product's loss exactly
             pred = model(X[idx])
-            per = torch.stack([train.applied_loss(pred[:, j], Y[idx, j]) for j in range(4)])
+            per = torch.stack([applied_power(pred[:, j], Y[idx, j], v.power) for j in range(4)])
             (per * wt).mean().backward()
             opt.step()
             sched.step()
         model.eval()
         with torch.no_grad():
-            val = float(((model(Xv).clamp(0, 1) - Yv) ** 2).mean())
+            val = float((model(Xv).clamp(0, 1) - Yv).abs().pow(v.power).mean())
         if val < best:
             best, best_state = val, {k: t.clone() for k, t in net.state_dict().items()}
     net.load_state_dict(best_state)

@@ -53,8 +53,8 @@ def split_days(days: np.ndarray, seed: int, test_fraction: float) -> tuple[set[s
 BOUND_TOL = 1e-3  # a label within this of 0 or 1 sits on the input bound
 
 
-def applied_loss(pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Squared error of the input the plant receives, clip(pred, 0, 1), with gradients kept.
+def applied_loss(pred: torch.Tensor, y: torch.Tensor, power: float = 2.0) -> torch.Tensor:
+    """|error| ** power (squared at 2) of the input the plant receives, clip(pred, 0, 1), with gradients kept.
 
     Where the label sits on a bound (the NMPC switched heating, cooling, CO2 or vents off or
     fully on), a prediction beyond that bound is applied as the bound itself and costs
@@ -64,14 +64,22 @@ def applied_loss(pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """
     err = pred - y
     free = ((y <= BOUND_TOL) & (err < 0)) | ((y >= 1 - BOUND_TOL) & (err > 0))
-    return torch.where(free, torch.zeros_like(err), err).square().mean()
+    kept = torch.where(free, torch.zeros_like(err), err)
+    return kept.square().mean() if power == 2.0 else kept.abs().pow(power).mean()
+
+
+def applied_error(pred: torch.Tensor, y: torch.Tensor, power: float = 2.0) -> torch.Tensor:
+    """|clip(pred, 0, 1) - y| ** power per sample and output (squared at 2): the validation criterion."""
+    err = pred.clamp(0, 1) - y
+    return err.square() if power == 2.0 else err.abs().pow(power)
 
 
 def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, tc: TrainConfig, seed: int,
         hidden: tuple[int, ...], activation: str, progress: Any = None,
         init: PolicyNet | None = None) -> tuple[PolicyNet, list[dict[str, float]]]:
-    """Adam on ``tc.loss`` under ``tc.schedule``, keeping the epoch with the best validation MSE of the
-    applied (clipped) input (plateau: with early stopping); returns that network and the history.
+    """Adam on ``tc.loss`` under ``tc.schedule``, keeping the epoch with the best validation error of the
+    applied (clipped) input, |error| ** ``tc.loss_power`` (the MSE at 2; plateau: with early stopping);
+    returns that network and the history.
 
     ``init``: continue from this network (its weights and normalisation), else a fresh one normalised
     on ``x_tr``."""
@@ -95,7 +103,12 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
     X, Y = torch.from_numpy(x_tr.astype(np.float32)), torch.from_numpy(y_tr.astype(np.float32))
     Xv, Yv = torch.from_numpy(x_va.astype(np.float32)), torch.from_numpy(y_va.astype(np.float32))
     gen = torch.Generator().manual_seed(seed)
-    loss_fn = applied_loss if tc.loss == "applied" else torch.nn.functional.mse_loss
+    power = tc.loss_power if tc.loss == "applied" else 2.0
+    if tc.loss == "applied":
+        def loss_fn(pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            return applied_loss(pred, y, power)
+    else:
+        loss_fn = torch.nn.functional.mse_loss
     best, best_state, bad, history = np.inf, None, 0, []
     for epoch in range(tc.max_epochs):
         net.train()
@@ -110,10 +123,11 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
             if one_cycle:
                 sched.step()
             total += float(loss.detach()) * len(idx)
-        val = evaluate_mse(net, Xv, Yv)
+        val_mse = evaluate_mse(net, Xv, Yv)
+        val = val_mse if power == 2.0 else evaluate_error(net, Xv, Yv, power)  # the criterion
         if not one_cycle:
             sched.step(val)
-        history.append({"epoch": epoch + 1, "train_loss": total / len(X), "val_mse": val,
+        history.append({"epoch": epoch + 1, "train_loss": total / len(X), "val_loss": val, "val_mse": val_mse,
                         "lr": opt.param_groups[0]["lr"]})
         if progress is not None:
             progress(epoch + 1, val)
@@ -126,6 +140,20 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
                 break
     net.load_state_dict(best_state)
     return net.eval(), history
+
+
+def best_val_mse(history: list[dict[str, float]]) -> float:
+    """Validation MSE of the epoch the criterion (``val_loss``) chose."""
+    return min(history, key=lambda h: h["val_loss"])["val_mse"]
+
+
+@torch.no_grad()
+def evaluate_error(net: PolicyNet, X: torch.Tensor, Y: torch.Tensor, power: float) -> float:
+    """Mean |clip(net, 0, 1) - Y| ** power (``applied_error``)."""
+    net.eval()
+    out = float(applied_error(net(X), Y, power).mean())
+    net.train()
+    return out
 
 
 @torch.no_grad()
@@ -193,7 +221,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
             net, hist = fit(*xy["train"], *xy["val"], tc, cfg.seed, hidden, act,
                             lambda e, v, t=task: prog.update(t, completed=e, description=f"epoch {e} val {v:.2e}"))
             prog.update(task, completed=tc.max_epochs)
-            val = min(h["val_mse"] for h in hist)
+            val = best_val_mse(hist)
             results.append({"hidden": str(list(hidden)), "activation": act, "params": param_count(hidden),
                             "bytes": param_count(hidden) * 4, "val_mse": val, "epochs": len(hist)})
             if best is None or val < best[0]:
@@ -218,7 +246,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
             net, hist = fit(*xy["train"], *xy["val"], tc_r, cfg.seed, best_arch[0], best_arch[1],
                             lambda e, v, t=task: prog.update(t, completed=e, description=f"epoch {e} val {v:.2e}"),
                             init=init)
-            val = min(h["val_mse"] for h in hist)
+            val = best_val_mse(hist)
             phase_s["refit_s"] += time.perf_counter() - t2
             results.append({"hidden": str(list(best_arch[0])), "activation": best_arch[1],
                             "params": param_count(best_arch[0]), "bytes": param_count(best_arch[0]) * 4,

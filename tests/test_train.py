@@ -81,6 +81,20 @@ def test_applied_loss_is_the_error_of_the_clipped_input():
     assert float(train.applied_loss(inner, torch.full((1, 4), 0.5))) == pytest.approx(0.36 / 4)
 
 
+def test_applied_loss_power_is_free_beyond_the_bound_and_weights_small_errors_more():
+    y = torch.tensor([[0.0, 1.0, 0.4, 0.0]])
+    below = torch.tensor([[-0.3, 1.2, 0.4, -2.0]])
+    assert train.applied_loss(below, y, 1.5).item() == 0.0  # the free side stays free at any power
+    above = torch.tensor([[0.1, 0.8, 0.6, 0.0]])
+    assert train.applied_loss(above, y, 1.5).item() == pytest.approx((0.1 ** 1.5 + 2 * 0.2 ** 1.5) / 4)
+    assert train.applied_loss(above, y, 2.0).item() == train.applied_loss(above, y).item()
+    small = torch.tensor([[0.01, 1.0, 0.4, 0.0]])  # one heater at 1 % where the NMPC's is off
+    assert train.applied_loss(small, y, 1.5).item() / train.applied_loss(small, y).item() == pytest.approx(10.0)
+    # the validation criterion: the error of the clipped output, squared exactly at p = 2
+    assert torch.equal(train.applied_error(above, y, 2.0), (above.clamp(0, 1) - y) ** 2)
+    assert train.applied_error(below, y, 1.5).sum().item() == 0.0
+
+
 def test_dagger_days_are_a_seeded_share_new_each_round():
     days = [f"2001-05-{i:02d}" for i in range(1, 31)]
     first = train.dagger_days(days, 0.6, seed=0, round_=0)
@@ -114,6 +128,15 @@ def test_training_is_deterministic(small_ctx, small_dataset):
     assert not torch.equal(d.mean, torch.from_numpy(x[60:].mean(0).astype(np.float32)))
     for (k, va), vd in zip(a.state_dict().items(), d.state_dict().values(), strict=True):
         assert torch.allclose(va, vd, atol=1e-6), k
+    # train.loss_power: another loss and criterion, another network; the history keeps the true MSE
+    e, hist = train.fit(x[:120], y[:120], x[120:], y[120:], dataclasses.replace(tc, loss_power=1.5), 0,
+                        (26,) * 5, "relu")
+    assert any(not torch.equal(va, ve) for va, ve in zip(a.state_dict().values(), e.state_dict().values(), strict=True))
+    Xv, Yv = (torch.from_numpy(v.astype(np.float32)) for v in (x[120:], y[120:]))
+    best = min(hist, key=lambda h: h["val_loss"])
+    assert best["val_loss"] == pytest.approx(train.evaluate_error(e, Xv, Yv, 1.5), rel=1e-6)
+    assert train.best_val_mse(hist) == best["val_mse"] == pytest.approx(train.evaluate_mse(e, Xv, Yv), rel=1e-6)
+    assert best["val_loss"] != best["val_mse"]
 
 
 def test_train_metrics_and_split(small_policy, small_ctx, small_dataset):
