@@ -192,8 +192,11 @@ class TrainConfig:
     val_fraction: float = par(0.2, "-", "fraction of days held out (split by day)", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
     max_bytes: int = par(14000, "B", "memory budget for the search (fp32)", lo=1)
     loss: str = par("applied", "-", "applied: squared error of the clipped input u = clip(net, 0, 1), free beyond a bound the label sits on; mse: plain MSE", "A")
-    loss_power: float = par(2.0, "-", "exponent p of the applied loss |clip(net, 0, 1) - u_NMPC| ** p (loss = applied), "
-                            "also the validation criterion that picks the epoch; 2 = squared error", "A", lo=1.0, hi=4.0)
+    loss_power: float = par(1.5, "-", "exponent p of the applied loss |clip(net, 0, 1) - u_NMPC| ** p (loss = applied), "
+                            "also the validation criterion that picks the epoch; 2 = squared error (the paper's). 1.5 "
+                            "weighs the many small errors more (a heater or vent at 1 % where the NMPC's is off): "
+                            "chosen on the validation days, where it halved the closed-loop S gap to the NMPC at 1 % "
+                            "(first fits, seeds 0-2; benchmarks/imitation_variants.py), README", "A", lo=1.0, hi=4.0)
     refit_epochs: int = par(60, "-", "epochs of the refit after a DAgger round, continuing from the network that drove "
                             "(a one-cycle of this length at refit_lr); 0 = refit from scratch like the first fit", "A", lo=0, hi=100000)
     refit_lr: float = par(2e-3, "-", "peak learning rate of the continued refit (refit_epochs > 0)", "A", **POS, hi=1.0)

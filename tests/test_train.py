@@ -38,16 +38,24 @@ def _torch(weights, w):
         return weights.to_net()(torch.from_numpy(w)).clamp(0, 1).numpy()
 
 
+# Agreement in float32: torch's own float32 output lies up to ~4e-5 from the float64 reference on these
+# inputs (a fifth of them pushed 10 % off the data), so every float32 path is held to 1e-4 of full scale
+# (a wrong weight, bias or normalisation moves outputs by orders of magnitude more).
+F32_TOL = 1e-4
+
+
 def test_exports_agree_with_torch(weights, inputs, tmp_path):
     ref = _torch(weights, inputs)
+    f64 = NumpyPolicy(weights)(inputs.astype(float))
+    np.testing.assert_allclose(f64, ref, rtol=0, atol=F32_TOL)
     sess = ort.InferenceSession(str(to_onnx(weights, tmp_path / "p.onnx")), providers=["CPUExecutionProvider"])
     onnx_u = sess.run(None, {"w": inputs})[0]
-    np.testing.assert_allclose(onnx_u, ref, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(onnx_u, ref, rtol=0, atol=F32_TOL)
     for compiled in (CPolicy(compile_c(weights, tmp_path / "build")),
                      ExtensionPolicy(compile_extension(weights, tmp_path / "build"))):
         c_u = np.array([compiled(w) for w in inputs])
-        np.testing.assert_allclose(c_u, ref, rtol=0, atol=1e-5)
-    np.testing.assert_allclose(NumpyPolicy(weights)(inputs.astype(float)), ref, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(c_u, ref, rtol=0, atol=F32_TOL)
+        np.testing.assert_allclose(c_u, f64, rtol=0, atol=F32_TOL)
     h, src = to_c(weights, tmp_path / "c")
     text = src.read_text()
     assert "malloc" not in text and "#include <math.h>" in text and "ghcli_policy(const float w[16]" in h.read_text()
@@ -129,9 +137,12 @@ def test_training_is_deterministic(small_ctx, small_dataset):
     for (k, va), vd in zip(a.state_dict().items(), d.state_dict().values(), strict=True):
         assert torch.allclose(va, vd, atol=1e-6), k
     # train.loss_power: another loss and criterion, another network; the history keeps the true MSE
-    e, hist = train.fit(x[:120], y[:120], x[120:], y[120:], dataclasses.replace(tc, loss_power=1.5), 0,
-                        (26,) * 5, "relu")
-    assert any(not torch.equal(va, ve) for va, ve in zip(a.state_dict().values(), e.state_dict().values(), strict=True))
+    assert tc.loss_power == 1.5
+    sq, hist_sq = train.fit(x[:120], y[:120], x[120:], y[120:], dataclasses.replace(tc, loss_power=2.0), 0,
+                            (26,) * 5, "relu")
+    assert all(h["val_loss"] == h["val_mse"] for h in hist_sq)  # squared: the criterion is the MSE
+    assert any(not torch.equal(va, vs) for va, vs in zip(a.state_dict().values(), sq.state_dict().values(), strict=True))
+    e, hist = b, train.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")[1]
     Xv, Yv = (torch.from_numpy(v.astype(np.float32)) for v in (x[120:], y[120:]))
     best = min(hist, key=lambda h: h["val_loss"])
     assert best["val_loss"] == pytest.approx(train.evaluate_error(e, Xv, Yv, 1.5), rel=1e-6)
