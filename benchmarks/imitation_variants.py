@@ -1,14 +1,14 @@
 """Training variants the product does not offer, judged in closed loop on the network's validation days.
 
 Each variant is a first fit only (no DAgger round) on the training split of a trained network's
-dataset, with the product's one-cycle schedule and applied loss (``stages.train``); what a variant
-changes is one of:
+dataset, with the product's one-cycle schedule and applied loss (``stages.train``; ``base`` is the
+product's first fit, up to rounding); what a variant changes is one or more of:
 
   seed=S           the training seed (how far two equal fits lie apart)
   residual         the output is u_ref + net(w): the network learns the NMPC's correction to the plan
   weights=a:b:c:d  the squared error of u_V, u_C, u_Qh, u_Qc weighted (e.g. by what each costs)
-  power=p          the applied error to the power p instead of 2 (p = 1: absolute error, the median;
-                   energy is paid linearly in u), also for choosing the best epoch
+  power=p          the applied error to the power p instead of train.loss_power (2: squared, the
+                   previous default; 1: absolute error), also for choosing the best epoch
 
 Then every variant's network and the NMPC drive each validation day (days neither trained nor
 tested on) at one error level, and the script prints the paired network - NMPC S gap [EUR/day] with
@@ -54,7 +54,7 @@ class Variant:
     seed: int = 0
     residual: bool = False
     weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
-    power: float = 2.0
+    power: float | None = None  # the exponent of the applied error; None: the product's train.loss_power
 
 
 def parse(spec: str) -> Variant:
@@ -89,15 +89,6 @@ class Residual(torch.nn.Module):
         return self.net(w) + w[:, UREF]
 
 
-def applied_power(pred: torch.Tensor, y: torch.Tensor, power: float) -> torch.Tensor:
-    """``train.applied_loss`` with |error| ** power (power 2 is that loss exactly)."""
-    if power == 2.0:
-        return train.applied_loss(pred, y)
-    err = pred - y
-    free = ((y <= train.BOUND_TOL) & (err < 0)) | ((y >= 1 - train.BOUND_TOL) & (err > 0))
-    return torch.where(free, torch.zeros_like(err), err).abs().pow(power).mean()
-
-
 def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, tc, v: Variant) -> torch.nn.Module:
     """The product's one-cycle fit (``train.fit``, schedule "onecycle") with the variant's change."""
     torch.manual_seed(v.seed)
@@ -106,6 +97,7 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
     net.mean.copy_(torch.from_numpy(x_tr.mean(0).astype(np.float32)))
     net.std.copy_(torch.from_numpy(np.maximum(x_tr.std(0), 1e-6).astype(np.float32)))
     model = Residual(net) if v.residual else net
+    power = tc.loss_power if v.power is None else v.power
     opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
     steps = tc.max_epochs * -(-len(x_tr) // tc.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc.lr, total_steps=steps + 1, pct_start=0.15)
@@ -122,13 +114,13 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
             opt.zero_grad()
             # train.applied_loss per output, then weighted: weights of 1 give the product's loss exactly
             pred = model(X[idx])
-            per = torch.stack([applied_power(pred[:, j], Y[idx, j], v.power) for j in range(4)])
+            per = torch.stack([train.applied_loss(pred[:, j], Y[idx, j], power) for j in range(4)])
             (per * wt).mean().backward()
             opt.step()
             sched.step()
         model.eval()
         with torch.no_grad():
-            val = float((model(Xv).clamp(0, 1) - Yv).abs().pow(v.power).mean())
+            val = float(train.applied_error(model(Xv), Yv, power).mean())
         if val < best:
             best, best_state = val, {k: t.clone() for k, t in net.state_dict().items()}
     net.load_state_dict(best_state)
