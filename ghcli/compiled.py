@@ -59,13 +59,6 @@ def key(cfg: Config, cc_version: str, kind: str = "plan") -> str:
                                                  "cflags": list(CFLAGS[kind]), "kind": kind})
 
 
-def library(kind: str, cfg: Config, store: Store, generate: Callable[[Path], None],
-            notice: Callable[[str], None] | None = None) -> Path | None:
-    """The compiled solver ``kind`` ("plan", "replan" or "nmpc") for ``cfg`` from the store, compiled now if
-    missing; None without a compiler or if compiling fails (the caller then builds it in-process)."""
-    return libraries([(kind, cfg, generate)], store, notice)[kind]
-
-
 _FALLBACK = {"plan": "the planner is built in-process (~7 s per process)",
              "replan": "the re-planner is built in-process (~7 s per process)",
              "nmpc": "the NMPC runs in CasADi's virtual machine (about 2-3x slower per step)"}
@@ -73,10 +66,11 @@ _FALLBACK = {"plan": "the planner is built in-process (~7 s per process)",
 
 def libraries(requests: list[tuple[str, Config, Callable[[Path], None]]], store: Store,
               notice: Callable[[str], None] | None = None) -> dict[str, Path | None]:
-    """``library`` for several solvers (kind, cfg, generate) at once: each missing one's C is generated
-    in turn and handed to the compiler at once, so that the compilers run side by side (the planner's
-    ~12 s and the NMPC's ~17 s take ~17 s on two cores instead of ~30 s).  The libraries are the same
-    as one at a time: same source, compiler and flags."""
+    """The compiled solvers (kind, cfg, generate) of ``requests``, kind "plan", "replan" or "nmpc", from
+    the store: each missing one's C is generated in turn and handed to the compiler at once, so that
+    the compilers run side by side (planner and NMPC: 14 s on two cores against 25 s one after the
+    other; the same source, compiler and flags give the same libraries).  A kind maps to None without
+    a compiler or if compiling it fails (the caller then builds that solver in-process), with a notice."""
     cc = compiler()
     if cc is None:
         if notice:

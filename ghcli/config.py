@@ -191,7 +191,7 @@ class TrainConfig:
     lr_factor: float = par(0.5, "-", "learning-rate reduction factor on a plateau (schedule = plateau)", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
     val_fraction: float = par(0.2, "-", "fraction of days held out (split by day)", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
     max_bytes: int = par(14000, "B", "memory budget for the search (fp32)", lo=1)
-    loss: str = par("applied", "-", "applied: squared error of the clipped input u = clip(net, 0, 1), free beyond a bound the label sits on; mse: plain MSE", "A")
+    loss: str = par("applied", "-", "applied: |error| ** loss_power of the clipped input u = clip(net, 0, 1), free beyond a bound the label sits on; mse: plain MSE", "A")
     loss_power: float = par(1.5, "-", "exponent p of the applied loss |clip(net, 0, 1) - u_NMPC| ** p (loss = applied), "
                             "also the validation criterion that picks the epoch; 2 = squared error (the paper's). 1.5 "
                             "weighs the many small errors more (a heater or vent at 1 % where the NMPC's is off): "

@@ -9,6 +9,7 @@ thread, seeded generators, deterministic algorithms.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Any
 
@@ -104,11 +105,7 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
     Xv, Yv = torch.from_numpy(x_va.astype(np.float32)), torch.from_numpy(y_va.astype(np.float32))
     gen = torch.Generator().manual_seed(seed)
     power = tc.loss_power if tc.loss == "applied" else 2.0
-    if tc.loss == "applied":
-        def loss_fn(pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-            return applied_loss(pred, y, power)
-    else:
-        loss_fn = torch.nn.functional.mse_loss
+    loss_fn = functools.partial(applied_loss, power=power) if tc.loss == "applied" else torch.nn.functional.mse_loss
     best, best_state, bad, history = np.inf, None, 0, []
     for epoch in range(tc.max_epochs):
         net.train()
@@ -123,8 +120,7 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
             if one_cycle:
                 sched.step()
             total += float(loss.detach()) * len(idx)
-        val_mse = evaluate_mse(net, Xv, Yv)
-        val = val_mse if power == 2.0 else evaluate_error(net, Xv, Yv, power)  # the criterion
+        val, val_mse = validation_errors(net, Xv, Yv, power)  # the criterion, and the MSE it is reported as
         if not one_cycle:
             sched.step(val)
         history.append({"epoch": epoch + 1, "train_loss": total / len(X), "val_loss": val, "val_mse": val_mse,
@@ -148,19 +144,20 @@ def best_val_mse(history: list[dict[str, float]]) -> float:
 
 
 @torch.no_grad()
-def evaluate_error(net: PolicyNet, X: torch.Tensor, Y: torch.Tensor, power: float) -> float:
-    """Mean |clip(net, 0, 1) - Y| ** power (``applied_error``)."""
+def validation_errors(net: PolicyNet, X: torch.Tensor, Y: torch.Tensor, power: float) -> tuple[float, float]:
+    """(mean |clip(net, 0, 1) - Y| ** power, MSE) of the clipped output, from one forward pass."""
     net.eval()
-    out = float(applied_error(net(X), Y, power).mean())
+    out = net(X)
     net.train()
-    return out
+    mse = float(applied_error(out, Y).mean())
+    return (mse if power == 2.0 else float(applied_error(out, Y, power).mean())), mse
 
 
 @torch.no_grad()
 def evaluate_mse(net: PolicyNet, X: torch.Tensor, Y: torch.Tensor, per_output: bool = False) -> Any:
-    """MSE of the clipped output (the one applied), averaged per sample."""
+    """MSE of the clipped output (the one applied), averaged per sample (per output with ``per_output``)."""
     net.eval()
-    err = (net(X).clamp(0, 1) - Y) ** 2
+    err = applied_error(net(X), Y)
     net.train()
     return err.mean(0).tolist() if per_output else float(err.mean())
 

@@ -145,8 +145,9 @@ def test_training_is_deterministic(small_ctx, small_dataset):
     e, hist = b, train.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")[1]
     Xv, Yv = (torch.from_numpy(v.astype(np.float32)) for v in (x[120:], y[120:]))
     best = min(hist, key=lambda h: h["val_loss"])
-    assert best["val_loss"] == pytest.approx(train.evaluate_error(e, Xv, Yv, 1.5), rel=1e-6)
-    assert train.best_val_mse(hist) == best["val_mse"] == pytest.approx(train.evaluate_mse(e, Xv, Yv), rel=1e-6)
+    crit, mse = train.validation_errors(e, Xv, Yv, 1.5)
+    assert best["val_loss"] == pytest.approx(crit, rel=1e-6)
+    assert train.best_val_mse(hist) == best["val_mse"] == pytest.approx(mse, rel=1e-6) == train.evaluate_mse(e, Xv, Yv)
     assert best["val_loss"] != best["val_mse"]
 
 
