@@ -55,6 +55,18 @@ class PolicyNet(torch.nn.Module):
         return [m for m in self.body if isinstance(m, torch.nn.Linear)]
 
 
+def canonical_header(blob: bytes) -> bytes:
+    """A safetensors file with its JSON header written with sorted keys, so that the same weights give
+    the same bytes: safetensors writes the header metadata in hash-map order, which differs between
+    processes (two trainings of identical weights gave files with different SHA-256).  The header keeps
+    its length (the same JSON, reordered; padded with spaces as safetensors pads it)."""
+    n = int.from_bytes(blob[:8], "little")
+    header = json.dumps(json.loads(blob[8:8 + n]), sort_keys=True, separators=(",", ":")).encode()
+    if len(header) > n:  # not the compact JSON safetensors writes: leave the file as it is
+        return blob
+    return blob[:8] + header.ljust(n, b" ") + blob[8 + n:]
+
+
 @dataclass
 class PolicyWeights:
     """Plain arrays: per layer (W (n_l, n_(l-1)), b (n_l,)), mean, std, activation."""
@@ -89,7 +101,8 @@ class PolicyWeights:
         tensors = {"mean": self.mean, "std": self.std}
         for i, (W, b) in enumerate(self.layers):
             tensors[f"W{i}"], tensors[f"b{i}"] = W, b
-        return save(tensors, metadata={"activation": self.activation, "hidden": json.dumps(list(self.hidden))})
+        blob = save(tensors, metadata={"activation": self.activation, "hidden": json.dumps(list(self.hidden))})
+        return canonical_header(blob)
 
     def save(self, path: Path) -> None:
         Path(path).write_bytes(self.to_bytes())

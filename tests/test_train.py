@@ -61,6 +61,25 @@ def test_exports_agree_with_torch(weights, inputs, tmp_path):
     assert "malloc" not in text and "#include <math.h>" in text and "ghcli_policy(const float w[16]" in h.read_text()
 
 
+def test_policy_file_bytes_do_not_depend_on_header_order(weights, tmp_path):
+    """safetensors writes its header metadata in hash-map order (another order in another process);
+    the stored file is canonical, so equal weights give equal bytes and SHA-256."""
+    import json
+
+    from ghcli.policy import PolicyWeights, canonical_header
+
+    blob = weights.to_bytes()
+    n = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8:8 + n])
+    shuffled = {"__metadata__": dict(reversed(list(header["__metadata__"].items())))}
+    shuffled.update(reversed([(k, v) for k, v in header.items() if k != "__metadata__"]))
+    raw = json.dumps(shuffled, separators=(",", ":")).encode()
+    other = blob[:8] + raw.ljust(n, b" ") + blob[8 + n:]
+    assert other != blob and canonical_header(other) == blob == canonical_header(blob)
+    (tmp_path / "p.safetensors").write_bytes(other)
+    assert PolicyWeights.load(tmp_path / "p.safetensors").to_bytes() == blob
+
+
 def test_reload_is_identical_and_tamper_is_rejected(small_policy, weights, inputs, tmp_path):
     again = train.load_weights(small_policy)
     np.testing.assert_array_equal(NumpyPolicy(again)(inputs), NumpyPolicy(weights)(inputs))
