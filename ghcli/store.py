@@ -140,8 +140,12 @@ class Store:
             shown = ", ".join(foreign[:3]) + (" ..." if len(foreign) > 3 else "")
             raise GhcliError(f"store: {self.root} is not a ghcli store and is not empty (it holds {shown}); "
                              "choose a new or empty folder for --cache-dir")
-        self.root.mkdir(parents=True, exist_ok=True)
-        (self.root / MARKER).write_text(json.dumps({"ghcli_store": 1}) + "\n")
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            (self.root / MARKER).write_text(json.dumps({"ghcli_store": 1}) + "\n")
+        except OSError as exc:
+            raise GhcliError(f"store: cannot create the store at {self.root} ({exc.strerror or exc}); "
+                             "choose a writable folder for --cache-dir") from None
 
     # ---- keys ----
     @staticmethod

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -105,6 +105,10 @@ def _guard(fn: Callable[[], Any]) -> Any:
     except KeyboardInterrupt:
         echo("ghcli: interrupted; finished artifacts are kept, rerun the same command to resume", err=True)
         raise typer.Exit(130) from None
+    except OSError as exc:  # a file the user named cannot be written or read (the store writes atomically)
+        where = exc.filename if exc.filename is not None else "file"
+        _say_error(f"cannot use {where} ({exc.strerror or exc})")
+        raise typer.Exit(2) from None
 
 
 def _plot_path(plot: str | None) -> Path | None:
@@ -115,6 +119,11 @@ def _plot_path(plot: str | None) -> Path | None:
     if not plot.strip() or path.suffix.lower() != ".png" or path.is_dir():
         raise GhcliError(f"--plot {plot!r}: expected a .png file name")
     return path
+
+
+def _plot_folder(png: Path | None) -> Any:
+    """The folder of a ``--plot`` file, made before any work (see ``_out_dir``); nothing without a plot."""
+    return nullcontext() if png is None else _out_dir(str(png.parent), "--plot")
 
 
 @contextmanager
@@ -284,7 +293,8 @@ def plan(
         x0_vals = stage.parse_x0(x0)
         ctx = _context(config, cache_dir, quiet=as_json, weather__source=("--weather", weather),
                        plan__x0=("--x0", x0_vals))
-        return stage.run(ctx, day, png)
+        with _plot_folder(png):
+            return stage.run(ctx, day, png)
 
     res = _guard(go)
     _emit(res, as_json, "plan", ["date", "status", "iterations", "solve_s", "S_eur", "L_eur", "V_eur", "L_heat",
@@ -316,7 +326,8 @@ def nmpc(
         day, png = parse_date(date), _plot_path(plot)
         ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
                        replan__every_s=("--replan-every", replan_every))
-        return stage.run(ctx, day, levels[0], png)
+        with _plot_folder(png):
+            return stage.run(ctx, day, levels[0], png)
 
     res = _guard(go)
     _emit(res, as_json, "nmpc", ["date", "uncertainty", "steps", "failures", "fallbacks", "rmse_T", "rmse_C", "rmse_RH",

@@ -221,6 +221,19 @@ def test_paths_of_the_wrong_kind(runner, cache, tmp_path):
     assert a_file.read_text() == "x" and a_dir.is_dir()
 
 
+def test_outputs_where_no_folder_can_be(runner, cache, tmp_path):
+    """A figure or a store below a file is refused before any work, with the folder named."""
+    a_file = tmp_path / "file.txt"
+    a_file.write_text("x")
+    refuse(runner, ["plan", "--date", "2001-05-01", "--plot", str(a_file / "sub" / "day.png")], cache,
+           "cannot create the folder")
+    refuse(runner, ["nmpc", "--date", "2001-05-01", "--plot", str(a_file / "day.png")], cache,
+           "exists and is not a folder")
+    refuse(runner, ["plan", "--date", "2001-05-01", "--cache-dir", str(a_file / "cache")], cache,
+           "cannot create the store")
+    assert a_file.read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["cache", "file.txt"]
+
+
 def test_empty_store_path_is_an_error(runner, tmp_path):
     for args in (["plan", "--date", "2001-05-01"], ["cache", "gc"], ["cache", "ls"]):
         res = runner.invoke(app, args, env={"GHCLI_CACHE_DIR": ""})
