@@ -182,8 +182,13 @@ def read_tmy3(path: Path, co2_ppm: float) -> pd.DataFrame:
     try:
         data, _meta = pvlib.iotools.read_tmy3(str(path), coerce_year=NOMINAL_YEAR)
     except Exception as exc:  # pvlib raises many kinds on malformed files
-        raise GhcliError(f"weather {path}: not a readable TMY3 file ({exc})") from None
+        raise GhcliError(f"weather {path}: not a readable TMY3 file ({_why(exc)})") from None
     return _from_pvlib(data, co2_ppm, path, shift_min=-30)  # pvlib stamps TMY3 hours at their end
+
+
+def _why(exc: Exception) -> str:
+    """What pvlib's exception says about a malformed file, in words (a KeyError is a missing field)."""
+    return f"no field {exc} in its header or data" if isinstance(exc, KeyError) else str(exc) or type(exc).__name__
 
 
 def read_epw(path: Path, co2_ppm: float) -> pd.DataFrame:
@@ -193,7 +198,7 @@ def read_epw(path: Path, co2_ppm: float) -> pd.DataFrame:
     try:
         data, _meta = pvlib.iotools.read_epw(str(path), coerce_year=NOMINAL_YEAR)
     except Exception as exc:
-        raise GhcliError(f"weather {path}: not a readable EPW file ({exc})") from None
+        raise GhcliError(f"weather {path}: not a readable EPW file ({_why(exc)})") from None
     return _from_pvlib(data, co2_ppm, path, shift_min=30)  # pvlib stamps EPW hours at their start
 
 
