@@ -9,6 +9,8 @@ product's first fit, up to rounding); what a variant changes is one or more of:
   weights=a:b:c:d  the squared error of u_V, u_C, u_Qh, u_Qc weighted (e.g. by what each costs)
   power=p          the applied error to the power p instead of train.loss_power (2: squared, the
                    previous default; 1: absolute error), also for choosing the best epoch
+  over=k           errors above the label (the network commanding more heat, cooling, CO2 or
+                   venting than the NMPC, which is paid for) weighted by k, also in the criterion
 
 Then every variant's network and the NMPC drive each validation day (days neither trained nor
 tested on) at one error level, and the script prints the paired network - NMPC S gap [EUR/day] with
@@ -55,6 +57,7 @@ class Variant:
     residual: bool = False
     weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
     power: float | None = None  # the exponent of the applied error; None: the product's train.loss_power
+    over: float = 1.0  # weight of errors above the label (the network commanding more than the NMPC, which costs)
 
 
 def parse(spec: str) -> Variant:
@@ -70,12 +73,22 @@ def parse(spec: str) -> Variant:
             v = dataclasses.replace(v, seed=int(value))
         elif key == "power":
             v = dataclasses.replace(v, power=float(value))
+        elif key == "over":
+            v = dataclasses.replace(v, over=float(value))
         elif key == "weights":
             v = dataclasses.replace(v, weights=tuple(float(x) for x in value.split(":")))
         else:
-            raise SystemExit(f"unknown variant {part!r} (base, seed=S, residual, weights=a:b:c:d, power=p; "
+            raise SystemExit(f"unknown variant {part!r} (base, seed=S, residual, weights=a:b:c:d, power=p, over=k; "
                              "joined by +)")
     return v
+
+
+def _over_loss(pred: torch.Tensor, y: torch.Tensor, power: float, over: float) -> torch.Tensor:
+    """train.applied_loss with errors above the label weighted by ``over``."""
+    err = pred - y
+    free = ((y <= train.BOUND_TOL) & (err < 0)) | ((y >= 1 - train.BOUND_TOL) & (err > 0))
+    kept = torch.where(free, torch.zeros_like(err), err).abs().pow(power)
+    return torch.where(err > 0, over * kept, kept).mean()
 
 
 class Residual(torch.nn.Module):
@@ -114,13 +127,18 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
             opt.zero_grad()
             # train.applied_loss per output, then weighted: weights of 1 give the product's loss exactly
             pred = model(X[idx])
-            per = torch.stack([train.applied_loss(pred[:, j], Y[idx, j], power) for j in range(4)])
+            per = torch.stack([train.applied_loss(pred[:, j], Y[idx, j], power) for j in range(4)]) if v.over == 1.0 \
+                else torch.stack([_over_loss(pred[:, j], Y[idx, j], power, v.over) for j in range(4)])
             (per * wt).mean().backward()
             opt.step()
             sched.step()
         model.eval()
         with torch.no_grad():
-            val = float(train.applied_error(model(Xv), Yv, power).mean())
+            pv = model(Xv)
+            e = train.applied_error(pv, Yv, power)
+            if v.over != 1.0:  # the same asymmetry in the criterion that picks the epoch
+                e = torch.where(pv.clamp(0, 1) > Yv, v.over * e, e)
+            val = float(e.mean())
         if val < best:
             best, best_state = val, {k: t.clone() for k, t in net.state_dict().items()}
     net.load_state_dict(best_state)

@@ -5,9 +5,11 @@ trained or tested on: the 10 % of the non-test days its early stopping watched) 
 with commands below u_min applied as 0, for each u_min of the sweep; prints the mean S per level,
 controller and u_min, and the paired network - NMPC difference.  The evaluation's held-out test days
 are not used, so a choice made from it does not look at the figures it is judged by.
+With ``--network-only`` the minimum applies to the network's commands alone (an output dead band) and
+the NMPC runs with its raw commands.
 
 Usage:  python benchmarks/min_input.py --cache-dir cache --model KEY [--levels 0.01,0.1,0.2,0.3]
-        [--sweep 0,0.02,0.05,0.1] [--jobs 2] [--out results.json]
+        [--sweep 0,0.02,0.05,0.1] [--network-only] [--jobs 2] [--out results.json]
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from stages import plan as plan_stage
 from stages import weather as weather_stage
 
 
-def _day(root: str, model: str, date: dt.date, level: float, sweep: list[float]) -> list[dict]:
+def _day(root: str, model: str, date: dt.date, level: float, sweep: list[float], network_only: bool) -> list[dict]:
     cfg = generate.worker_config(Config())
     store = Store(root)
     ctx = RunContext(config=cfg, store=store, quiet=True)
@@ -46,12 +48,17 @@ def _day(root: str, model: str, date: dt.date, level: float, sweep: list[float])
     ctrls = {"nmpc": controller(cfg, store),  # built once per day; the loop resets them for every run
              "network": NetworkController(cfg, policy, policy, cfg.evaluate.safety,
                                           TrackingNmpc(cfg, library=controller_library(cfg, store)))}
-    rows = []
+    rows, raw = [], None
     for u_min in sweep:
         for name, ctrl in ctrls.items():
-            run = simulate_day(cfg, rec, date, plan.x, plan.u, MinimumInput(ctrl, u_min), level, 0,
-                               cfg.dataset.steps_per_day)
-            m = score(run.result.x, run.result.u, cfg.nmpc.dt, cfg)
+            shared = network_only and name == "nmpc"  # with --network-only the NMPC runs raw, once per day
+            if shared and raw is not None:
+                m = raw
+            else:
+                run = simulate_day(cfg, rec, date, plan.x, plan.u, MinimumInput(ctrl, 0.0 if shared else u_min),
+                                   level, 0, cfg.dataset.steps_per_day)
+                m = score(run.result.x, run.result.u, cfg.nmpc.dt, cfg)
+                raw = m if shared else raw
             rows.append({"date": date.isoformat(), "level": level, "u_min": u_min, "controller": name,
                          "S_eur": m["S_eur"], "L_eur": m["L_eur"], "soft_violation_min": m["soft_violation_min"]})
     return rows
@@ -64,6 +71,8 @@ def main() -> None:
     ap.add_argument("--levels", default="0.01,0.1,0.2,0.3")
     ap.add_argument("--sweep", default="0,0.02,0.05,0.1")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--network-only", action="store_true",
+                    help="apply u_min to the network's commands only (an output dead band); the NMPC runs raw")
     ap.add_argument("--out")
     args = ap.parse_args()
     store = Store(args.cache_dir)
@@ -74,7 +83,7 @@ def main() -> None:
     levels = [float(v) for v in args.levels.split(",")]
     sweep = [float(v) for v in args.sweep.split(",")]
     root = str(store.root.resolve())
-    parts = Parallel(n_jobs=args.jobs)(delayed(_day)(root, art.key, d, lv, sweep) for d in days for lv in levels)
+    parts = Parallel(n_jobs=args.jobs)(delayed(_day)(root, art.key, d, lv, sweep, args.network_only) for d in days for lv in levels)
     df = pd.DataFrame([r for p in parts for r in p])
     s = df.pivot_table(index=["level", "u_min", "date"], columns="controller", values="S_eur")
     s["diff"] = s["network"] - s["nmpc"]
