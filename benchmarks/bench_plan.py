@@ -1,8 +1,11 @@
 """Plan every day of a record and report status counts and solve times (Must-show of the planner).
 
-Usage:  python benchmarks/bench_plan.py [greensboro|bleiswijk|all] [--jobs 2] [--warm] [--in-process]
+Usage:  python benchmarks/bench_plan.py [greensboro|bleiswijk|all] [--jobs 2] [--start cold|coarse]
+        [--compare-cold] [--warm] [--in-process] [--out FILE]
 The planner is compiled once (in a temporary store) and loaded by every worker (``--in-process``: each
 worker builds the SX solver instead); each worker solves its share of days; times are IPOPT wall times.
+``--start coarse`` solves each day from its own coarse solution (``plan.start``; the time includes the
+coarse solve); ``--compare-cold`` then also solves it cold and reports how the two optima differ.
 ``--warm`` also solves each day from the previous day's cold solution and reports how the two optima differ.
 """
 
@@ -21,13 +24,20 @@ from ghcli.config import Config
 from ghcli.weather import day_weather, load_weather
 
 
-def _solve(source: str, dates: list[str], library: str | None, warm: bool) -> list[dict]:
-    """Solve ``dates`` in order, cold; with ``warm`` also from the previous day's cold primal-dual solution."""
-    from ghcli.ocp import DayPlanner
+def _solve(source: str, dates: list[str], library: dict[str, str | None], warm: bool, start: str = "cold",
+           compare_cold: bool = False) -> list[dict]:
+    """Solve ``dates`` in order from ``start``; with ``warm`` also from the previous day's cold primal-dual
+    solution, with ``compare_cold`` (start = coarse) also cold."""
+    import dataclasses
+
+    from ghcli.ocp import DayPlanner, coarse_config
 
     cfg = Config()
+    cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, start=start))
     rec = load_weather(source)
-    planner = DayPlanner(cfg, library=library)
+    coarse = DayPlanner(coarse_config(cfg), library=library.get("plan_coarse")) if start == "coarse" else None
+    planner = DayPlanner(cfg, library=library.get("plan"), coarse=coarse)
+    cold = DayPlanner(Config(), library=library.get("plan")) if compare_cold and start != "cold" else None
     out, prev = [], None
     x0 = np.asarray(cfg.plan.x0, float)
     for d in dates:
@@ -40,7 +50,13 @@ def _solve(source: str, dates: list[str], library: str | None, warm: bool) -> li
         sol = planner.solve(x0, w)
         prev = planner.last
         row.update({"status": sol.status, "success": sol.success, "solve_s": sol.solve_s, "iterations": sol.iterations,
-                    "objective": sol.objective, "max_slack": float(sol.slack.max())})
+                    "objective": sol.objective, "max_slack": float(sol.slack.max()), "start": sol.start,
+                    "coarse_iterations": sol.coarse_iterations})
+        if cold is not None:
+            cs = cold.solve(x0, w)
+            row.update({"cold_status": cs.status, "cold_solve_s": cs.solve_s, "cold_iterations": cs.iterations,
+                        "cold_objective": cs.objective, "cold_du_max": float(np.abs(cs.u - sol.u).max()),
+                        "cold_minus_objective": cs.objective - sol.objective})
         if "warm_u" in row:
             row["warm_du_max"] = float(np.abs(row.pop("warm_u") - sol.u).max())
             row["warm_rel_objective"] = float(abs(row["warm_objective"] - sol.objective) / max(abs(sol.objective), 1.0))
@@ -56,18 +72,23 @@ def main() -> None:
     ap.add_argument("--warm", action="store_true", help="also solve each day from the previous day's solution "
                     "(consecutive days per worker) and report how far the warm and cold optima lie apart")
     ap.add_argument("--in-process", action="store_true", help="the SX solver built in each process, not the compiled one")
+    ap.add_argument("--start", choices=("cold", "coarse"), default="cold", help="plan.start: the starting point")
+    ap.add_argument("--compare-cold", action="store_true", help="with --start coarse, also solve every day cold")
     args = ap.parse_args()
-    library = None
+    library: dict[str, str | None] = {}
     if not args.in_process:
+        import dataclasses
         import tempfile
 
-        from ghcli.simulate import planner_library
+        from ghcli.simulate import compile_solvers
         from ghcli.store import Store
 
         t0 = time.perf_counter()
-        lib = planner_library(Config(), Store(tempfile.mkdtemp(prefix="bench-plan-")), print)
-        library = None if lib is None else str(lib)
-        print(json.dumps({"compiled_planner": library, "compile_s": time.perf_counter() - t0}), flush=True)
+        cfg = Config()
+        cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, start=args.start))
+        libs = compile_solvers(cfg, Store(tempfile.mkdtemp(prefix="bench-plan-")), ("plan",), print)
+        library = {k: None if v is None else str(v) for k, v in libs.items()}
+        print(json.dumps({"compiled": library, "compile_s": time.perf_counter() - t0}), flush=True)
     report = []
     for source in (["greensboro", "bleiswijk"] if args.record == "all" else [args.record]):
         rec = load_weather(source)
@@ -80,7 +101,7 @@ def main() -> None:
         else:
             chunks = [days[i::n_chunks] for i in range(n_chunks)]
         t0 = time.perf_counter()
-        rows = [r for part in Parallel(n_jobs=args.jobs)(delayed(_solve)(source, c, library, args.warm) for c in chunks)
+        rows = [r for part in Parallel(n_jobs=args.jobs)(delayed(_solve)(source, c, library, args.warm, args.start, args.compare_cold) for c in chunks)
                 for r in part]
         wall = time.perf_counter() - t0
         s = np.array([r["solve_s"] for r in rows])
@@ -90,7 +111,22 @@ def main() -> None:
                    "solve_s_max": float(s.max()), "iterations_median": float(np.median([r["iterations"] for r in rows])),
                    "iterations_max": int(max(r["iterations"] for r in rows)), "jobs": args.jobs,
                    "days_with_hard_slack": sum(r["max_slack"] > 1e-4 for r in rows), "wall_s": wall,
-                   "compiled": library is not None}
+                   "compiled": library.get("plan") is not None, "start": args.start,
+                   "starts": dict(collections.Counter(r["start"] for r in rows))}
+        cold = [r for r in rows if "cold_status" in r]
+        if cold:
+            cs = np.array([r["cold_solve_s"] for r in cold])
+            gain = np.array([r["cold_minus_objective"] for r in cold])
+            summary.update({"cold_solve_s_median": float(np.median(cs)), "cold_solve_s_p95": float(np.percentile(cs, 95)),
+                            "cold_solve_s_max": float(cs.max()),
+                            "cold_iterations_median": float(np.median([r["cold_iterations"] for r in cold])),
+                            "cold_status": dict(collections.Counter(r["cold_status"] for r in cold)),
+                            "cold_minus_objective_min": float(gain.min()), "cold_minus_objective_median": float(np.median(gain)),
+                            "cold_minus_objective_max": float(gain.max()),
+                            "days_within_0.01_eur": int((np.abs(gain) <= 0.01).sum()),
+                            "days_start_better_by_0.01_eur": int((gain > 0.01).sum()),
+                            "days_cold_better_by_0.01_eur": int((gain < -0.01).sum()),
+                            "cold_du_max": float(max(r["cold_du_max"] for r in cold))})
         warm = [r for r in rows if "warm_status" in r]
         if warm:
             ws = np.array([r["warm_solve_s"] for r in warm])

@@ -19,16 +19,22 @@ from typing import Any
 from ghcli.errors import GhcliError
 
 
+_NO_LEGACY = object()
+
+
 def par(value: Any, unit: str, source: str = "", conf: str = "", *, lo: float | None = None, hi: float | None = None,
-        lo_open: bool = False, hi_open: bool = False) -> Any:
+        lo_open: bool = False, hi_open: bool = False, legacy: Any = _NO_LEGACY) -> Any:
     """A dataclass field with unit, source and confidence metadata and its admissible range.
 
     ``lo``/``hi`` bound every number of the field (each entry of a tuple); ``lo_open`` and
     ``hi_open`` make the bound strict.  Floats must also be finite.  The range is checked
     whenever a configuration is made (defaults, TOML, command-line options alike).
+    ``legacy`` marks a field added after artifacts were keyed: at that value (the behaviour the
+    code had before the field existed, whatever the default is now) it stays out of cache keys
+    (``Config.key_dict``), so existing artifacts keep their keys; any other value enters them.
     """
     return field(default=value, metadata={"unit": unit, "source": source, "conf": conf, "lo": lo, "hi": hi,
-                                          "lo_open": lo_open, "hi_open": hi_open})
+                                          "lo_open": lo_open, "hi_open": hi_open, "legacy": legacy})
 
 
 POS = {"lo": 0.0, "lo_open": True}  # > 0
@@ -143,6 +149,14 @@ class PlanConfig:
                             "slacks, the gamma -> 0 limit: measured no faster, and the plan rides the band's edge, so "
                             "every tracking error counts as a violation)", "A")
     du_weight: float = par(0.5, "EUR per (unit step of u)^2", "input-move regularisation of the plan (not in the paper)", "A", **NONNEG)
+    start: str = par("cold", "-", "IPOPT's starting point: cold (states x0 tiled, inputs 0.05) or coarse (the same day "
+                     "solved first on n_steps / coarse_factor steps, its primal-dual solution refined onto the full "
+                     "grid; over both bundled records 2.3-2.4x faster per day, more days Solve_Succeeded, the year's "
+                     "objective 0.08 % lower; on 41 of 365 Greensboro days another local optimum up to 7.8 EUR "
+                     "worse, on 282 one better, README)",
+                     "A", legacy="cold")
+    coarse_factor: int = par(6, "-", "steps of the full grid per step of the coarse problem when start = coarse "
+                             "(6: 48 steps of 30 min); must divide n_steps", lo=2, hi=288, legacy=6)
 
 
 @dataclass(frozen=True)
@@ -257,8 +271,19 @@ class Config:
         """One section as a plain dict."""
         return self.to_dict()[name]
 
+    def key_dict(self) -> dict[str, Any]:
+        """``to_dict`` without the fields that sit at their ``legacy`` value: what cache keys hash."""
+        data = self.to_dict()
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if dataclasses.is_dataclass(value):
+                for g in fields(value):
+                    if g.metadata.get("legacy", _NO_LEGACY) is not _NO_LEGACY and getattr(value, g.name) == g.metadata["legacy"]:
+                        del data[f.name][g.name]
+        return data
 
-_CHOICES = {("weather", "error_model"): {"correlated", "independent"}, ("model", "heater"): {"heat_pump", "gas"}, ("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("plan", "soft_penalty"): {"slack", "smooth"}, ("replan", "forecast"): {"persist", "none"}, ("train", "activation"): {"relu", "tanh", "gelu"}, ("train", "schedule"): {"onecycle", "plateau"},
+
+_CHOICES = {("weather", "error_model"): {"correlated", "independent"}, ("model", "heater"): {"heat_pump", "gas"}, ("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("plan", "soft_penalty"): {"slack", "smooth"}, ("plan", "start"): {"cold", "coarse"}, ("replan", "forecast"): {"persist", "none"}, ("train", "activation"): {"relu", "tanh", "gelu"}, ("train", "schedule"): {"onecycle", "plateau"},
             ("train", "loss"): {"applied", "mse"}}
 
 
@@ -340,6 +365,9 @@ def _validate(cfg: Config) -> None:
         (86400 % nc.dt == 0, "nmpc.dt must divide a day (86400 s)"),
         (pc.dt % nc.dt == 0, "plan.dt must be a multiple of nmpc.dt"),
         (cfg.replan.every_s % pc.dt == 0, f"replan.every_s must be a multiple of plan.dt ({pc.dt:g} s)"),
+        (pc.start == "cold" or pc.n_steps % pc.coarse_factor == 0,
+         f"plan.coarse_factor ({pc.coarse_factor}) must divide plan.n_steps ({pc.n_steps}) when plan.start = coarse"),
+        (pc.start == "cold" or pc.discretisation == "collocation", "plan.start = coarse needs plan.discretisation = collocation"),
         (ds.steps_per_day * nc.dt <= 86400, "dataset.steps_per_day * nmpc.dt must not exceed a day (86400 s)"),
         (len(ds.uncertainty_levels) >= 1, "dataset.uncertainty_levels must list at least one level"),
         (len(cfg.train.hidden) >= 1, "train.hidden must list at least one width"),

@@ -17,7 +17,7 @@ from ghcli.store import make_key
 
 def declared(cfg: Config, reads: tuple[str, ...]) -> dict[str, Any]:
     """The values named by ``reads``, as a nested dict {section: {field: value}} (top-level fields flat)."""
-    data = cfg.to_dict()
+    data = cfg.key_dict()
     out: dict[str, Any] = {}
     for item in reads:
         section, _, name = item.partition(".")
@@ -26,9 +26,10 @@ def declared(cfg: Config, reads: tuple[str, ...]) -> dict[str, Any]:
         if not name:
             out[section] = data[section]
         else:
-            if name not in data[section]:
+            if name not in cfg.section(section):
                 raise KeyError(f"unknown configuration field {item!r}")
-            out.setdefault(section, {})[name] = data[section][name]
+            if name in data[section]:  # absent: a field at its legacy value
+                out.setdefault(section, {})[name] = data[section][name]
     return out
 
 

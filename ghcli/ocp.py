@@ -19,6 +19,7 @@ Decision variables are scaled by typical magnitudes.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -40,8 +41,30 @@ TAIL_SLACK = 1e3  # hard-bound slack fixed on the inactive tail of a re-plan [ba
 # it is reused (35 k faults): one solve 4-15 % faster, the 8-month generation 545 s against 592 s.  Too small a workspace is not an error:
 # IPOPT's MUMPS interface enlarges it and factorises again.
 MUMPS_MEM_PERCENT = 100
+# Barrier parameter when starting from the refined coarse solution (plan.start = "coarse"); on 10 sampled days
+# 1e-6 ended 5 at the acceptable level, 1e-4 six, 1e-5 none, at equal iteration counts (README).
+COARSE_MU_INIT = 1e-5
 WARM_PUSH = ("warm_start_bound_push", "warm_start_bound_frac", "warm_start_slack_bound_push",
              "warm_start_slack_bound_frac", "warm_start_mult_bound_push")
+
+
+def nlp_config(cfg: Config) -> Config:
+    """``cfg`` with the planner's starting-point settings at their defaults: what its NLP is built from
+    (so that a compiled NLP is shared by both ``plan.start`` settings)."""
+    pc = cfg.plan
+    return dataclasses.replace(cfg, plan=dataclasses.replace(pc, start="cold", coarse_factor=6))
+
+
+def coarse_config(cfg: Config) -> Config:
+    """The planner's problem on a grid ``plan.coarse_factor`` times coarser (``plan.start = "coarse"``)."""
+    pc, f = cfg.plan, cfg.plan.coarse_factor
+    return dataclasses.replace(nlp_config(cfg), plan=dataclasses.replace(nlp_config(cfg).plan, n_steps=pc.n_steps // f,
+                                                                         dt=pc.dt * f))
+
+
+def _interp(t_new: np.ndarray, t_old: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Each column of ``a`` (len(t_old), m), linearly interpolated at ``t_new`` [s]: (len(t_new), m)."""
+    return np.column_stack([np.interp(t_new, t_old, a[:, j]) for j in range(a.shape[1])])
 
 
 @dataclass
@@ -56,19 +79,23 @@ class PlanSolution:
     iterations: int
     solve_s: float
     objective: float
+    start: str = "cold"  # cold, coarse, or coarse-failed (the coarse route failed and the day was solved cold)
+    coarse_iterations: int = 0
 
 
 class DayPlanner:
     """The economic OCP for one day, built once and solved for any forecast and x0."""
 
     def __init__(self, cfg: Config, library: Path | str | None = None, solver: bool = True,
-                 shrinking: bool = False) -> None:
+                 shrinking: bool = False, coarse: DayPlanner | None = None) -> None:
         """Build the OCP for ``cfg``; ``library`` is its compiled NLP (``generate_c``) if there is one.
 
         ``solver=False`` builds the symbolic problem only (for ``generate_c``), not the in-process solver.
         ``shrinking=True`` builds the re-planning variant (``solve_rest``): the same N intervals with a
         parameter ``active`` (N,) of 1s then 0s, so that one compiled NLP serves every remaining horizon;
         the inactive tail has its inputs and slacks fixed by bounds and costs nothing.
+        ``coarse`` (with ``plan.start = "coarse"``) is the same problem on a grid ``plan.coarse_factor``
+        times coarser: ``solve`` then starts from its refined primal-dual solution (``refine``).
         """
         self.cfg = cfg
         pc, b, e = cfg.plan, cfg.bounds, cfg.economics
@@ -159,7 +186,9 @@ class DayPlanner:
             self._nlp_sx = {"x": ws, "p": ps, "f": fs, "g": gs}
             self.solver = ca.nlpsol("plan", "ipopt", self._nlp_sx, self._opts)
         self._library = library
+        self.coarse = coarse
         self._warm: ca.Function | None = None
+        self._from_coarse: ca.Function | None = None
         self.last: dict[str, np.ndarray] | None = None  # primal and dual solution of the latest solve
         lbx_x = np.full(NX * (N + 1), -np.inf)
         ubx_x = np.full(NX * (N + 1), np.inf)
@@ -198,15 +227,94 @@ class DayPlanner:
         if self.shrinking:
             p = np.concatenate([p, np.ones(N)])
         t0 = time.perf_counter()
-        if warm is None:
-            solver = self.solver
-            sol = solver(x0=w0, p=p, **bounds)
-        else:
-            solver = self.warm_solver()
-            sol = solver(x0=warm["x"], lam_x0=warm["lam_x"], lam_g0=warm["lam_g"], p=p, **bounds)
+        start, coarse_it, fine_it = "cold", 0, 0
+        if warm is None and self.coarse is not None:
+            r = N // self.coarse.N  # the coarse forecast: each coarse interval's mean of the full grid's
+            csol = self.coarse.solve(x0, np.asarray(d, float).reshape(self.coarse.N, r, ND).mean(axis=1), prices)
+            coarse_it, start = csol.iterations, "coarse-failed"
+            if csol.success and self.coarse.last is not None:
+                ws = self.refine(self.coarse.last, r)
+                solver = self.coarse_start_solver()
+                sol = solver(x0=ws["x"], lam_x0=ws["lam_x"], lam_g0=ws["lam_g"], p=p, **bounds)
+                if solver.stats()["success"]:
+                    start = "coarse"
+                else:  # recorded in the plan's start; the day is solved cold as if there were no coarse route
+                    fine_it = int(solver.stats().get("iter_count", 0))
+        if start == "cold" or start == "coarse-failed":
+            if warm is None:
+                solver = self.solver
+                sol = solver(x0=w0, p=p, **bounds)
+            else:
+                solver = self.warm_solver()
+                sol = solver(x0=warm["x"], lam_x0=warm["lam_x"], lam_g0=warm["lam_g"], p=p, **bounds)
         solve_s = time.perf_counter() - t0
         self.last = {k: np.asarray(sol[k], float).ravel().copy() for k in ("x", "lam_x", "lam_g")}
-        return self._solution(sol, solver.stats(), solve_s)
+        out = self._solution(sol, solver.stats(), solve_s)
+        out.iterations += fine_it
+        out.start, out.coarse_iterations = start, coarse_it
+        return out
+
+    def refine(self, last: dict[str, np.ndarray], r: int) -> dict[str, np.ndarray]:
+        """A primal-dual starting point on this grid from ``last``, the solution of the same problem on a
+        grid ``r`` times coarser (``self.coarse.last``).
+
+        States are interpolated in time along the coarse collocation trajectory (nodes and collocation
+        points), inputs and per-interval slacks held over each coarse interval.  Multipliers of the
+        equalities (initial state, collocation, continuity) approximate the costate and carry over as
+        they are; those of the bounds and inequalities price per-interval terms of the objective, which
+        scale with the interval's length, so they are divided by ``r``.
+        """
+        c = self.coarse
+        tau = np.asarray(ca.collocation_points(self._deg, "radau"), float)
+        t = {"f": self.cfg.plan.dt, "c": c.cfg.plan.dt}
+
+        def grid(kind: str, n: int, g: str) -> np.ndarray:  # the times [s] a block's columns sit at
+            k = np.arange(n + (kind == "node"), dtype=float)
+            return {"node": k, "end": k + 1.0, "col": k[:, None] + tau[None, :]}[kind] * t[g]
+
+        def lift(v: np.ndarray, kind: str, rows: int) -> np.ndarray:  # one coarse block -> the fine block
+            if kind == "first":
+                return v
+            if kind == "step":
+                return np.repeat(v.reshape(c.N, rows), r, axis=0).ravel()
+            if kind == "col":
+                a = v.reshape(c.N, self._deg, rows // self._deg)
+                tc, tf = grid("col", c.N, "c"), grid("col", self.N, "f")
+                return np.stack([_interp(tf[:, j], tc[:, j], a[:, j]) for j in range(self._deg)], axis=1).ravel()
+            return _interp(grid(kind, self.N, "f"), grid(kind, c.N, "c"), v.reshape(-1, rows)).ravel()
+
+        def refine_vec(v: np.ndarray, blocks: list[tuple[int, int]], kinds: list[str], scales: list[float]) -> np.ndarray:
+            out, i = [], 0
+            for (rows, cols), kind, sc in zip(blocks, kinds, scales, strict=True):
+                out.append(lift(v[i:i + rows * cols], kind, rows) * sc)
+                i += rows * cols
+            return np.concatenate(out)
+
+        soft = [1] if self._slack_soft else []
+        xb, gb = c.blocks()
+        xk = ["node", "col", "step", "node", *["step" for _ in soft]]
+        gk = ["first", "col", "end", "node", "node", *["step" for _ in soft for _ in (0, 1)]]
+        x = refine_vec(last["x"], xb, xk, [1.0] * len(xk))
+        # the states along the coarse collocation trajectory (node 0, then every collocation point)
+        n_x, n_c = NX * (c.N + 1), NX * self._deg * c.N
+        traj_t = np.concatenate([[0.0], grid("col", c.N, "c").ravel()])
+        traj = np.vstack([last["x"][:NX], last["x"][n_x:n_x + n_c].reshape(-1, NX)])
+        fine_x = _interp(grid("node", self.N, "f"), traj_t, traj).ravel()
+        fine_c = np.stack([_interp(grid("col", self.N, "f")[:, j], traj_t, traj) for j in range(self._deg)], axis=1).ravel()
+        x[:fine_x.size] = fine_x
+        x[fine_x.size:fine_x.size + fine_c.size] = fine_c
+        lam_x = refine_vec(last["lam_x"], xb, xk, [1.0, 1.0, 1 / r, 1 / r, *[1 / r for _ in soft]])
+        lam_g = refine_vec(last["lam_g"], gb, gk, [1.0, 1.0, 1.0, 1 / r, 1 / r, *[1 / r for _ in soft for _ in (0, 1)]])
+        return {"x": x, "lam_x": lam_x, "lam_g": lam_g}
+
+    def coarse_start_solver(self) -> ca.Function:
+        """IPOPT started at the refined coarse solution: mu_init ``COARSE_MU_INIT``, bound pushes near zero."""
+        if self._from_coarse is None:
+            opts = {"print_time": False, "ipopt": {**self._opts["ipopt"], "warm_start_init_point": "yes",
+                                                   "mu_init": COARSE_MU_INIT, **{k: 1e-9 for k in WARM_PUSH}}}
+            nlp = str(self._library) if self._library is not None else self._nlp_sx
+            self._from_coarse = ca.nlpsol("plan_from_coarse", "ipopt", nlp, opts)
+        return self._from_coarse
 
     def _cold_guess(self, x0: np.ndarray) -> np.ndarray:
         """The cold starting point: x0 tiled over the nodes (measured better than a simulated guess),

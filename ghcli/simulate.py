@@ -21,7 +21,7 @@ from ghcli import compiled
 from ghcli.closed_loop import Controller, LoopResult, References, day_inputs, run_loop
 from ghcli.config import Config
 from ghcli.nmpc import TrackingNmpc
-from ghcli.ocp import DayPlanner
+from ghcli.ocp import DayPlanner, coarse_config, nlp_config
 from ghcli.plant import Plant
 from ghcli.store import Store
 from ghcli.weather import WeatherRecord, load_weather
@@ -34,12 +34,17 @@ def compile_solvers(cfg: Config, store: Store, kinds: tuple[str, ...] = ("plan",
     """The solvers ``kinds`` ("plan", "replan", "nmpc") of ``cfg`` compiled in ``store``, the missing ones
     now and side by side (``compiled.libraries``): a stage calls this once before its workers load them.
     The NMPC is compiled only for ``nmpc.solver = "sqp"`` (None otherwise)."""
-    build = {"plan": lambda path: DayPlanner(cfg, solver=False).generate_c(path),
-             "replan": lambda path: DayPlanner(cfg, solver=False, shrinking=True).generate_c(path),
+    nlp = nlp_config(cfg)  # both plan.start settings share one compiled NLP
+    cfgs = {"plan": nlp, "replan": nlp, "plan_coarse": coarse_config(cfg), "nmpc": cfg}
+    build = {"plan": lambda path: DayPlanner(nlp, solver=False).generate_c(path),
+             "replan": lambda path: DayPlanner(nlp, solver=False, shrinking=True).generate_c(path),
+             "plan_coarse": lambda path: DayPlanner(cfgs["plan_coarse"], solver=False).generate_c(path),
              "nmpc": lambda path: TrackingNmpc(cfg).generate_c(path)}
     wanted = [k for k in kinds if k != "nmpc" or cfg.nmpc.solver == "sqp"]
-    libs = compiled.libraries([(k, cfg, build[k]) for k in wanted], store, notice)
-    return {k: libs.get(k) for k in kinds}
+    if "plan" in wanted and cfg.plan.start == "coarse" and "plan_coarse" not in wanted:
+        wanted.append("plan_coarse")  # compiled side by side with the planner it starts
+    libs = compiled.libraries([(k, cfgs[k], build[k]) for k in wanted], store, notice)
+    return {k: libs.get(k) for k in (*kinds, *(["plan_coarse"] if "plan_coarse" in wanted else []))}
 
 
 def planner_library(cfg: Config, store: Store, notice: Callable[[str], None] | None = None) -> Path | None:
@@ -55,8 +60,16 @@ def planner(cfg: Config, store: Store | None = None, notice: Callable[[str], Non
     in-process (~7 s).
     """
     sub = Config(model=cfg.model, economics=cfg.economics, bounds=cfg.bounds, plan=cfg.plan)
-    return _cached(_PLANNERS, (cfg.model, cfg.economics, cfg.bounds, cfg.plan), store,
-                   lambda: DayPlanner(sub, library=None if store is None else planner_library(sub, store, notice)))
+    return _cached(_PLANNERS, (cfg.model, cfg.economics, cfg.bounds, cfg.plan), store, lambda: _planner(sub, store, notice))
+
+
+def _planner(cfg: Config, store: Store | None, notice: Callable[[str], None] | None) -> DayPlanner:
+    """The planner of ``cfg`` and, with ``plan.start = "coarse"``, the coarse planner that starts it."""
+    libs = compile_solvers(cfg, store, ("plan",), notice) if store is not None else {}
+    coarse = None
+    if cfg.plan.start == "coarse":
+        coarse = DayPlanner(coarse_config(cfg), library=libs.get("plan_coarse"))
+    return DayPlanner(cfg, library=libs.get("plan"), coarse=coarse)
 
 
 def replanner_library(cfg: Config, store: Store, notice: Callable[[str], None] | None = None) -> Path | None:

@@ -82,7 +82,7 @@ def get(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...
         sol = solver.solve(np.asarray(x0, float), d)
     m = score(sol.x, sol.u, cfg.plan.dt, cfg)
     metrics = {"date": date.isoformat(), "status": sol.status, "success": sol.success, "iterations": sol.iterations,
-               "solve_s": sol.solve_s, "steps": cfg.plan.n_steps, **m, "B_start": float(sol.x[0, 3]),
+               "solve_s": sol.solve_s, "start": sol.start, "coarse_iterations": sol.coarse_iterations, "steps": cfg.plan.n_steps, **m, "B_start": float(sol.x[0, 3]),
                "B_end": float(sol.x[-1, 3]), "max_hard_slack": float(sol.slack.max()), "x_end": sol.x[-1].tolist()}
     df = pd.DataFrame({"time": times})
     for j, n in enumerate(STATE_NAMES):

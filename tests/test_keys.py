@@ -75,7 +75,7 @@ def leaf_fields(cfg: Config) -> list[str]:
 CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activation": "tanh", "train.loss": "mse", "train.schedule": "plateau",
            "dataset.start": "03-02", "weather.error_model": "independent",
            "model.heater": "gas", "plan.soft_penalty": "slack", "replan.forecast": "none", "replan.every_s": 3600.0,
-           "evaluate.min_input": 0.05}
+           "evaluate.min_input": 0.05, "plan.start": "coarse"}
 
 
 def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:
@@ -139,3 +139,14 @@ def test_declarations_name_real_fields():
             assert r in names, (stage, r)
     for stage, ups in UPSTREAM.items():
         assert set(ups) <= set(READS), (stage, ups)
+
+
+def test_a_field_at_its_legacy_value_stays_out_of_keys():
+    """Fields added after artifacts were keyed (``par(legacy=...)``) enter a key only away from the value
+    that reproduces the code before them, so existing stores keep their keys; any other value enters."""
+    cfg = Config()
+    assert {"start", "coarse_factor"} <= set(cfg.to_dict()["plan"])
+    assert not {"start", "coarse_factor"} & set(cfg.key_dict()["plan"])
+    coarse = apply_overrides(cfg, {"plan": {"start": "coarse"}})
+    assert coarse.key_dict()["plan"]["start"] == "coarse" and "coarse_factor" not in coarse.key_dict()["plan"]
+    assert all_keys(coarse)["plan"] != all_keys(cfg)["plan"]

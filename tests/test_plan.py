@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 from pathlib import Path
 
@@ -164,6 +165,38 @@ def test_compiled_planner_is_stored_once_and_agrees_with_the_in_process_one(solv
     assert a.success and b.success and b.iterations > 0
     assert b.objective == pytest.approx(a.objective, rel=1e-6)
     assert np.abs(b.x - a.x).max() / np.abs(a.x).max() < 1e-4 and np.abs(b.u - a.u).max() < 1e-3
+
+
+def test_coarse_start_depends_on_the_day_alone_and_is_no_worse_than_cold(solve):
+    """plan.start = "coarse": each day starts from its own solution on 48 steps of 30 min, refined onto the
+    full grid, so its plan is the same whatever was solved before; it ends Solve_Succeeded at an optimum no
+    worse than the cold start's (0.01 EUR); if the coarse route fails, the day is solved cold and says so."""
+    from ghcli.ocp import DayPlanner, coarse_config
+    from ghcli.weather import day_weather, load_weather
+
+    cfg = dataclasses.replace(CFG, plan=dataclasses.replace(CFG.plan, start="coarse"))
+    p = planner(cfg)
+    assert p.coarse is not None and p.coarse.N == N // cfg.plan.coarse_factor
+    rec = load_weather("greensboro")
+    x0 = np.asarray(CFG.plan.x0, float)
+    w = {d: day_weather(rec, dt.date.fromisoformat(d), CFG.plan.dt, N)[1] for d in ("2001-06-25", "2001-10-30")}
+    alone = p.solve(x0, w["2001-10-30"])
+    p.solve(x0, w["2001-06-25"])
+    after = p.solve(x0, w["2001-10-30"])
+    assert np.array_equal(alone.x, after.x) and np.array_equal(alone.u, after.u)
+    for d, wd in w.items():
+        cold, sol = solve(wd), p.solve(x0, wd)
+        assert sol.start == "coarse" and sol.status == "Solve_Succeeded" and sol.coarse_iterations > 0, (d, sol.status)
+        assert sol.objective <= cold.objective + 0.01, (d, sol.objective, cold.objective)
+    good = p.coarse
+    try:  # a coarse planner that cannot finish: the day falls back to the cold start
+        weak = coarse_config(cfg)
+        p.coarse = DayPlanner(dataclasses.replace(weak, plan=dataclasses.replace(weak.plan, max_iter=2)))
+        sol, cold = p.solve(x0, w["2001-10-30"]), solve(w["2001-10-30"])
+    finally:
+        p.coarse = good
+    assert sol.start == "coarse-failed" and sol.success
+    assert sol.objective == pytest.approx(cold.objective, rel=1e-9)
 
 
 def test_plot(runner, tmp_path):
