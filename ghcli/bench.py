@@ -15,7 +15,6 @@ from ghcli.closed_loop import timing_stats
 from ghcli.config import Config
 from ghcli.export import CPolicy, ExtensionPolicy, compile_c, compile_extension, compiler
 from ghcli.nmpc import TrackingNmpc
-from ghcli.ocp import DayPlanner
 from ghcli.policy import NumpyPolicy, PolicyNet, PolicyWeights
 from ghcli.simulate import simulate_day
 from ghcli.weather import day_weather, load_weather
@@ -24,10 +23,13 @@ DATES = (dt.date(2001, 3, 20), dt.date(2001, 5, 2), dt.date(2001, 7, 15))
 
 
 def bench_planner(cfg: Config, dates: tuple[dt.date, ...] = DATES) -> dict[str, Any]:
-    """Build time [s] and per-day solve times [s] of the day planner."""
+    """Build time [s] and per-day solve times [s] of the day planner (in-process; with ``plan.start =
+    "coarse"`` its coarse twin included, in build and solve times)."""
+    from ghcli.simulate import build_planner
+
     rec = load_weather(cfg.weather.source)
     t0 = time.perf_counter()
-    planner = DayPlanner(cfg)
+    planner = build_planner(cfg)
     build = time.perf_counter() - t0
     sols = [planner.solve(np.asarray(cfg.plan.x0, float), day_weather(rec, d, cfg.plan.dt, cfg.plan.n_steps)[1])
             for d in dates]

@@ -149,7 +149,7 @@ class PlanConfig:
                             "slacks, the gamma -> 0 limit: measured no faster, and the plan rides the band's edge, so "
                             "every tracking error counts as a violation)", "A")
     du_weight: float = par(0.5, "EUR per (unit step of u)^2", "input-move regularisation of the plan (not in the paper)", "A", **NONNEG)
-    start: str = par("cold", "-", "IPOPT's starting point: cold (states x0 tiled, inputs 0.05) or coarse (the same day "
+    start: str = par("coarse", "-", "IPOPT's starting point: cold (states x0 tiled, inputs 0.05; the start before this field) or coarse (the same day "
                      "solved first on n_steps / coarse_factor steps, its primal-dual solution refined onto the full "
                      "grid; over both bundled records 2.3-2.4x faster per day, more days Solve_Succeeded, the year's "
                      "objective 0.08 % lower; on 41 of 365 Greensboro days another local optimum up to 7.8 EUR "
@@ -367,7 +367,6 @@ def _validate(cfg: Config) -> None:
         (cfg.replan.every_s % pc.dt == 0, f"replan.every_s must be a multiple of plan.dt ({pc.dt:g} s)"),
         (pc.start == "cold" or pc.n_steps % pc.coarse_factor == 0,
          f"plan.coarse_factor ({pc.coarse_factor}) must divide plan.n_steps ({pc.n_steps}) when plan.start = coarse"),
-        (pc.start == "cold" or pc.discretisation == "collocation", "plan.start = coarse needs plan.discretisation = collocation"),
         (ds.steps_per_day * nc.dt <= 86400, "dataset.steps_per_day * nmpc.dt must not exceed a day (86400 s)"),
         (len(ds.uncertainty_levels) >= 1, "dataset.uncertainty_levels must list at least one level"),
         (len(cfg.train.hidden) >= 1, "train.hidden must list at least one width"),

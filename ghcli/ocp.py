@@ -265,7 +265,7 @@ class DayPlanner:
         scale with the interval's length, so they are divided by ``r``.
         """
         c = self.coarse
-        tau = np.asarray(ca.collocation_points(self._deg, "radau"), float)
+        tau = np.asarray(ca.collocation_points(self._deg, "radau"), float) if self._deg else np.zeros(0)
         t = {"f": self.cfg.plan.dt, "c": c.cfg.plan.dt}
 
         def grid(kind: str, n: int, g: str) -> np.ndarray:  # the times [s] a block's columns sit at
@@ -278,7 +278,7 @@ class DayPlanner:
             if kind == "step":
                 return np.repeat(v.reshape(c.N, rows), r, axis=0).ravel()
             if kind == "col":
-                a = v.reshape(c.N, self._deg, rows // self._deg)
+                a = v.reshape(c.N, self._deg, rows // self._deg)  # per interval: x(tau_1), ..., x(tau_deg)
                 tc, tf = grid("col", c.N, "c"), grid("col", self.N, "f")
                 return np.stack([_interp(tf[:, j], tc[:, j], a[:, j]) for j in range(self._deg)], axis=1).ravel()
             return _interp(grid(kind, self.N, "f"), grid(kind, c.N, "c"), v.reshape(-1, rows)).ravel()
@@ -290,21 +290,24 @@ class DayPlanner:
                 i += rows * cols
             return np.concatenate(out)
 
-        soft = [1] if self._slack_soft else []
+        soft = ["step"] if self._slack_soft else []
+        col = ["col"] if self._deg else []  # RK4 shooting has no collocation states
         xb, gb = c.blocks()
-        xk = ["node", "col", "step", "node", *["step" for _ in soft]]
-        gk = ["first", "col", "end", "node", "node", *["step" for _ in soft for _ in (0, 1)]]
+        xk = ["node", *col, "step", "node", *soft]
+        gk = ["first", *col, "end", "node", "node", *soft, *soft]
         x = refine_vec(last["x"], xb, xk, [1.0] * len(xk))
-        # the states along the coarse collocation trajectory (node 0, then every collocation point)
-        n_x, n_c = NX * (c.N + 1), NX * self._deg * c.N
-        traj_t = np.concatenate([[0.0], grid("col", c.N, "c").ravel()])
-        traj = np.vstack([last["x"][:NX], last["x"][n_x:n_x + n_c].reshape(-1, NX)])
-        fine_x = _interp(grid("node", self.N, "f"), traj_t, traj).ravel()
-        fine_c = np.stack([_interp(grid("col", self.N, "f")[:, j], traj_t, traj) for j in range(self._deg)], axis=1).ravel()
-        x[:fine_x.size] = fine_x
-        x[fine_x.size:fine_x.size + fine_c.size] = fine_c
-        lam_x = refine_vec(last["lam_x"], xb, xk, [1.0, 1.0, 1 / r, 1 / r, *[1 / r for _ in soft]])
-        lam_g = refine_vec(last["lam_g"], gb, gk, [1.0, 1.0, 1.0, 1 / r, 1 / r, *[1 / r for _ in soft for _ in (0, 1)]])
+        if self._deg:  # the states along the coarse collocation trajectory (node 0, then every collocation point)
+            n_x, n_c = NX * (c.N + 1), NX * self._deg * c.N
+            traj_t = np.concatenate([[0.0], grid("col", c.N, "c").ravel()])
+            traj = np.vstack([last["x"][:NX], last["x"][n_x:n_x + n_c].reshape(-1, NX)])
+            fine_x = _interp(grid("node", self.N, "f"), traj_t, traj).ravel()
+            fine_c = np.stack([_interp(grid("col", self.N, "f")[:, j], traj_t, traj) for j in range(self._deg)],
+                              axis=1).ravel()
+            x[:fine_x.size] = fine_x
+            x[fine_x.size:fine_x.size + fine_c.size] = fine_c
+        lam_x = refine_vec(last["lam_x"], xb, xk, [1.0, *[1.0 for _ in col], 1 / r, 1 / r, *[1 / r for _ in soft]])
+        lam_g = refine_vec(last["lam_g"], gb, gk, [1.0, *[1.0 for _ in col], 1.0, 1 / r, 1 / r,
+                                                   *[1 / r for _ in soft], *[1 / r for _ in soft]])
         return {"x": x, "lam_x": lam_x, "lam_g": lam_g}
 
     def coarse_start_solver(self) -> ca.Function:

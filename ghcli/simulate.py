@@ -33,7 +33,8 @@ def compile_solvers(cfg: Config, store: Store, kinds: tuple[str, ...] = ("plan",
                     notice: Callable[[str], None] | None = None) -> dict[str, Path | None]:
     """The solvers ``kinds`` ("plan", "replan", "nmpc") of ``cfg`` compiled in ``store``, the missing ones
     now and side by side (``compiled.libraries``): a stage calls this once before its workers load them.
-    The NMPC is compiled only for ``nmpc.solver = "sqp"`` (None otherwise)."""
+    With ``plan.start = "coarse"`` the planner's coarse twin ("plan_coarse") comes with "plan".  The NMPC
+    is compiled only for ``nmpc.solver = "sqp"`` (None otherwise)."""
     nlp = nlp_config(cfg)  # both plan.start settings share one compiled NLP
     cfgs = {"plan": nlp, "replan": nlp, "plan_coarse": coarse_config(cfg), "nmpc": cfg}
     build = {"plan": lambda path: DayPlanner(nlp, solver=False).generate_c(path),
@@ -60,11 +61,12 @@ def planner(cfg: Config, store: Store | None = None, notice: Callable[[str], Non
     in-process (~7 s).
     """
     sub = Config(model=cfg.model, economics=cfg.economics, bounds=cfg.bounds, plan=cfg.plan)
-    return _cached(_PLANNERS, (cfg.model, cfg.economics, cfg.bounds, cfg.plan), store, lambda: _planner(sub, store, notice))
+    return _cached(_PLANNERS, (cfg.model, cfg.economics, cfg.bounds, cfg.plan), store, lambda: build_planner(sub, store, notice))
 
 
-def _planner(cfg: Config, store: Store | None, notice: Callable[[str], None] | None) -> DayPlanner:
-    """The planner of ``cfg`` and, with ``plan.start = "coarse"``, the coarse planner that starts it."""
+def build_planner(cfg: Config, store: Store | None = None, notice: Callable[[str], None] | None = None) -> DayPlanner:
+    """The planner of ``cfg`` and, with ``plan.start = "coarse"``, the coarse planner that starts it, built
+    now (``planner`` keeps one per process): compiled in ``store`` if given, else in-process."""
     libs = compile_solvers(cfg, store, ("plan",), notice) if store is not None else {}
     coarse = None
     if cfg.plan.start == "coarse":

@@ -15,6 +15,7 @@ from ghcli.simulate import planner
 from tests.conftest import invoke_json
 
 CFG = Config()
+COLD = dataclasses.replace(CFG, plan=dataclasses.replace(CFG.plan, start="cold"))  # the start before plan.start
 N = CFG.plan.n_steps
 HOURS = np.arange(N) * CFG.plan.dt / 3600
 
@@ -27,6 +28,12 @@ def _forecast(T_out: float, Q_peak: float, H_out: float = 5.0) -> np.ndarray:
 @pytest.fixture(scope="module")
 def solve():
     p = planner(CFG)
+    return lambda d: p.solve(np.asarray(CFG.plan.x0, float), d)
+
+
+@pytest.fixture(scope="module")
+def solve_cold():
+    p = planner(COLD)
     return lambda d: p.solve(np.asarray(CFG.plan.x0, float), d)
 
 
@@ -147,7 +154,7 @@ def test_mumps_workspace_margin_is_memory_only():
     assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u) and a.objective == b.objective
 
 
-def test_compiled_planner_is_stored_once_and_agrees_with_the_in_process_one(solve, tmp_path):
+def test_compiled_planner_is_stored_once_and_agrees_with_the_in_process_one(solve_cold, tmp_path):
     """The NLP compiled to C with the system compiler gives the in-process (SX) plan; the library is an
     artifact of the store, so a second planner (a new process) loads it instead of compiling."""
     from ghcli import compiled
@@ -156,25 +163,26 @@ def test_compiled_planner_is_stored_once_and_agrees_with_the_in_process_one(solv
     from ghcli.store import Store
 
     store = Store(tmp_path / "cache")
-    lib = planner_library(CFG, store)
+    lib = planner_library(COLD, store)
     assert lib is not None and lib.stat().st_size > 100_000
     assert [e["stage"] for e in store.entries()] == [compiled.STAGE]
-    assert planner_library(CFG, store) == lib  # found, not compiled again
+    assert planner_library(COLD, store) == lib  # found, not compiled again
     d = _forecast(T_out=8.0, Q_peak=350.0)
-    a, b = solve(d), DayPlanner(CFG, library=lib).solve(np.asarray(CFG.plan.x0, float), d)
+    a, b = solve_cold(d), DayPlanner(COLD, library=lib).solve(np.asarray(CFG.plan.x0, float), d)
     assert a.success and b.success and b.iterations > 0
     assert b.objective == pytest.approx(a.objective, rel=1e-6)
     assert np.abs(b.x - a.x).max() / np.abs(a.x).max() < 1e-4 and np.abs(b.u - a.u).max() < 1e-3
 
 
-def test_coarse_start_depends_on_the_day_alone_and_is_no_worse_than_cold(solve):
+def test_coarse_start_depends_on_the_day_alone_and_is_no_worse_than_cold(solve_cold):
     """plan.start = "coarse": each day starts from its own solution on 48 steps of 30 min, refined onto the
     full grid, so its plan is the same whatever was solved before; it ends Solve_Succeeded at an optimum no
     worse than the cold start's (0.01 EUR); if the coarse route fails, the day is solved cold and says so."""
     from ghcli.ocp import DayPlanner, coarse_config
     from ghcli.weather import day_weather, load_weather
 
-    cfg = dataclasses.replace(CFG, plan=dataclasses.replace(CFG.plan, start="coarse"))
+    cfg = CFG
+    assert cfg.plan.start == "coarse"  # the default
     p = planner(cfg)
     assert p.coarse is not None and p.coarse.N == N // cfg.plan.coarse_factor
     rec = load_weather("greensboro")
@@ -185,14 +193,14 @@ def test_coarse_start_depends_on_the_day_alone_and_is_no_worse_than_cold(solve):
     after = p.solve(x0, w["2001-10-30"])
     assert np.array_equal(alone.x, after.x) and np.array_equal(alone.u, after.u)
     for d, wd in w.items():
-        cold, sol = solve(wd), p.solve(x0, wd)
+        cold, sol = solve_cold(wd), p.solve(x0, wd)
         assert sol.start == "coarse" and sol.status == "Solve_Succeeded" and sol.coarse_iterations > 0, (d, sol.status)
         assert sol.objective <= cold.objective + 0.01, (d, sol.objective, cold.objective)
     good = p.coarse
     try:  # a coarse planner that cannot finish: the day falls back to the cold start
         weak = coarse_config(cfg)
         p.coarse = DayPlanner(dataclasses.replace(weak, plan=dataclasses.replace(weak.plan, max_iter=2)))
-        sol, cold = p.solve(x0, w["2001-10-30"]), solve(w["2001-10-30"])
+        sol, cold = p.solve(x0, w["2001-10-30"]), solve_cold(w["2001-10-30"])
     finally:
         p.coarse = good
     assert sol.start == "coarse-failed" and sol.success

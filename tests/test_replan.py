@@ -22,7 +22,8 @@ DAY = dt.date(2001, 7, 10)
 
 @pytest.fixture(scope="module")
 def setup(small_cfg, shared_store):
-    cfg = replace(small_cfg, "replan", every_s=600.0)
+    # the static plan started cold, as the shrinking planner's own first solve is: the two must then agree
+    cfg = replace(replace(small_cfg, "replan", every_s=600.0), "plan", start="cold")
     rec = record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     _, d = day_weather(rec, DAY, cfg.plan.dt, cfg.plan.n_steps)
     sol = planner(cfg, shared_store).solve(np.array(cfg.plan.x0), d)
