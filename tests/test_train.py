@@ -181,7 +181,8 @@ def test_train_metrics_and_split(small_policy, small_ctx, small_dataset):
     # clipped output is a valid one; the full-size network's test MSE is in the README (1.22e-3)
     hist = small_policy.table("history.parquet").to_pandas()
     assert hist["train_loss"].min() < 0.95 * hist["train_loss"].iloc[0]  # 40 Adam steps on one batch
-    assert m["val_mse"] == pytest.approx(float(hist["val_mse"].min()))
+    # the epoch kept is the one with the smallest criterion (|error|^1.5), and its MSE is reported
+    assert m["val_mse"] == pytest.approx(float(hist.loc[hist["val_loss"].idxmin(), "val_mse"]))
     tc = small_ctx.config.train
     # the history is the refit's after the DAgger round: continued from the first network on its own cycle
     assert tc.schedule == "onecycle" and tc.dagger_rounds == 1 and tc.refit_epochs > 0
