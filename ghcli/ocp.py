@@ -313,11 +313,15 @@ class DayPlanner:
     def coarse_start_solver(self) -> ca.Function:
         """IPOPT started at the refined coarse solution: mu_init ``COARSE_MU_INIT``, bound pushes near zero."""
         if self._from_coarse is None:
-            opts = {"print_time": False, "ipopt": {**self._opts["ipopt"], "warm_start_init_point": "yes",
-                                                   "mu_init": COARSE_MU_INIT, **{k: 1e-9 for k in WARM_PUSH}}}
-            nlp = str(self._library) if self._library is not None else self._nlp_sx
-            self._from_coarse = ca.nlpsol("plan_from_coarse", "ipopt", nlp, opts)
+            self._from_coarse = self._warm_started("plan_from_coarse", COARSE_MU_INIT)
         return self._from_coarse
+
+    def _warm_started(self, name: str, mu_init: float) -> ca.Function:
+        """This NLP's IPOPT for a given primal-dual starting point: barrier ``mu_init``, bound pushes near zero."""
+        opts = {"print_time": False, "ipopt": {**self._opts["ipopt"], "warm_start_init_point": "yes",
+                                               "mu_init": mu_init, **{k: 1e-9 for k in WARM_PUSH}}}
+        nlp = str(self._library) if self._library is not None else self._nlp_sx
+        return ca.nlpsol(name, "ipopt", nlp, opts)
 
     def _cold_guess(self, x0: np.ndarray) -> np.ndarray:
         """The cold starting point: x0 tiled over the nodes (measured better than a simulated guess),
@@ -392,10 +396,7 @@ class DayPlanner:
     def warm_solver(self) -> ca.Function:
         """IPOPT started at a given primal-dual point: barrier and bound pushes near zero (built on first use)."""
         if self._warm is None:
-            opts = {"print_time": False, "ipopt": {**self._opts["ipopt"], "warm_start_init_point": "yes",
-                                                   "mu_init": WARM_MU_INIT, **{k: 1e-9 for k in WARM_PUSH}}}
-            nlp = str(self._library) if self._library is not None else self._nlp_sx
-            self._warm = ca.nlpsol("plan_warm", "ipopt", nlp, opts)
+            self._warm = self._warm_started("plan_warm", WARM_MU_INIT)
         return self._warm
 
     def _solution(self, sol: dict, st: dict, solve_s: float) -> PlanSolution:
