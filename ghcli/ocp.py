@@ -57,9 +57,9 @@ def nlp_config(cfg: Config) -> Config:
 
 def coarse_config(cfg: Config) -> Config:
     """The planner's problem on a grid ``plan.coarse_factor`` times coarser (``plan.start = "coarse"``)."""
-    pc, f = cfg.plan, cfg.plan.coarse_factor
-    return dataclasses.replace(nlp_config(cfg), plan=dataclasses.replace(nlp_config(cfg).plan, n_steps=pc.n_steps // f,
-                                                                         dt=pc.dt * f))
+    f, base = cfg.plan.coarse_factor, nlp_config(cfg)
+    return dataclasses.replace(base, plan=dataclasses.replace(base.plan, n_steps=base.plan.n_steps // f,
+                                                              dt=base.plan.dt * f))
 
 
 def _interp(t_new: np.ndarray, t_old: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -240,7 +240,7 @@ class DayPlanner:
                     start = "coarse"
                 else:  # recorded in the plan's start; the day is solved cold as if there were no coarse route
                     fine_it = int(solver.stats().get("iter_count", 0))
-        if start == "cold" or start == "coarse-failed":
+        if start != "coarse":  # no coarse route, or it failed
             if warm is None:
                 solver = self.solver
                 sol = solver(x0=w0, p=p, **bounds)
