@@ -25,18 +25,18 @@ from ghcli.weather import day_weather, load_weather
 
 
 def _solve(source: str, dates: list[str], library: dict[str, str | None], warm: bool, start: str = "cold",
-           compare_cold: bool = False) -> list[dict]:
+           compare_cold: bool = False, mid_factor: int = 2) -> list[dict]:
     """Solve ``dates`` in order from ``start``; with ``warm`` also from the previous day's cold primal-dual
     solution, with ``compare_cold`` (start = coarse) also cold."""
     import dataclasses
 
-    from ghcli.ocp import DayPlanner, coarse_config
+    from ghcli.ocp import DayPlanner
+    from ghcli.simulate import chain_planner
 
     cfg = Config()
-    cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, start=start))
+    cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, start=start, mid_factor=mid_factor))
     rec = load_weather(source)
-    coarse = DayPlanner(coarse_config(cfg), library=library.get("plan_coarse")) if start == "coarse" else None
-    planner = DayPlanner(cfg, library=library.get("plan"), coarse=coarse)
+    planner = chain_planner(cfg, library)
     cold = DayPlanner(Config(), library=library.get("plan")) if compare_cold and start != "cold" else None
     out, prev = [], None
     x0 = np.asarray(cfg.plan.x0, float)
@@ -73,6 +73,8 @@ def main() -> None:
                     "(consecutive days per worker) and report how far the warm and cold optima lie apart")
     ap.add_argument("--in-process", action="store_true", help="the SX solver built in each process, not the compiled one")
     ap.add_argument("--start", choices=("cold", "coarse"), default="cold", help="plan.start: the starting point")
+    ap.add_argument("--mid-factor", type=int, default=Config().plan.mid_factor,
+                    help="plan.mid_factor with --start coarse (1: coarse grid refined straight onto the full grid)")
     ap.add_argument("--compare-cold", action="store_true", help="with --start coarse, also solve every day cold")
     args = ap.parse_args()
     library: dict[str, str | None] = {}
@@ -85,7 +87,7 @@ def main() -> None:
 
         t0 = time.perf_counter()
         cfg = Config()
-        cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, start=args.start))
+        cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, start=args.start, mid_factor=args.mid_factor))
         libs = compile_solvers(cfg, Store(tempfile.mkdtemp(prefix="bench-plan-")), ("plan",), print)
         library = {k: None if v is None else str(v) for k, v in libs.items()}
         print(json.dumps({"compiled": library, "compile_s": time.perf_counter() - t0}), flush=True)
@@ -101,7 +103,7 @@ def main() -> None:
         else:
             chunks = [days[i::n_chunks] for i in range(n_chunks)]
         t0 = time.perf_counter()
-        rows = [r for part in Parallel(n_jobs=args.jobs)(delayed(_solve)(source, c, library, args.warm, args.start, args.compare_cold) for c in chunks)
+        rows = [r for part in Parallel(n_jobs=args.jobs)(delayed(_solve)(source, c, library, args.warm, args.start, args.compare_cold, args.mid_factor) for c in chunks)
                 for r in part]
         wall = time.perf_counter() - t0
         s = np.array([r["solve_s"] for r in rows])

@@ -36,8 +36,10 @@ MAX_INSTANCES = 64  # solver memories in one library: CasADi's generated code ho
 CFLAGS = {"plan": ("-O1", "-fPIC", "-shared"),  # -O1: 11 s to compile its 10 MB of C; -O2 took 3x longer
           "replan": ("-O1", "-fPIC", "-shared"),  # the planner with a remaining-horizon mask (re-planning)
           "plan_coarse": ("-O1", "-fPIC", "-shared"),  # the planner on a coarser grid (plan.start = "coarse")
+          "plan_mid": ("-O1", "-fPIC", "-shared"),  # the planner on the intermediate grid (plan.mid_factor)
           "nmpc": ("-O2", "-fPIC", "-shared", f"-DCASADI_MAX_NUM_THREADS={MAX_INSTANCES}")}  # 1.5 MB, 20 s
-LIBRARY = {"plan": "plan_nlp.so", "replan": "replan_nlp.so", "plan_coarse": "plan_coarse_nlp.so", "nmpc": "nmpc.so"}
+LIBRARY = {"plan": "plan_nlp.so", "replan": "replan_nlp.so", "plan_coarse": "plan_coarse_nlp.so",
+           "plan_mid": "plan_mid_nlp.so", "nmpc": "nmpc.so"}
 
 
 @functools.lru_cache(maxsize=1)
@@ -63,6 +65,7 @@ def key(cfg: Config, cc_version: str, kind: str = "plan") -> str:
 _FALLBACK = {"plan": "the planner is built in-process (~7 s per process)",
              "replan": "the re-planner is built in-process (~7 s per process)",
              "plan_coarse": "the coarse planner is built in-process (~1 s per process)",
+             "plan_mid": "the intermediate planner is built in-process (~3 s per process)",
              "nmpc": "the NMPC runs in CasADi's virtual machine (about 2-3x slower per step)"}
 
 

@@ -143,7 +143,10 @@ class PlanConfig:
     mu_init: float = par(1e-3, "-", "IPOPT initial barrier parameter; with max_soc = 0: 519 iterations on 7 sampled days against 938 with IPOPT's defaults", "A", **POS, hi=1e3)
     max_soc: int = par(0, "-", "IPOPT second-order-correction trials (IPOPT's 4 cycled near the smoothed soft-bound kinks)", "A", lo=0, hi=100)
     tol: float = par(1e-6, "-", "IPOPT tolerance", **POS, hi=1.0)
-    acceptable_tol: float = par(1e-4, "-", "IPOPT acceptable tolerance (3 consecutive iterations)", **POS, hi=1.0)
+    acceptable_tol: float = par(1e-4, "-", "IPOPT acceptable tolerance (acceptable_iter consecutive iterations)", **POS, hi=1.0)
+    acceptable_iter: int = par(15, "-", "IPOPT iterations in a row at the acceptable tolerance before it stops there "
+                               "(IPOPT's default; 3 before this field stopped 27 of 365 Greensboro days one to a few "
+                               "iterations short of tol, README)", "A", lo=0, hi=100000, legacy=3)
     soft_penalty: str = par("smooth", "-", "soft-band penalty in the planner: smooth (the paper's eq. 8, smoothed max "
                             "with model.gamma; its offset keeps the plan just inside the band) or slack (exact epigraph "
                             "slacks, the gamma -> 0 limit: measured no faster, and the plan rides the band's edge, so "
@@ -157,6 +160,11 @@ class PlanConfig:
                      "A", legacy="cold")
     coarse_factor: int = par(6, "-", "steps of the full grid per step of the coarse problem when start = coarse "
                              "(6: 48 steps of 30 min); must divide n_steps", lo=2, hi=288, legacy=6)
+    mid_factor: int = par(2, "-", "with start = coarse, an intermediate grid mid_factor times coarser than the full "
+                          "one (2: 144 steps of 10 min), started from the coarse grid's solution and starting the full "
+                          "grid (1: none, the coarse solution refined straight onto the full grid, the start before "
+                          "this field); must divide coarse_factor; over the Greensboro year p95 2.8 against 3.7 s per "
+                          "day (README)", "A", lo=1, hi=288, legacy=1)
 
 
 @dataclass(frozen=True)
@@ -367,6 +375,8 @@ def _validate(cfg: Config) -> None:
         (cfg.replan.every_s % pc.dt == 0, f"replan.every_s must be a multiple of plan.dt ({pc.dt:g} s)"),
         (pc.start == "cold" or pc.n_steps % pc.coarse_factor == 0,
          f"plan.coarse_factor ({pc.coarse_factor}) must divide plan.n_steps ({pc.n_steps}) when plan.start = coarse"),
+        (pc.start == "cold" or pc.mid_factor == 1 or (pc.mid_factor < pc.coarse_factor and pc.coarse_factor % pc.mid_factor == 0),
+         f"plan.mid_factor ({pc.mid_factor}) must be 1 or divide plan.coarse_factor ({pc.coarse_factor}) and be smaller"),
         (ds.steps_per_day * nc.dt <= 86400, "dataset.steps_per_day * nmpc.dt must not exceed a day (86400 s)"),
         (len(ds.uncertainty_levels) >= 1, "dataset.uncertainty_levels must list at least one level"),
         (len(cfg.train.hidden) >= 1, "train.hidden must list at least one width"),

@@ -52,14 +52,23 @@ def nlp_config(cfg: Config) -> Config:
     """``cfg`` with the planner's starting-point settings at their defaults: what its NLP is built from
     (so that a compiled NLP is shared by both ``plan.start`` settings)."""
     pc = cfg.plan
-    return dataclasses.replace(cfg, plan=dataclasses.replace(pc, start="cold", coarse_factor=6))
+    return dataclasses.replace(cfg, plan=dataclasses.replace(pc, start="cold", coarse_factor=6, mid_factor=1))
 
 
 def coarse_config(cfg: Config) -> Config:
-    """The planner's problem on a grid ``plan.coarse_factor`` times coarser (``plan.start = "coarse"``)."""
+    """The planner's problem on a grid ``plan.coarse_factor`` times coarser (``plan.start = "coarse"``),
+    solved cold: the first grid of the coarse start."""
     f, base = cfg.plan.coarse_factor, nlp_config(cfg)
     return dataclasses.replace(base, plan=dataclasses.replace(base.plan, n_steps=base.plan.n_steps // f,
                                                               dt=base.plan.dt * f))
+
+
+def mid_config(cfg: Config) -> Config:
+    """The planner's problem on the intermediate grid ``plan.mid_factor`` times coarser, itself started from
+    the coarse grid (whose ``coarse_config`` is the same problem as ``cfg``'s)."""
+    m, pc = cfg.plan.mid_factor, cfg.plan
+    return dataclasses.replace(cfg, plan=dataclasses.replace(pc, n_steps=pc.n_steps // m, dt=pc.dt * m,
+                                                             coarse_factor=pc.coarse_factor // m, mid_factor=1))
 
 
 def _interp(t_new: np.ndarray, t_old: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -80,7 +89,7 @@ class PlanSolution:
     solve_s: float
     objective: float
     start: str = "cold"  # cold, coarse, or coarse-failed (the coarse route failed and the day was solved cold)
-    coarse_iterations: int = 0
+    coarse_iterations: int = 0  # IPOPT iterations on the coarser grids that started it (start = coarse)
 
 
 class DayPlanner:
@@ -94,8 +103,9 @@ class DayPlanner:
         ``shrinking=True`` builds the re-planning variant (``solve_rest``): the same N intervals with a
         parameter ``active`` (N,) of 1s then 0s, so that one compiled NLP serves every remaining horizon;
         the inactive tail has its inputs and slacks fixed by bounds and costs nothing.
-        ``coarse`` (with ``plan.start = "coarse"``) is the same problem on a grid ``plan.coarse_factor``
-        times coarser: ``solve`` then starts from its refined primal-dual solution (``refine``).
+        ``coarse`` (with ``plan.start = "coarse"``) is the same problem on a coarser grid (``mid_config``,
+        itself started from ``coarse_config``'s grid, or ``coarse_config`` directly when ``plan.mid_factor``
+        is 1): ``solve`` then starts from its refined primal-dual solution (``refine``).
         """
         self.cfg = cfg
         pc, b, e = cfg.plan, cfg.bounds, cfg.economics
@@ -169,7 +179,7 @@ class DayPlanner:
         n_eq = sum(int(gi.numel()) for gi in g)
         n_hard = 2 * 3 * (N + 1) + 2 * self._n_soft
         ipopt = {"print_level": 0, "max_iter": pc.max_iter, "tol": pc.tol, "sb": "yes", "linear_solver": "mumps",
-                 "acceptable_tol": pc.acceptable_tol, "acceptable_iter": 3,
+                 "acceptable_tol": pc.acceptable_tol, "acceptable_iter": pc.acceptable_iter,
                  "mu_init": pc.mu_init, "max_soc": pc.max_soc, "mumps_mem_percent": MUMPS_MEM_PERCENT}
         pvec = ca.vertcat(x0, ca.vec(D), prices, gam, *([ca.vec(act)] if shrinking else []))
         self._nlp_mx = {"x": w, "p": pvec, "f": J / 100.0, "g": ca.vertcat(*g, *hard)}
@@ -231,7 +241,7 @@ class DayPlanner:
         if warm is None and self.coarse is not None:
             r = N // self.coarse.N  # the coarse forecast: each coarse interval's mean of the full grid's
             csol = self.coarse.solve(x0, np.asarray(d, float).reshape(self.coarse.N, r, ND).mean(axis=1), prices)
-            coarse_it, start = csol.iterations, "coarse-failed"
+            coarse_it, start = csol.iterations + csol.coarse_iterations, "coarse-failed"
             if csol.success and self.coarse.last is not None:
                 ws = self.refine(self.coarse.last, r)
                 solver = self.coarse_start_solver()

@@ -21,7 +21,7 @@ from ghcli import compiled
 from ghcli.closed_loop import Controller, LoopResult, References, day_inputs, run_loop
 from ghcli.config import Config
 from ghcli.nmpc import TrackingNmpc
-from ghcli.ocp import DayPlanner, coarse_config, nlp_config
+from ghcli.ocp import DayPlanner, coarse_config, mid_config, nlp_config
 from ghcli.plant import Plant
 from ghcli.store import Store
 from ghcli.weather import WeatherRecord, load_weather
@@ -33,19 +33,41 @@ def compile_solvers(cfg: Config, store: Store, kinds: tuple[str, ...] = ("plan",
                     notice: Callable[[str], None] | None = None) -> dict[str, Path | None]:
     """The solvers ``kinds`` ("plan", "replan", "nmpc") of ``cfg`` compiled in ``store``, the missing ones
     now and side by side (``compiled.libraries``): a stage calls this once before its workers load them.
-    With ``plan.start = "coarse"`` the planner's coarse twin ("plan_coarse") comes with "plan".  The NMPC
+    With ``plan.start = "coarse"`` the coarser planners that start it ("plan_coarse", "plan_mid") come with "plan".  The NMPC
     is compiled only for ``nmpc.solver = "sqp"`` (None otherwise)."""
     nlp = nlp_config(cfg)  # both plan.start settings share one compiled NLP
-    cfgs = {"plan": nlp, "replan": nlp, "plan_coarse": coarse_config(cfg), "nmpc": cfg}
+    cfgs = {"plan": nlp, "replan": nlp, "plan_coarse": coarse_config(cfg), "plan_mid": nlp_config(mid_config(cfg)),
+            "nmpc": cfg}
     build = {"plan": lambda path: DayPlanner(nlp, solver=False).generate_c(path),
              "replan": lambda path: DayPlanner(nlp, solver=False, shrinking=True).generate_c(path),
              "plan_coarse": lambda path: DayPlanner(cfgs["plan_coarse"], solver=False).generate_c(path),
+             "plan_mid": lambda path: DayPlanner(cfgs["plan_mid"], solver=False).generate_c(path),
              "nmpc": lambda path: TrackingNmpc(cfg).generate_c(path)}
     wanted = [k for k in kinds if k != "nmpc" or cfg.nmpc.solver == "sqp"]
-    if "plan" in wanted and cfg.plan.start == "coarse" and "plan_coarse" not in wanted:
-        wanted.append("plan_coarse")  # compiled side by side with the planner it starts
+    twins = [k for k in coarse_kinds(cfg) if "plan" in wanted and k not in wanted]
+    wanted += twins  # compiled side by side with the planner they start
     libs = compiled.libraries([(k, cfgs[k], build[k]) for k in wanted], store, notice)
-    return {k: libs.get(k) for k in (*kinds, *(["plan_coarse"] if "plan_coarse" in wanted else []))}
+    return {k: libs.get(k) for k in (*kinds, *twins)}
+
+
+def coarse_kinds(cfg: Config) -> tuple[str, ...]:
+    """The compiled kinds of the coarser planners that start the planner of ``cfg`` (``plan.start``)."""
+    if cfg.plan.start != "coarse":
+        return ()
+    return ("plan_coarse",) if cfg.plan.mid_factor == 1 else ("plan_coarse", "plan_mid")
+
+
+def chain_planner(cfg: Config, libs: dict[str, Path | str | None]) -> DayPlanner:
+    """The planner of ``cfg`` with the coarser planners that start it (``plan.start = "coarse"``: the coarse
+    grid, then with ``plan.mid_factor`` > 1 the intermediate grid), each from its library in ``libs`` (a
+    kind missing or None: built in-process)."""
+    lib = {k: None if v is None else str(v) for k, v in libs.items()}
+    coarse = None
+    if cfg.plan.start == "coarse":
+        coarse = DayPlanner(coarse_config(cfg), library=lib.get("plan_coarse"))
+        if cfg.plan.mid_factor > 1:
+            coarse = DayPlanner(mid_config(cfg), library=lib.get("plan_mid"), coarse=coarse)
+    return DayPlanner(cfg, library=lib.get("plan"), coarse=coarse)
 
 
 def planner_library(cfg: Config, store: Store, notice: Callable[[str], None] | None = None) -> Path | None:
@@ -65,13 +87,10 @@ def planner(cfg: Config, store: Store | None = None, notice: Callable[[str], Non
 
 
 def build_planner(cfg: Config, store: Store | None = None, notice: Callable[[str], None] | None = None) -> DayPlanner:
-    """The planner of ``cfg`` and, with ``plan.start = "coarse"``, the coarse planner that starts it, built
-    now (``planner`` keeps one per process): compiled in ``store`` if given, else in-process."""
-    libs = compile_solvers(cfg, store, ("plan",), notice) if store is not None else {}
-    coarse = None
-    if cfg.plan.start == "coarse":
-        coarse = DayPlanner(coarse_config(cfg), library=libs.get("plan_coarse"))
-    return DayPlanner(cfg, library=libs.get("plan"), coarse=coarse)
+    """The planner of ``cfg`` and, with ``plan.start = "coarse"``, the coarser planners that start it
+    (``chain_planner``), built now (``planner`` keeps one per process): compiled in ``store`` if given,
+    else in-process."""
+    return chain_planner(cfg, compile_solvers(cfg, store, ("plan",), notice) if store is not None else {})
 
 
 def replanner_library(cfg: Config, store: Store, notice: Callable[[str], None] | None = None) -> Path | None:

@@ -143,12 +143,14 @@ def test_declarations_name_real_fields():
 
 def test_a_field_at_its_legacy_value_stays_out_of_keys():
     """Fields added after artifacts were keyed (``par(legacy=...)``) enter a key only away from the value
-    that reproduces the code before them (plan.start = "cold"), whatever the default is now, so artifacts
-    made before the field keep their keys; any other value enters."""
+    that reproduces the code before them (plan.start = "cold", plan.mid_factor = 1, plan.acceptable_iter = 3),
+    whatever the default is now, so artifacts made before the field keep their keys; any other value enters."""
     cfg = Config()
     assert cfg.plan.start == "coarse" and cfg.key_dict()["plan"]["start"] == "coarse"
+    assert cfg.key_dict()["plan"]["mid_factor"] == 2 and cfg.key_dict()["plan"]["acceptable_iter"] == 15
     assert "coarse_factor" not in cfg.key_dict()["plan"] and "coarse_factor" in cfg.to_dict()["plan"]
-    cold = apply_overrides(cfg, {"plan": {"start": "cold"}})
-    assert not {"start", "coarse_factor"} & set(cold.key_dict()["plan"])
+    cold = apply_overrides(cfg, {"plan": {"start": "cold", "mid_factor": 1, "acceptable_iter": 3}})
+    assert not {"start", "coarse_factor", "mid_factor", "acceptable_iter"} & set(cold.key_dict()["plan"])
     assert all_keys(cold)["plan"] != all_keys(cfg)["plan"]
     assert all_keys(apply_overrides(cfg, {"plan": {"coarse_factor": 4}}))["plan"] != all_keys(cfg)["plan"]
+    assert all_keys(apply_overrides(cfg, {"plan": {"mid_factor": 1}}))["plan"] != all_keys(cfg)["plan"]

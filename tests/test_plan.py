@@ -175,16 +175,18 @@ def test_compiled_planner_is_stored_once_and_agrees_with_the_in_process_one(solv
 
 
 def test_coarse_start_depends_on_the_day_alone_and_is_no_worse_than_cold(solve_cold):
-    """plan.start = "coarse": each day starts from its own solution on 48 steps of 30 min, refined onto the
-    full grid, so its plan is the same whatever was solved before; it ends Solve_Succeeded at an optimum no
-    worse than the cold start's (0.01 EUR); if the coarse route fails, the day is solved cold and says so."""
+    """plan.start = "coarse": each day starts from its own solution on 48 steps of 30 min, refined onto 144
+    steps of 10 min (plan.mid_factor) and that solution onto the full grid, so its plan is the same whatever
+    was solved before; it ends Solve_Succeeded at an optimum no worse than the cold start's (0.01 EUR); if the
+    coarse route fails, the day is solved cold and says so."""
     from ghcli.ocp import DayPlanner, coarse_config
     from ghcli.weather import day_weather, load_weather
 
     cfg = CFG
     assert cfg.plan.start == "coarse"  # the default
     p = planner(cfg)
-    assert p.coarse is not None and p.coarse.N == N // cfg.plan.coarse_factor
+    assert p.coarse is not None and p.coarse.N == N // cfg.plan.mid_factor == 144
+    assert p.coarse.coarse is not None and p.coarse.coarse.N == N // cfg.plan.coarse_factor == 48
     rec = load_weather("greensboro")
     x0 = np.asarray(CFG.plan.x0, float)
     w = {d: day_weather(rec, dt.date.fromisoformat(d), CFG.plan.dt, N)[1] for d in ("2001-06-25", "2001-10-30")}
@@ -195,6 +197,7 @@ def test_coarse_start_depends_on_the_day_alone_and_is_no_worse_than_cold(solve_c
     for d, wd in w.items():
         cold, sol = solve_cold(wd), p.solve(x0, wd)
         assert sol.start == "coarse" and sol.status == "Solve_Succeeded" and sol.coarse_iterations > 0, (d, sol.status)
+        assert p.coarse.last is not None and p.coarse.coarse.last is not None  # both coarser grids were solved
         assert sol.objective <= cold.objective + 0.01, (d, sol.objective, cold.objective)
     good = p.coarse
     try:  # a coarse planner that cannot finish: the day falls back to the cold start
