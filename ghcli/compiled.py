@@ -65,7 +65,7 @@ def key(cfg: Config, cc_version: str, kind: str = "plan") -> str:
 _FALLBACK = {"plan": "the planner is built in-process (~7 s per process)",
              "replan": "the re-planner is built in-process (~7 s per process)",
              "plan_coarse": "the coarse planner is built in-process (~1 s per process)",
-             "plan_mid": "the intermediate planner is built in-process (~3 s per process)",
+             "plan_mid": "the intermediate planner is built in-process (~3-5 s per process)",
              "nmpc": "the NMPC runs in CasADi's virtual machine (about 2-3x slower per step)"}
 
 

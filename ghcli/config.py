@@ -163,8 +163,8 @@ class PlanConfig:
     mid_factor: int = par(2, "-", "with start = coarse, an intermediate grid mid_factor times coarser than the full "
                           "one (2: 144 steps of 10 min), started from the coarse grid's solution and starting the full "
                           "grid (1: none, the coarse solution refined straight onto the full grid, the start before "
-                          "this field); must divide coarse_factor; over the Greensboro year p95 2.8 against 3.7 s per "
-                          "day (README)", "A", lo=1, hi=288, legacy=1)
+                          "this field); must divide coarse_factor; over the Greensboro year p95 3.3 against 4.0 s per "
+                          "day, max 6.9 against 7.4 s (README)", "A", lo=1, hi=288, legacy=1)
 
 
 @dataclass(frozen=True)
