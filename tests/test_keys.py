@@ -154,3 +154,23 @@ def test_a_field_at_its_legacy_value_stays_out_of_keys():
     assert all_keys(cold)["plan"] != all_keys(cfg)["plan"]
     assert all_keys(apply_overrides(cfg, {"plan": {"coarse_factor": 4}}))["plan"] != all_keys(cfg)["plan"]
     assert all_keys(apply_overrides(cfg, {"plan": {"mid_factor": 1}}))["plan"] != all_keys(cfg)["plan"]
+
+
+def test_the_coarser_planners_share_compiled_nlps():
+    """The intermediate planner (plan.mid_factor) starts from the same coarse NLP as the full planner, so one
+    compiled coarse library serves both; the kinds compiled follow plan.start and plan.mid_factor; the
+    compiled NLPs ignore the starting-point settings but not the grid."""
+    from ghcli.ocp import coarse_config, mid_config, nlp_config
+    from ghcli.simulate import coarse_kinds
+
+    cfg = Config()
+    mid = mid_config(cfg)
+    assert (mid.plan.n_steps, mid.plan.dt, mid.plan.start) == (144, 600.0, "coarse")
+    assert coarse_config(mid) == coarse_config(cfg) and coarse_config(cfg).plan.n_steps == 48
+    cc = "cc (test) 1.0"
+    assert compiled.key(coarse_config(mid), cc, "plan_coarse") == compiled.key(coarse_config(cfg), cc, "plan_coarse")
+    assert compiled.key(nlp_config(mid), cc, "plan_mid") != compiled.key(nlp_config(cfg), cc, "plan_mid")
+    one = apply_overrides(cfg, {"plan": {"mid_factor": 1}})
+    assert compiled.key(nlp_config(one), cc) == compiled.key(nlp_config(cfg), cc)
+    assert coarse_kinds(cfg) == ("plan_coarse", "plan_mid") and coarse_kinds(one) == ("plan_coarse",)
+    assert coarse_kinds(apply_overrides(cfg, {"plan": {"start": "cold"}})) == ()
