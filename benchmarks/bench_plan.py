@@ -25,7 +25,7 @@ from ghcli.weather import day_weather, load_weather
 
 
 def _solve(source: str, dates: list[str], library: dict[str, str | None], warm: bool, start: str = "cold",
-           compare_cold: bool = False, mid_factor: int = 2) -> list[dict]:
+           compare_cold: bool = False, mid_factor: int = Config().plan.mid_factor) -> list[dict]:
     """Solve ``dates`` in order from ``start``; with ``warm`` also from the previous day's cold primal-dual
     solution, with ``compare_cold`` (start = coarse) also cold."""
     import dataclasses

@@ -36,37 +36,35 @@ def compile_solvers(cfg: Config, store: Store, kinds: tuple[str, ...] = ("plan",
     With ``plan.start = "coarse"`` the coarser planners that start it ("plan_coarse", "plan_mid") come with "plan".  The NMPC
     is compiled only for ``nmpc.solver = "sqp"`` (None otherwise)."""
     nlp = nlp_config(cfg)  # both plan.start settings share one compiled NLP
-    cfgs = {"plan": nlp, "replan": nlp, "plan_coarse": coarse_config(cfg), "plan_mid": nlp_config(mid_config(cfg)),
-            "nmpc": cfg}
+    levels = {kind: nlp_config(level) for kind, level in coarse_levels(cfg)}
+    cfgs = {"plan": nlp, "replan": nlp, **levels, "nmpc": cfg}
     build = {"plan": lambda path: DayPlanner(nlp, solver=False).generate_c(path),
              "replan": lambda path: DayPlanner(nlp, solver=False, shrinking=True).generate_c(path),
-             "plan_coarse": lambda path: DayPlanner(cfgs["plan_coarse"], solver=False).generate_c(path),
-             "plan_mid": lambda path: DayPlanner(cfgs["plan_mid"], solver=False).generate_c(path),
+             **{kind: (lambda path, c=c: DayPlanner(c, solver=False).generate_c(path)) for kind, c in levels.items()},
              "nmpc": lambda path: TrackingNmpc(cfg).generate_c(path)}
     wanted = [k for k in kinds if k != "nmpc" or cfg.nmpc.solver == "sqp"]
-    twins = [k for k in coarse_kinds(cfg) if "plan" in wanted and k not in wanted]
+    twins = [k for k in levels if "plan" in wanted and k not in wanted]
     wanted += twins  # compiled side by side with the planner they start
     libs = compiled.libraries([(k, cfgs[k], build[k]) for k in wanted], store, notice)
     return {k: libs.get(k) for k in (*kinds, *twins)}
 
 
-def coarse_kinds(cfg: Config) -> tuple[str, ...]:
-    """The compiled kinds of the coarser planners that start the planner of ``cfg`` (``plan.start``)."""
+def coarse_levels(cfg: Config) -> list[tuple[str, Config]]:
+    """(compiled kind, configuration) of the coarser planners that start the planner of ``cfg``, coarsest
+    first: none for ``plan.start = "cold"``, the coarse grid, and with ``plan.mid_factor`` > 1 the
+    intermediate grid (itself started from the coarse one)."""
     if cfg.plan.start != "coarse":
-        return ()
-    return ("plan_coarse",) if cfg.plan.mid_factor == 1 else ("plan_coarse", "plan_mid")
+        return []
+    return [("plan_coarse", coarse_config(cfg)), *([("plan_mid", mid_config(cfg))] if cfg.plan.mid_factor > 1 else [])]
 
 
 def chain_planner(cfg: Config, libs: dict[str, Path | str | None]) -> DayPlanner:
-    """The planner of ``cfg`` with the coarser planners that start it (``plan.start = "coarse"``: the coarse
-    grid, then with ``plan.mid_factor`` > 1 the intermediate grid), each from its library in ``libs`` (a
-    kind missing or None: built in-process)."""
+    """The planner of ``cfg`` started by its ``coarse_levels``, each grid's planner starting the next finer
+    one, each from its library in ``libs`` (a kind missing or None: built in-process)."""
     lib = {k: None if v is None else str(v) for k, v in libs.items()}
     coarse = None
-    if cfg.plan.start == "coarse":
-        coarse = DayPlanner(coarse_config(cfg), library=lib.get("plan_coarse"))
-        if cfg.plan.mid_factor > 1:
-            coarse = DayPlanner(mid_config(cfg), library=lib.get("plan_mid"), coarse=coarse)
+    for kind, level in coarse_levels(cfg):
+        coarse = DayPlanner(level, library=lib.get(kind), coarse=coarse)
     return DayPlanner(cfg, library=lib.get("plan"), coarse=coarse)
 
 

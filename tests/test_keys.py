@@ -161,7 +161,7 @@ def test_the_coarser_planners_share_compiled_nlps():
     compiled coarse library serves both; the kinds compiled follow plan.start and plan.mid_factor; the
     compiled NLPs ignore the starting-point settings but not the grid."""
     from ghcli.ocp import coarse_config, mid_config, nlp_config
-    from ghcli.simulate import coarse_kinds
+    from ghcli.simulate import coarse_levels
 
     cfg = Config()
     mid = mid_config(cfg)
@@ -172,5 +172,6 @@ def test_the_coarser_planners_share_compiled_nlps():
     assert compiled.key(nlp_config(mid), cc, "plan_mid") != compiled.key(nlp_config(cfg), cc, "plan_mid")
     one = apply_overrides(cfg, {"plan": {"mid_factor": 1}})
     assert compiled.key(nlp_config(one), cc) == compiled.key(nlp_config(cfg), cc)
-    assert coarse_kinds(cfg) == ("plan_coarse", "plan_mid") and coarse_kinds(one) == ("plan_coarse",)
-    assert coarse_kinds(apply_overrides(cfg, {"plan": {"start": "cold"}})) == ()
+    kinds = lambda c: [k for k, _ in coarse_levels(c)]  # noqa: E731
+    assert kinds(cfg) == ["plan_coarse", "plan_mid"] and kinds(one) == ["plan_coarse"]
+    assert kinds(apply_overrides(cfg, {"plan": {"start": "cold"}})) == []
