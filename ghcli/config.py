@@ -151,6 +151,10 @@ class PlanConfig:
                             "with model.gamma; its offset keeps the plan just inside the band) or slack (exact epigraph "
                             "slacks, the gamma -> 0 limit: measured no faster, and the plan rides the band's edge, so "
                             "every tracking error counts as a violation)", "A")
+    ordering: str = par("qamd", "-", "MUMPS fill-reducing pivot order of IPOPT's linear solves (ICNTL(7)): qamd, amd, "
+                        "amf, pord or auto (MUMPS's own choice, the order before this field). Speed only, the optimum is "
+                        "the same: on the 30 slowest Greensboro days qamd took 24 % less time than auto (README)",
+                        "A", legacy="auto")
     du_weight: float = par(0.5, "EUR per (unit step of u)^2", "input-move regularisation of the plan (not in the paper)", "A", **NONNEG)
     start: str = par("coarse", "-", "IPOPT's starting point: cold (states x0 tiled, inputs 0.05; the start before this field) or coarse (the same day "
                      "solved first on n_steps / coarse_factor steps, its primal-dual solution refined onto the full "
@@ -291,7 +295,7 @@ class Config:
         return data
 
 
-_CHOICES = {("weather", "error_model"): {"correlated", "independent"}, ("model", "heater"): {"heat_pump", "gas"}, ("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("plan", "soft_penalty"): {"slack", "smooth"}, ("plan", "start"): {"cold", "coarse"}, ("replan", "forecast"): {"persist", "none"}, ("train", "activation"): {"relu", "tanh", "gelu"}, ("train", "schedule"): {"onecycle", "plateau"},
+_CHOICES = {("weather", "error_model"): {"correlated", "independent"}, ("model", "heater"): {"heat_pump", "gas"}, ("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("plan", "soft_penalty"): {"slack", "smooth"}, ("plan", "start"): {"cold", "coarse"}, ("plan", "ordering"): {"auto", "amd", "amf", "pord", "qamd"}, ("replan", "forecast"): {"persist", "none"}, ("train", "activation"): {"relu", "tanh", "gelu"}, ("train", "schedule"): {"onecycle", "plateau"},
             ("train", "loss"): {"applied", "mse"}}
 
 

@@ -41,6 +41,11 @@ TAIL_SLACK = 1e3  # hard-bound slack fixed on the inactive tail of a re-plan [ba
 # it is reused (35 k faults): one solve 4-15 % faster, the 8-month generation 545 s against 592 s.  Too small a workspace is not an error:
 # IPOPT's MUMPS interface enlarges it and factorises again.
 MUMPS_MEM_PERCENT = 100
+# plan.ordering -> MUMPS ICNTL(7), IPOPT's mumps_pivot_order (1, a user-supplied order, has no use here; METIS and
+# SCOTCH are left out: this MUMPS build ran them no faster than auto). MUMPS's automatic choice for the planner's
+# KKT matrix (auto) and AMF took the same time; the approximate-minimum-degree orders (amd, qamd) cut the
+# factorisation and, through its pivots, often the iteration count (README).
+MUMPS_ORDERING = {"amd": 0, "amf": 2, "pord": 4, "qamd": 6, "auto": 7}
 # Barrier parameter when starting from the refined coarse solution (plan.start = "coarse"); on 10 sampled days
 # 1e-6 ended 5 at the acceptable level, 1e-4 six, 1e-5 none, at equal iteration counts (README).
 COARSE_MU_INIT = 1e-5
@@ -180,7 +185,8 @@ class DayPlanner:
         n_hard = 2 * 3 * (N + 1) + 2 * self._n_soft
         ipopt = {"print_level": 0, "max_iter": pc.max_iter, "tol": pc.tol, "sb": "yes", "linear_solver": "mumps",
                  "acceptable_tol": pc.acceptable_tol, "acceptable_iter": pc.acceptable_iter,
-                 "mu_init": pc.mu_init, "max_soc": pc.max_soc, "mumps_mem_percent": MUMPS_MEM_PERCENT}
+                 "mu_init": pc.mu_init, "max_soc": pc.max_soc, "mumps_mem_percent": MUMPS_MEM_PERCENT,
+                 "mumps_pivot_order": MUMPS_ORDERING[pc.ordering]}
         pvec = ca.vertcat(x0, ca.vec(D), prices, gam, *([ca.vec(act)] if shrinking else []))
         self._nlp_mx = {"x": w, "p": pvec, "f": J / 100.0, "g": ca.vertcat(*g, *hard)}
         self._opts = {"print_time": False, "ipopt": ipopt}

@@ -78,6 +78,7 @@ BAD_TOML = [
     ("[plan]\ncoarse_factor = 5\n", "plan.coarse_factor (5) must divide plan.n_steps (288)"),
     ("[plan]\nmid_factor = 4\n", "plan.mid_factor (4) must be 1 or divide plan.coarse_factor (6)"),
     ("[plan]\nmid_factor = 6\n", "plan.mid_factor (6) must be 1 or divide plan.coarse_factor (6)"),
+    ("[plan]\nordering = \"metis\"\n", "plan.ordering must be one of"),
     ("[plan]\nx0 = [40, 600, 75, 1]\n", "plan.x0 [40.0, 600.0, 75.0, 1.0] must lie inside the hard box"),
     ("[train]\nbatch_size = 0\n", "train.batch_size must lie in [1"),
     ("[train]\nmax_epochs = 0\n", "train.max_epochs must lie in [1"),

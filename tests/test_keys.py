@@ -75,7 +75,8 @@ def leaf_fields(cfg: Config) -> list[str]:
 CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activation": "tanh", "train.loss": "mse", "train.schedule": "plateau",
            "dataset.start": "03-02", "weather.error_model": "independent",
            "model.heater": "gas", "plan.soft_penalty": "slack", "replan.forecast": "none", "replan.every_s": 3600.0,
-           "evaluate.min_input": 0.05, "plan.start": "cold", "plan.n_steps": 282, "plan.coarse_factor": 4}
+           "evaluate.min_input": 0.05, "plan.start": "cold", "plan.n_steps": 282, "plan.coarse_factor": 4,
+           "plan.ordering": "amd"}
 
 
 def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:
@@ -143,17 +144,19 @@ def test_declarations_name_real_fields():
 
 def test_a_field_at_its_legacy_value_stays_out_of_keys():
     """Fields added after artifacts were keyed (``par(legacy=...)``) enter a key only away from the value
-    that reproduces the code before them (plan.start = "cold", plan.mid_factor = 1, plan.acceptable_iter = 3),
+    that reproduces the code before them (plan.start = "cold", plan.mid_factor = 1, plan.acceptable_iter = 3,
+    plan.ordering = "auto"),
     whatever the default is now, so artifacts made before the field keep their keys; any other value enters."""
     cfg = Config()
     assert cfg.plan.start == "coarse" and cfg.key_dict()["plan"]["start"] == "coarse"
     assert cfg.key_dict()["plan"]["mid_factor"] == 2 and cfg.key_dict()["plan"]["acceptable_iter"] == 15
     assert "coarse_factor" not in cfg.key_dict()["plan"] and "coarse_factor" in cfg.to_dict()["plan"]
-    cold = apply_overrides(cfg, {"plan": {"start": "cold", "mid_factor": 1, "acceptable_iter": 3}})
-    assert not {"start", "coarse_factor", "mid_factor", "acceptable_iter"} & set(cold.key_dict()["plan"])
+    cold = apply_overrides(cfg, {"plan": {"start": "cold", "mid_factor": 1, "acceptable_iter": 3, "ordering": "auto"}})
+    assert not {"start", "coarse_factor", "mid_factor", "acceptable_iter", "ordering"} & set(cold.key_dict()["plan"])
     assert all_keys(cold)["plan"] != all_keys(cfg)["plan"]
     assert all_keys(apply_overrides(cfg, {"plan": {"coarse_factor": 4}}))["plan"] != all_keys(cfg)["plan"]
     assert all_keys(apply_overrides(cfg, {"plan": {"mid_factor": 1}}))["plan"] != all_keys(cfg)["plan"]
+    assert all_keys(apply_overrides(cfg, {"plan": {"ordering": "amd"}}))["plan"] != all_keys(cfg)["plan"]
 
 
 def test_the_coarser_planners_share_compiled_nlps():

@@ -154,6 +154,29 @@ def test_mumps_workspace_margin_is_memory_only():
     assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u) and a.objective == b.objective
 
 
+def test_mumps_ordering_changes_the_speed_not_the_plan(solve_cold):
+    """plan.ordering (MUMPS's pivot order, default qamd) reaches IPOPT; MUMPS's own choice (auto, the order
+    before the field) reaches the same optimum from the same start (its pivots, and so its path, may differ)."""
+    import casadi as ca
+
+    from ghcli.ocp import MUMPS_ORDERING
+
+    p = planner(COLD)
+    assert p._opts["ipopt"]["mumps_pivot_order"] == MUMPS_ORDERING[CFG.plan.ordering] != MUMPS_ORDERING["auto"]
+    d = _forecast(T_out=12.0, Q_peak=500.0, H_out=8.0)
+    a = solve_cold(d)
+    opts = {**p._opts, "ipopt": {**p._opts["ipopt"], "mumps_pivot_order": MUMPS_ORDERING["auto"]}}
+    ours = p.solver
+    p.solver = ca.nlpsol("plan", "ipopt", p._nlp_sx, opts)
+    try:
+        b = p.solve(np.asarray(CFG.plan.x0, float), d)
+    finally:
+        p.solver = ours
+    assert a.status == b.status == "Solve_Succeeded"
+    assert b.objective == pytest.approx(a.objective, rel=1e-6)
+    assert np.abs(b.u - a.u).max() < 1e-3
+
+
 def test_compiled_planner_is_stored_once_and_agrees_with_the_in_process_one(solve_cold, tmp_path):
     """The NLP compiled to C with the system compiler gives the in-process (SX) plan; the library is an
     artifact of the store, so a second planner (a new process) loads it instead of compiling."""
