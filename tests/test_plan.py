@@ -132,24 +132,30 @@ def test_score_matches_planner_objective(solve, mode):
     assert s["L_penalty"] <= np.sum(cost_parts(sol.x[1:], sol.u, CFG.plan.dt, CFG, gamma=CFG.model.gamma)["L_penalty"])
 
 
+def _solved_with(p, d: np.ndarray, **ipopt):
+    """The plan of forecast ``d`` by the in-process cold-start planner ``p`` with IPOPT options ``ipopt``
+    changed, ``p`` left as it was."""
+    import casadi as ca
+
+    assert p.coarse is None  # a cold start solves with p.solver (a coarse start with coarse_start_solver)
+    ours = p.solver
+    p.solver = ca.nlpsol("plan", "ipopt", p._nlp_sx, {**p._opts, "ipopt": {**p._opts["ipopt"], **ipopt}})
+    try:
+        return p.solve(np.asarray(CFG.plan.x0, float), d)
+    finally:
+        p.solver = ours
+
+
 def test_mumps_workspace_margin_is_memory_only():
     """The planner's MUMPS workspace margin (ocp.MUMPS_MEM_PERCENT, chosen against fresh memory at every
     factorisation) changes no number: IPOPT's default margin gives the same plan, iterate for iterate."""
-    import casadi as ca
-
     from ghcli.ocp import MUMPS_MEM_PERCENT
 
-    p = planner(CFG)
+    p = planner(COLD)
     assert p._opts["ipopt"]["mumps_mem_percent"] == MUMPS_MEM_PERCENT < 1000  # two different settings compared
-    x0, d = np.asarray(CFG.plan.x0, float), _forecast(T_out=12.0, Q_peak=500.0, H_out=8.0)
-    a = p.solve(x0, d)
-    opts = {**p._opts, "ipopt": {**p._opts["ipopt"], "mumps_mem_percent": 1000}}
-    ours = p.solver
-    p.solver = ca.nlpsol("plan", "ipopt", p._nlp_sx, opts)
-    try:
-        b = p.solve(x0, d)
-    finally:
-        p.solver = ours
+    d = _forecast(T_out=12.0, Q_peak=500.0, H_out=8.0)
+    a = p.solve(np.asarray(CFG.plan.x0, float), d)
+    b = _solved_with(p, d, mumps_mem_percent=1000)
     assert a.success and b.success and a.iterations == b.iterations > 10
     assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u) and a.objective == b.objective
 
@@ -157,21 +163,13 @@ def test_mumps_workspace_margin_is_memory_only():
 def test_mumps_ordering_changes_the_speed_not_the_plan(solve_cold):
     """plan.ordering (MUMPS's pivot order, default qamd) reaches IPOPT; MUMPS's own choice (auto, the order
     before the field) reaches the same optimum from the same start (its pivots, and so its path, may differ)."""
-    import casadi as ca
-
     from ghcli.ocp import MUMPS_ORDERING
 
     p = planner(COLD)
     assert p._opts["ipopt"]["mumps_pivot_order"] == MUMPS_ORDERING[CFG.plan.ordering] != MUMPS_ORDERING["auto"]
     d = _forecast(T_out=12.0, Q_peak=500.0, H_out=8.0)
     a = solve_cold(d)
-    opts = {**p._opts, "ipopt": {**p._opts["ipopt"], "mumps_pivot_order": MUMPS_ORDERING["auto"]}}
-    ours = p.solver
-    p.solver = ca.nlpsol("plan", "ipopt", p._nlp_sx, opts)
-    try:
-        b = p.solve(np.asarray(CFG.plan.x0, float), d)
-    finally:
-        p.solver = ours
+    b = _solved_with(p, d, mumps_pivot_order=MUMPS_ORDERING["auto"])
     assert a.status == b.status == "Solve_Succeeded"
     assert b.objective == pytest.approx(a.objective, rel=1e-6)
     assert np.abs(b.u - a.u).max() < 1e-3
