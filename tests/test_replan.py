@@ -47,7 +47,10 @@ def test_replan_from_the_plans_own_state_returns_its_tail(setup):
         rest = R.solve_rest(sol.x[j], d[j:], warm=R.shifted(R.last, j))
         assert rest.success and rest.x.shape == (289 - j, 4) and rest.u.shape == (288 - j, 4)
         err = np.max(np.abs(rest.x - sol.x[j:]), axis=0)
-        assert np.all(err[:3] < [0.05, 2.0, 0.2]), err
+        # CO2 is the flat direction (dosing against venting at near-equal cost): converged to tol 1e-6, the
+        # re-plan lies 1.1 ppm from the tail with MUMPS's automatic order and 2.9 ppm with QAMD (plan.ordering)
+        assert np.all(err[:3] < [0.05, 5.0, 0.2]), err
+        assert np.abs(rest.u - sol.u[j:]).max() < 0.01
 
 
 def test_solve_rest_needs_the_shrinking_planner(setup, shared_store):
