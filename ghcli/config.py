@@ -152,8 +152,9 @@ class PlanConfig:
                             "slacks, the gamma -> 0 limit: measured no faster, and the plan rides the band's edge, so "
                             "every tracking error counts as a violation)", "A")
     ordering: str = par("qamd", "-", "MUMPS fill-reducing pivot order of IPOPT's linear solves (ICNTL(7)): qamd, amd, "
-                        "amf, pord or auto (MUMPS's own choice, the order before this field). Speed only, the optimum is "
-                        "the same: on the 30 slowest Greensboro days qamd took 24 % less time than auto (README)",
+                        "amf, pord or auto (MUMPS's own choice, the order before this field). It moves the pivots, not the "
+                        "problem: on the 30 slowest Greensboro days qamd took 24 % less time than auto, 26 of them at "
+                        "auto's objective within 1e-4 relative, 4 at a near-equal local optimum (README)",
                         "A", legacy="auto")
     du_weight: float = par(0.5, "EUR per (unit step of u)^2", "input-move regularisation of the plan (not in the paper)", "A", **NONNEG)
     start: str = par("coarse", "-", "IPOPT's starting point: cold (states x0 tiled, inputs 0.05; the start before this field) or coarse (the same day "

@@ -42,7 +42,7 @@ TAIL_SLACK = 1e3  # hard-bound slack fixed on the inactive tail of a re-plan [ba
 # IPOPT's MUMPS interface enlarges it and factorises again.
 MUMPS_MEM_PERCENT = 100
 # plan.ordering -> MUMPS ICNTL(7), IPOPT's mumps_pivot_order (1, a user-supplied order, has no use here; METIS and
-# SCOTCH are left out: this MUMPS build ran them no faster than auto). MUMPS's automatic choice for the planner's
+# SCOTCH are left out: on the 30 slowest Greensboro days METIS took auto's time, SCOTCH 6 % less, QAMD 24 % less). MUMPS's automatic choice for the planner's
 # KKT matrix (auto) and AMF took the same time; the approximate-minimum-degree orders (amd, qamd) cut the
 # factorisation and, through its pivots, often the iteration count (README).
 MUMPS_ORDERING = {"amd": 0, "amf": 2, "pord": 4, "qamd": 6, "auto": 7}
