@@ -41,10 +41,10 @@ TAIL_SLACK = 1e3  # hard-bound slack fixed on the inactive tail of a re-plan [ba
 # it is reused (35 k faults): one solve 4-15 % faster, the 8-month generation 545 s against 592 s.  Too small a workspace is not an error:
 # IPOPT's MUMPS interface enlarges it and factorises again.
 MUMPS_MEM_PERCENT = 100
-# plan.ordering -> MUMPS ICNTL(7), IPOPT's mumps_pivot_order (1, a user-supplied order, has no use here; METIS and
-# SCOTCH are left out: on the 30 slowest Greensboro days METIS took auto's time, SCOTCH 6 % less, QAMD 24 % less). MUMPS's automatic choice for the planner's
-# KKT matrix (auto) and AMF took the same time; the approximate-minimum-degree orders (amd, qamd) cut the
-# factorisation and, through its pivots, often the iteration count (README).
+# plan.ordering -> MUMPS ICNTL(7), IPOPT's mumps_pivot_order. On the 30 slowest Greensboro days MUMPS's automatic
+# choice (auto) took AMF's time with AMF's iterates; the approximate-minimum-degree orders (amd, qamd) took 24 % less,
+# cheaper factorisations and often fewer iterations (README). Left out: 1 (a user-supplied order, none here),
+# METIS (auto's time) and SCOTCH (6 % less).
 MUMPS_ORDERING = {"amd": 0, "amf": 2, "pord": 4, "qamd": 6, "auto": 7}
 # Barrier parameter when starting from the refined coarse solution (plan.start = "coarse"); on 10 sampled days
 # 1e-6 ended 5 at the acceptable level, 1e-4 six, 1e-5 none, at equal iteration counts (README).
