@@ -146,7 +146,8 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
 def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float], seeds: int, safety: bool,
              weights: PolicyWeights, train_art: Any, key: str, policy_override: Any, jobs: int = 1) -> Any:
     from joblib import Parallel, delayed, parallel_config
-    from rich.progress import Progress
+
+    from ghcli.progress import stage_progress
 
     cfg = generate_stage.worker_config(ctx.config)
     compile_solvers(cfg, ctx.store, ("nmpc", "replan") if cfg.replan.every_s > 0 else ("nmpc",),
@@ -162,9 +163,9 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
     root = str(ctx.store.root.resolve())
     tasks = [(d, plans[d].x, plans[d].u) for d in dates]
     out: dict[dt.date, tuple[list[dict], list[pd.DataFrame]]] = {}
-    with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog, interruptible() as guard:
+    with stage_progress(ctx.console, "evaluate", disable=ctx.quiet) as prog, interruptible() as guard:
         task = prog.add_task(f"closed loops ({len(dates)} days x {len(levels)} levels x {seeds} draws)",
-                             total=len(dates))
+                             total=len(dates), unit="days")
         if jobs <= 1 or len(dates) == 1 or policy_override is not None:
             for d, px, pu in tasks:
                 out[d] = eval_date(cfg, root, d, px, pu, levels, seeds, safety, weights, ext, policy_override,

@@ -151,14 +151,9 @@ def plan_days(ctx: RunContext) -> tuple[WeatherRecord, list[dt.date]]:
 def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | None = None) -> StageResult:
     """Label ``dataset.months`` of days from ``dataset.start`` with ``jobs`` worker processes."""
     from joblib import Parallel, delayed, parallel_config
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from ghcli.progress import stage_progress
 
     check_args(jobs, backend, address)
     cfg = ctx.config
@@ -186,9 +181,9 @@ def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | No
             except Exception as exc:  # connection errors come in many types
                 raise GhcliError(f"--address {address}: cannot reach the Dask scheduler ({exc})") from None
         try:
-            with Progress(*columns, console=ctx.console, disable=ctx.quiet) as prog, \
+            with stage_progress(ctx.console, "generate", *columns, transient=False, disable=ctx.quiet) as prog, \
                     parallel_config(backend=backend, n_jobs=jobs if backend == "loky" else -1):
-                task = prog.add_task("days", total=len(missing), steps=0)
+                task = prog.add_task("labelling", total=len(missing), unit="days", steps=0)
                 par = Parallel(return_as="generator_unordered")
                 for out in par(delayed(label_day)(cfg, str(ctx.store.root.resolve()), d.isoformat(), k)
                                for d, k in missing):

@@ -15,8 +15,8 @@ from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
 from ghcli.errors import GhcliError
 from ghcli.interrupt import interruptible
-from ghcli.simulate import controller, replanner, simulate_day
 from ghcli.keys import stage_key
+from ghcli.simulate import controller, replanner, simulate_day
 from ghcli.weather import resolve_day
 from stages import STAGE_VERSIONS
 from stages import plan as plan_stage
@@ -73,10 +73,10 @@ def run(ctx: RunContext, date: dt.date, level: float, plot: Path | None = None) 
     art = ctx.store.get(STAGE, k)
     cached = art is not None
     if art is None:
-        from rich.progress import Progress
+        from ghcli.progress import stage_progress
 
-        with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog, interruptible() as guard:
-            task = prog.add_task(f"NMPC {date}", total=n)
+        with stage_progress(ctx.console, "nmpc", disable=ctx.quiet) as prog, interruptible() as guard:
+            task = prog.add_task(f"NMPC {date}", total=n, unit="steps")
             ctx.log(f"closed loop of {date}: {n} NMPC steps of {cfg.nmpc.dt:g} s")
 
             def on_step(_k: int) -> None:

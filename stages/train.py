@@ -22,9 +22,9 @@ from ghcli.closed_loop import W_NAMES
 from ghcli.config import Config, TrainConfig
 from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
+from ghcli.keys import stage_key
 from ghcli.model import INPUT_NAMES
 from ghcli.policy import PolicyNet, PolicyWeights, param_count
-from ghcli.keys import stage_key
 from ghcli.store import Artifact
 from stages import STAGE_VERSIONS
 from stages import generate as generate_stage
@@ -194,7 +194,7 @@ def get(ctx: RunContext, dataset_key: str, search: int = 0) -> tuple[Artifact, b
 
 
 def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
-    from rich.progress import Progress
+    from ghcli.progress import stage_progress
 
     cfg: Config = ctx.config
     tc = cfg.train
@@ -212,11 +212,12 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
     results = []
     best = None
     dagger_rows = 0
-    with Progress(console=ctx.console, transient=True, disable=ctx.quiet) as prog:
+    with stage_progress(ctx.console, "train", disable=ctx.quiet) as prog:
         for i, (hidden, act) in enumerate(candidates):
-            task = prog.add_task(f"training {i + 1}/{len(candidates)} {list(hidden)} {act}", total=tc.max_epochs)
+            name = f"fit {i + 1}/{len(candidates)} {list(hidden)} {act}"
+            task = prog.add_task(name, total=tc.max_epochs, unit="epochs")
             net, hist = fit(*xy["train"], *xy["val"], tc, cfg.seed, hidden, act,
-                            lambda e, v, t=task: prog.update(t, completed=e, description=f"epoch {e} val {v:.2e}"))
+                            lambda e, v, t=task, n=name: prog.update(t, completed=e, description=f"{n}, val {v:.2e}"))
             prog.update(task, completed=tc.max_epochs)
             val = best_val_mse(hist)
             results.append({"hidden": str(list(hidden)), "activation": act, "params": param_count(hidden),
@@ -236,12 +237,13 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
             x_tr = np.vstack([xy["train"][0], extra[list(W_NAMES)].to_numpy()])
             y_tr = np.vstack([xy["train"][1], extra[list(INPUT_NAMES)].to_numpy()])
             xy["train"] = (x_tr, y_tr)
-            task = prog.add_task(f"retraining after DAgger round {r + 1}", total=tc.refit_epochs or tc.max_epochs)
+            name = f"refit after DAgger round {r + 1}"
+            task = prog.add_task(name, total=tc.refit_epochs or tc.max_epochs, unit="epochs")
             tc_r, init = tc, None
             if tc.refit_epochs > 0:  # continue from the network that drove, on a shorter, gentler cycle
                 tc_r, init = dataclasses.replace(tc, max_epochs=tc.refit_epochs, lr=tc.refit_lr), net
             net, hist = fit(*xy["train"], *xy["val"], tc_r, cfg.seed, best_arch[0], best_arch[1],
-                            lambda e, v, t=task: prog.update(t, completed=e, description=f"epoch {e} val {v:.2e}"),
+                            lambda e, v, t=task, n=name: prog.update(t, completed=e, description=f"{n}, val {v:.2e}"),
                             init=init)
             val = best_val_mse(hist)
             phase_s["refit_s"] += time.perf_counter() - t2
@@ -308,7 +310,7 @@ def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: in
 
     cfg = dataset_weather(ctx, dataset_key)
     compile_solvers(cfg, ctx.store, ("plan", "nmpc"), ctx.store.notice)  # once here, loaded by the workers
-    task = prog.add_task(f"DAgger round {round_ + 1}: network drives, NMPC labels", total=len(days))
+    task = prog.add_task(f"DAgger round {round_ + 1}: network drives, NMPC labels", total=len(days), unit="days")
     frames = []
     par = Parallel(n_jobs=min(len(days), os.cpu_count() or 1), return_as="generator")
     for df in par(delayed(relabel_day)(cfg, str(ctx.store.root.resolve()), d, weights, round_)
