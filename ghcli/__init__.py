@@ -1,0 +1,8 @@
+"""ghcli: two-level optimal greenhouse climate control (economic day plan, tracking NMPC, imitating network)."""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("ghcli")
+except PackageNotFoundError:  # a source tree that was never installed
+    __version__ = "0+unknown"

@@ -103,3 +103,20 @@ def bench_policy(cfg: Config, calls: int = 20000) -> dict[str, dict[str, float]]
         out[name] = {"us_median": float(np.median(ts) / 1e3), "us_mean": float(ts.mean() / 1e3),
                      "us_p95": float(np.percentile(ts, 95) / 1e3)}
     return out
+
+
+def machine() -> dict[str, Any]:
+    """The CPU model and the number of cores a timing was taken on (every timing names its machine)."""
+    import os
+    import platform
+
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count() or 1}

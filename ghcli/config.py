@@ -18,12 +18,12 @@ from typing import Any
 
 from ghcli.errors import GhcliError
 
-
 _NO_LEGACY = object()
 
 
 def par(value: Any, unit: str, source: str = "", conf: str = "", *, lo: float | None = None, hi: float | None = None,
-        lo_open: bool = False, hi_open: bool = False, legacy: Any = _NO_LEGACY) -> Any:
+        lo_open: bool = False, hi_open: bool = False, legacy: Any = _NO_LEGACY,
+        choices: tuple[str, ...] | None = None) -> Any:
     """A dataclass field with unit, source and confidence metadata and its admissible range.
 
     ``lo``/``hi`` bound every number of the field (each entry of a tuple); ``lo_open`` and
@@ -32,9 +32,11 @@ def par(value: Any, unit: str, source: str = "", conf: str = "", *, lo: float | 
     ``legacy`` marks a field added after artifacts were keyed: at that value (the behaviour the
     code had before the field existed, whatever the default is now) it stays out of cache keys
     (``Config.key_dict``), so existing artifacts keep their keys; any other value enters them.
+    ``choices`` lists the allowed values of a string field.
     """
     return field(default=value, metadata={"unit": unit, "source": source, "conf": conf, "lo": lo, "hi": hi,
-                                          "lo_open": lo_open, "hi_open": hi_open, "legacy": legacy})
+                                          "lo_open": lo_open, "hi_open": hi_open, "legacy": legacy,
+                                          "choices": choices})
 
 
 POS = {"lo": 0.0, "lo_open": True}  # > 0
@@ -46,14 +48,12 @@ FRAC = {"lo": 0.0, "hi": 1.0}  # [0, 1]
 class GreenhouseParams:
     """Greenhouse climate and tomato crop parameters (per m² of floor unless noted)."""
 
-    k_A_gh: float = par(1000.0, "m2", "floor area; chosen so € figures are of the paper's order (model.md 2.6 scale note)", "A", **POS, hi=1e7)
+    k_A_gh: float = par(1000.0, "m2", "floor area: a research compartment, EUR of the paper's order (docs/model.md, Scale)", "A", **POS, hi=1e7)
     h_gh: float = par(4.2, "m", "mean height k_V,gh/k_A,gh, Vanthoor 2011 hGh", "R", **POS, hi=50.0)
     k_A: float = par(1.29, "-", "cover/floor area, Vanthoor aCov/aFlr", "R", lo=1.0, hi=5.0)
     k_A_s_frac: float = par(1.0, "-", "cultivated area k_A,s as a fraction of k_A,gh", "A", lo=0.0, lo_open=True, hi=1.0)
-    k_C_gh: float = par(7.4e4, "J m-2 K-1", "effective heat capacity coupled to the air within the hour: Vanthoor 2011 "
-                        "capacities of air 4560 + top air 480 + canopy 1200*LAI 3600 + cover 7918 + heating pipes 16498 + "
-                        "2 cm floor layer 40480 (model.md 2.2 cross-check); the paper's model reference (van Henten c_cap_q "
-                        "3.0e4) leaves out the floor and let the air warm 2.8 K in 10 min at full heat", "R", lo=1e3, hi=1e7)
+    k_C_gh: float = par(7.4e4, "J m-2 K-1", "effective heat capacity: sum of Vanthoor 2011 capacities of air, canopy, cover, pipes and "
+                        "2 cm of floor (docs/model.md, Heat capacity)", "R", lo=1e3, hi=1e7)
     k_tot: float = par(0.7, "-", "cover transmittance, Vanthoor 0.85*(1-0.1) less frame/dirt", "A", lo=0.0, lo_open=True, hi=1.0)
     k_c_air: float = par(1000.0, "J kg-1 K-1", "Vanthoor cPAir", "E", **POS)
     k_rho_air: float = par(1.2, "kg m-3", "Vanthoor rhoAir0", "E", **POS)
@@ -63,14 +63,12 @@ class GreenhouseParams:
     k_LAI: float = par(3.0, "m2 m-2", "Vanthoor laiMax", "R", **POS, hi=10.0)
     r_b: float = par(275.0, "s m-1", "leaf boundary layer resistance, Vanthoor rB", "R", **POS, hi=1e4)
     k_L: float = par(2450.0, "J g-1", "latent heat of vaporisation, Vanthoor L", "E", **POS)
-    P_h_max: float = par(250.0, "W m-2", "max heating power, sized for the hard bound (model.md 5)", "A", **NONNEG, hi=5000.0)
-    P_c_max: float = par(700.0, "W m-2", "cooler capacity: total heat (sensible + latent) removed at u_Qc = 1, sized as in "
-                         "model.md 5 for the hard bound now that the latent part counts: the closed greenhouse then holds "
-                         "30 degC at 33 degC and 850 W m-2 outside (total load ~630 W m-2; 500 gave 33.6 degC)", "A", **NONNEG, hi=5000.0)
+    P_h_max: float = par(250.0, "W m-2", "max heating power, sized for the hard bound (docs/model.md, Actuator sizing)", "A", **NONNEG, hi=5000.0)
+    P_c_max: float = par(700.0, "W m-2", "total (sensible + latent) heat removed at u_Qc = 1, sized for the 30 degC hard bound "
+                         "(docs/model.md, Cooler)", "A", **NONNEG, hi=5000.0)
     C_max_area: float = par(5.14e-3, "g m-2 s-1", "CO2 capacity C_max/k_A,gh, Vanthoor phiExtCo2/aFlr", "R", **NONNEG, hi=1.0)
-    heater: str = par("heat_pump", "-", "heating system: heat_pump (electric, COP_h, adds no vapour or CO2; the paper's "
-                      "semi-closed solar greenhouse) or gas (direct-fired air heater: adds k_eta vapour and k_eta_co2 CO2 "
-                      "per J, paid at p_gas / eta_gas)", "A")
+    heater: str = par("heat_pump", "-", "heat_pump (electric, no vapour or CO2) or gas (direct-fired: k_eta vapour, k_eta_co2 CO2; "
+                      "docs/model.md, Heating)", "A", choices=("heat_pump", "gas"))
     k_eta: float = par(4.43e-5, "g J-1", "vapour per J from a direct air heater (heater = gas only), Vanthoor etaHeatVap", "E", **NONNEG, hi=1e-3)
     k_eta_co2: float = par(5.7e-5, "g J-1", "CO2 per J from a direct air heater (heater = gas only), Vanthoor etaHeatCO2", "E", **NONNEG, hi=1e-3)
     eta_gas: float = par(0.95, "-", "heat delivered per J of gas (LHV) by a direct air heater (heater = gas only)", "A", **POS, hi=1.0)
@@ -78,12 +76,11 @@ class GreenhouseParams:
     k_A_pipe: float = par(2.7, "m2 m-2", "cooling exchanger area", "A", **NONNEG, hi=100.0)
     k_cool: float = par(9.4e-3, "m s-1", "vapour transfer to cooling surface (Lewis analogy)", "A", **NONNEG, hi=1.0)
     T_cool: float = par(12.0, "degC", "cooling-pipe temperature", "A", lo=-20.0, hi=40.0)
-    k_cvr: float = par(0.7, "-", "T - T_cvr = k_cvr (T - T_out), from the paper's bracket (model.md 2.4)", "A", lo=0.0, lo_open=True, hi=1.0)
-    k_B_CO2: float = par(7.5e-6, "kg (mg CO2)-1", "fresh biomass per CO2 assimilated: (30/44) CH2O x 0.72 growth "
-                         "conversion / 0.065 dry-matter content (model.md 3)", "A", **POS, hi=1e-3)
-    R_m25: float = par(0.132, "mg CO2 m-2 s-1", "maintenance respiration of stems, fruit and roots at 25 degC (leaves are "
-                       "in R_d): TOMSIM coefficients 0.015/0.01/0.01 g CH2O g-1 DM d-1 (Heuvelink 1996) on a standing "
-                       "crop of 250/350/50 g DM m-2, x 44/30; not in the paper", "R", **NONNEG, hi=10.0)
+    k_cvr: float = par(0.7, "-", "T - T_cvr = k_cvr (T - T_out), from the paper's bracket (docs/model.md, Cover temperature)", "A", lo=0.0, lo_open=True, hi=1.0)
+    k_B_CO2: float = par(7.5e-6, "kg (mg CO2)-1", "(30/44) CH2O per CO2 x 0.72 growth conversion / 0.065 dry-matter content "
+                         "(docs/model.md, Crop conversion)", "A", **POS, hi=1e-3)
+    R_m25: float = par(0.132, "mg CO2 m-2 s-1", "maintenance of stems, fruit, roots at 25 degC: TOMSIM (Heuvelink 1996) on a standing crop "
+                       "(docs/model.md, Crop respiration)", "R", **NONNEG, hi=10.0)
     Q10_m: float = par(2.0, "-", "temperature sensitivity of maintenance respiration (Heuvelink 1996, Vanthoor 2011)", "R", lo=1.0, hi=5.0)
     gamma: float = par(1e-4, "-", "smooth-max parameter (paper)", "E", **POS, hi=1.0)
 
@@ -123,8 +120,8 @@ class WeatherConfig:
     source: str = par("greensboro", "-", "bundled name (greensboro, bleiswijk) or a file path")
     co2_out_ppm: float = par(415.0, "ppm", "outdoor CO2 where the record has none", lo=150.0, hi=5000.0)
     max_gap_s: float = par(3600.0, "s", "longest NaN run or time gap filled by interpolation", **NONNEG, hi=86400.0)
-    error_model: str = par("correlated", "-", "forecast error: correlated (OU process, correlation time error_tau_s) "
-                           "or independent (white noise per control step, the simplest reading of the paper)", "A")
+    error_model: str = par("correlated", "-", "correlated (OU process, correlation time error_tau_s) or independent (white noise per "
+                           "control step)", "A", choices=("correlated", "independent"))
     error_tau_s: float = par(3600.0, "s", "correlation time of the forecast error (error_model = correlated)", **POS)
     error_T_floor: float = par(5.0, "K", "T_out error scale floor: level * max(|T_out|, floor)", **NONNEG, hi=50.0)
 
@@ -136,40 +133,29 @@ class PlanConfig:
     dt: float = par(300.0, "s", "Delta t_o", **POS, hi=86400.0)
     n_steps: int = par(288, "-", "N_o", lo=1, hi=2880)
     x0: tuple[float, ...] = par((20.0, 600.0, 75.0, 1.0), "[degC, ppm, %, kg m-2]", "documented default initial state")
-    discretisation: str = par("collocation", "-", "collocation (Radau, paper) or rk4 (explicit Euler at 300 s diverges, F7)")
+    discretisation: str = par("collocation", "-", "collocation (Radau, paper) or rk4 (explicit Euler at 300 s diverges, F7)",
+                             choices=("collocation", "rk4"))
     collocation_degree: int = par(4, "-", "collocation degree (paper: 4)", lo=1, hi=9)
     n_substeps: int = par(3, "-", "RK4 sub-steps per interval when discretisation = rk4", lo=1, hi=100)
     max_iter: int = par(1000, "-", "IPOPT iterations", lo=1, hi=100000)
-    mu_init: float = par(1e-3, "-", "IPOPT initial barrier parameter; with max_soc = 0: 519 iterations on 7 sampled days against 938 with IPOPT's defaults", "A", **POS, hi=1e3)
-    max_soc: int = par(0, "-", "IPOPT second-order-correction trials (IPOPT's 4 cycled near the smoothed soft-bound kinks)", "A", lo=0, hi=100)
+    mu_init: float = par(1e-3, "-", "IPOPT initial barrier parameter (docs/experiments.md, planner)", "A", **POS, hi=1e3)
+    max_soc: int = par(0, "-", "IPOPT second-order-correction trials (docs/experiments.md, planner)", "A", lo=0, hi=100)
     tol: float = par(1e-6, "-", "IPOPT tolerance", **POS, hi=1.0)
     acceptable_tol: float = par(1e-4, "-", "IPOPT acceptable tolerance (acceptable_iter consecutive iterations)", **POS, hi=1.0)
-    acceptable_iter: int = par(15, "-", "IPOPT iterations in a row at the acceptable tolerance before it stops there "
-                               "(IPOPT's default; 3 before this field stopped 27 of 365 Greensboro days one to a few "
-                               "iterations short of tol, README)", "A", lo=0, hi=100000, legacy=3)
-    soft_penalty: str = par("smooth", "-", "soft-band penalty in the planner: smooth (the paper's eq. 8, smoothed max "
-                            "with model.gamma; its offset keeps the plan just inside the band) or slack (exact epigraph "
-                            "slacks, the gamma -> 0 limit: measured no faster, and the plan rides the band's edge, so "
-                            "every tracking error counts as a violation)", "A")
-    ordering: str = par("qamd", "-", "MUMPS fill-reducing pivot order of IPOPT's linear solves (ICNTL(7)): qamd, amd, "
-                        "amf, pord or auto (MUMPS's own choice, the order before this field). It moves the pivots, not the "
-                        "problem: on the 30 slowest Greensboro days qamd took 24 % less time than auto, 26 of them at "
-                        "auto's objective within 1e-4 relative, 4 at a near-equal local optimum (README)",
-                        "A", legacy="auto")
+    acceptable_iter: int = par(15, "-", "IPOPT iterations in a row at the acceptable tolerance before it stops there (IPOPT's "
+                               "default; docs/experiments.md)", "A", lo=0, hi=100000, legacy=3)
+    soft_penalty: str = par("smooth", "-", "soft-band penalty in the planner: smooth (paper eq. 8) or slack (exact epigraph slacks; "
+                            "docs/model.md, Bounds and penalties)", "A", choices=("smooth", "slack"))
+    ordering: str = par("qamd", "-", "MUMPS fill-reducing pivot order of IPOPT's linear solves (ICNTL(7)); auto: MUMPS's own "
+                        "choice (docs/experiments.md, planner)", "A", legacy="auto",
+                        choices=("qamd", "amd", "amf", "pord", "auto"))
     du_weight: float = par(0.5, "EUR per (unit step of u)^2", "input-move regularisation of the plan (not in the paper)", "A", **NONNEG)
-    start: str = par("coarse", "-", "IPOPT's starting point: cold (states x0 tiled, inputs 0.05; the start before this field) or coarse (the same day "
-                     "solved first on n_steps / coarse_factor steps, its primal-dual solution refined onto the full "
-                     "grid; over both bundled records 2.3-2.4x faster per day, more days Solve_Succeeded, the year's "
-                     "objective 0.08 % lower; on 41 of 365 Greensboro days another local optimum up to 7.8 EUR "
-                     "worse, on 282 one better, README)",
-                     "A", legacy="cold")
+    start: str = par("coarse", "-", "cold (states x0 tiled, inputs 0.05) or coarse (the day solved on coarser grids first, "
+                     "refined primal-dual; docs/model.md, Planner start)", "A", legacy="cold", choices=("coarse", "cold"))
     coarse_factor: int = par(6, "-", "steps of the full grid per step of the coarse problem when start = coarse "
                              "(6: 48 steps of 30 min); must divide n_steps", lo=2, hi=288, legacy=6)
-    mid_factor: int = par(2, "-", "with start = coarse, an intermediate grid mid_factor times coarser than the full "
-                          "one (2: 144 steps of 10 min), started from the coarse grid's solution and starting the full "
-                          "grid (1: none, the coarse solution refined straight onto the full grid, the start before "
-                          "this field); must divide coarse_factor; over the Greensboro year p95 3.3 against 4.0 s per "
-                          "day, max 6.9 against 7.4 s (README)", "A", lo=1, hi=288, legacy=1)
+    mid_factor: int = par(2, "-", "with start = coarse, an intermediate grid this many times coarser than the full one (2: "
+                          "144 x 10 min; 1: none); must divide coarse_factor", "A", lo=1, hi=288, legacy=1)
 
 
 @dataclass(frozen=True)
@@ -181,7 +167,7 @@ class NmpcConfig:
     q: float = par(100.0, "-", "Q = q I on scaled states; P = Q", **NONNEG)
     r: float = par(1.0, "-", "R = r I", **POS)
     x_scale: tuple[float, ...] = par((8.0, 400.0, 30.0, 1.0), "[K, ppm, %, kg m-2]", "state scaling: soft-band widths; B weakly weighted", **POS)
-    solver: str = par("sqp", "-", "sqp (sqpmethod+qrqp) or ipopt")
+    solver: str = par("sqp", "-", "sqp (sqpmethod+qrqp) or ipopt", choices=("sqp", "ipopt"))
     max_iter: int = par(50, "-", "solver iterations", lo=1, hi=100000)
     c_hard: float = par(1e4, "-", "exact-penalty weight on scaled hard-bound slack", **NONNEG)
 
@@ -205,30 +191,26 @@ class TrainConfig:
     """Policy network and its training (paper Sec. IV)."""
 
     hidden: tuple[int, ...] = par((26, 26, 26, 26, 26), "-", "hidden widths: 5 x 26 = 3,358 params, 13.4 kB fp32", lo=1, hi=4096)
-    activation: str = par("relu", "-", "relu, tanh or gelu")
-    schedule: str = par("onecycle", "-", "learning-rate schedule: onecycle (warm-up to lr, cosine down to ~0 over "
-                        "max_epochs; the best epoch on validation is kept; 120 epochs: test MSE 1.18e-3 in 90 s on the "
-                        "8-month dataset against 1.22e-3 in 214 s with plateau) or plateau (lr cut by lr_factor after "
-                        "lr_patience epochs without improvement, early stop after patience)", "A")
+    activation: str = par("relu", "-", "hidden-layer activation", choices=("relu", "tanh", "gelu"))
+    schedule: str = par("onecycle", "-", "onecycle (warm-up to lr, cosine down over max_epochs) or plateau (lr cut by lr_factor, early "
+                        "stop; docs/experiments.md, training)", "A", choices=("onecycle", "plateau"))
     lr: float = par(5e-3, "-", "Adam learning rate (onecycle: its peak)", **POS, hi=1.0)
-    batch_size: int = par(512, "-", "batch size (2048 was faster per epoch but reached a worse validation MSE)", lo=1, hi=1 << 24)
+    batch_size: int = par(512, "-", "batch size (docs/experiments.md, training)", lo=1, hi=1 << 24)
     max_epochs: int = par(120, "-", "epochs (onecycle: the schedule's length; plateau: the limit)", lo=1, hi=100000)
     patience: int = par(40, "-", "early-stopping patience [epochs] (schedule = plateau)", lo=1)
     lr_patience: int = par(10, "-", "epochs without improvement before the learning rate is reduced (schedule = plateau)", lo=0)
     lr_factor: float = par(0.5, "-", "learning-rate reduction factor on a plateau (schedule = plateau)", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
     val_fraction: float = par(0.2, "-", "fraction of days held out (split by day)", lo=0.0, lo_open=True, hi=1.0, hi_open=True)
     max_bytes: int = par(14000, "B", "memory budget for the search (fp32)", lo=1)
-    loss: str = par("applied", "-", "applied: |error| ** loss_power of the clipped input u = clip(net, 0, 1), free beyond a bound the label sits on; mse: plain MSE", "A")
-    loss_power: float = par(1.5, "-", "exponent p of the applied loss |clip(net, 0, 1) - u_NMPC| ** p (loss = applied), "
-                            "also the validation criterion that picks the epoch; 2 = squared error (the paper's). 1.5 "
-                            "weighs the many small errors more (a heater or vent at 1 % where the NMPC's is off): "
-                            "chosen on the validation days, where it halved the closed-loop S gap to the NMPC at 1 % "
-                            "(first fits, seeds 0-2; benchmarks/imitation_variants.py), README", "A", lo=1.0, hi=4.0)
-    refit_epochs: int = par(60, "-", "epochs of the refit after a DAgger round, continuing from the network that drove "
-                            "(a one-cycle of this length at refit_lr); 0 = refit from scratch like the first fit", "A", lo=0, hi=100000)
+    loss: str = par("applied", "-", "applied: |clip(net, 0, 1) - u| ** loss_power, free beyond a bound the label sits on; mse: "
+                  "plain MSE", "A", choices=("applied", "mse"))
+    loss_power: float = par(1.5, "-", "exponent p of the applied loss |clip(net, 0, 1) - u_NMPC| ** p and of the epoch criterion; "
+                            "2 = squared error (docs/model.md, The network)", "A", lo=1.0, hi=4.0)
+    refit_epochs: int = par(60, "-", "epochs of the refit after a DAgger round, continuing from the network that drove; 0 = "
+                            "refit from scratch", "A", lo=0, hi=100000)
     refit_lr: float = par(2e-3, "-", "peak learning rate of the continued refit (refit_epochs > 0)", "A", **POS, hi=1.0)
     dagger_rounds: int = par(1, "-", "DAgger rounds: the network drives, the NMPC labels, retrain (0 = plain cloning)", lo=0, hi=20)
-    dagger_fraction: float = par(0.6, "-", "share of the training days (seeded, new each round) the network drives in a DAgger round; 1.0 took training past 10 min", "A", lo=0.0, lo_open=True, hi=1.0)
+    dagger_fraction: float = par(0.6, "-", "share of the training days (seeded, new each round) the network drives in a DAgger round", "A", lo=0.0, lo_open=True, hi=1.0)
 
 
 @dataclass(frozen=True)
@@ -238,26 +220,20 @@ class EvalConfig:
     days: int = par(10, "-", "number of held-out days", lo=1, hi=366)
     seeds: int = par(1, "-", "noise draws per day", lo=1, hi=1000)
     safety: bool = par(True, "-", "one-step model check before applying the network's u")
-    min_input: float = par(0.0, "-", "actuator minimum of the evaluation, for both controllers alike: a command "
-                           "below this fraction of full scale is applied as 0 (a heat pump's or chiller's minimum part "
-                           "load); 0 = the raw commands, the paper's setting. 0.05 raised S of both controllers "
-                           "on the validation days but quintupled the NMPC's soft-band minutes at 1 % "
-                           "(benchmarks/min_input.py, README)", "A", lo=0.0, hi=0.5)
+    min_input: float = par(0.0, "-", "actuator minimum for both controllers: a command below this fraction is applied as 0; "
+                           "0 = raw commands (docs/results.md)", "A", lo=0.0, hi=0.5)
 
 
 @dataclass(frozen=True)
 class ReplanConfig:
     """Re-planning in the closed loop (not in the paper; ``ghcli.replan``)."""
 
-    every_s: float = par(0.0, "s", "re-solve the rest of the day's economic OCP from the measured state this often "
-                         "(a multiple of plan.dt; 0 = off: the paper's single plan at midnight); evaluate then runs "
-                         "static and re-planned side by side", **NONNEG, hi=86400.0)
-    forecast: str = par("persist", "-", "forecast a re-plan uses: persist (the error measured now decays as the "
-                        "error model says) or none (the original forecast)")
-    min_error: float = par(0.05, "-", "re-plan at a due time only if the forecast error measured now, |d - f| / s "
-                           "(largest channel, the error model's scale), is at least this, so that a plan is kept "
-                           "where the forecast holds (at 1 % error: every re-plan skipped); 0 = always (at 1 % it "
-                           "gained 1.11 EUR/day from absorbing the NMPC's tracking errors, README)", "A", **NONNEG, hi=1.0)
+    every_s: float = par(0.0, "s", "re-solve the rest of the day's OCP from the measured state this often (a multiple of "
+                         "plan.dt); 0 = off, the paper's single plan", **NONNEG, hi=86400.0)
+    forecast: str = par("persist", "-", "forecast a re-plan uses: persist (the measured error decays as the error model says) or "
+                        "none", choices=("persist", "none"))
+    min_error: float = par(0.05, "-", "re-plan at a due time only if the measured forecast error |d - f| / s (largest channel) is "
+                           "at least this; 0 = always (docs/model.md, Re-planning)", "A", **NONNEG, hi=1.0)
 
 
 @dataclass(frozen=True)
@@ -296,8 +272,18 @@ class Config:
         return data
 
 
-_CHOICES = {("weather", "error_model"): {"correlated", "independent"}, ("model", "heater"): {"heat_pump", "gas"}, ("nmpc", "solver"): {"sqp", "ipopt"}, ("plan", "discretisation"): {"collocation", "rk4"}, ("plan", "soft_penalty"): {"slack", "smooth"}, ("plan", "start"): {"cold", "coarse"}, ("plan", "ordering"): {"auto", "amd", "amf", "pord", "qamd"}, ("replan", "forecast"): {"persist", "none"}, ("train", "activation"): {"relu", "tanh", "gelu"}, ("train", "schedule"): {"onecycle", "plateau"},
-            ("train", "loss"): {"applied", "mse"}}
+def _choices() -> dict[tuple[str, str], tuple[str, ...]]:
+    """The allowed values of every string field, as declared next to it (``par(..., choices=...)``)."""
+    out = {}
+    for top in fields(Config):
+        section = top.default_factory() if top.default_factory is not dataclasses.MISSING else None
+        for f in fields(section) if dataclasses.is_dataclass(section) else ():
+            if f.metadata.get("choices"):
+                out[(top.name, f.name)] = tuple(f.metadata["choices"])
+    return out
+
+
+_CHOICES = _choices()
 
 
 _VARIABLE_LENGTH = {("dataset", "uncertainty_levels"), ("train", "hidden")}
@@ -388,7 +374,7 @@ def _validate(cfg: Config) -> None:
         (bool(cfg.weather.source.strip()), "weather.source must not be empty"),
         (all(a < c for a, c in zip(b.x_soft_min, b.x_soft_max, strict=True)), "bounds: x_soft_min must be below x_soft_max"),
         (all(a < c for a, c in zip(b.x_hard_min, b.x_hard_max, strict=True)), "bounds: x_hard_min must be below x_hard_max"),
-        (all(h <= s for h, s in zip(b.x_hard_min, b.x_soft_min)) and all(s <= h for s, h in zip(b.x_soft_max, b.x_hard_max)),
+        (all(h <= s for h, s in zip(b.x_hard_min, b.x_soft_min, strict=False)) and all(s <= h for s, h in zip(b.x_soft_max, b.x_hard_max, strict=False)),  # no soft band on B
          "bounds: the soft band must lie inside the hard box"),
         (b.x_hard_min[1] >= 0 and b.x_hard_min[2] >= 0 and b.x_hard_max[2] <= 100 and b.x_hard_min[3] >= 0,
          "bounds: C >= 0 ppm, 0 <= RH <= 100 % and B >= 0 in the hard box"),
@@ -485,6 +471,6 @@ def describe(cfg: Config) -> list[tuple[str, str, str, str]]:
         for f in fields(value):
             src = f.metadata.get("source", "")
             conf = f.metadata.get("conf", "")
-            rows.append((f"{top.name}.{f.name}", repr(getattr(value, f.name)), f.metadata.get("unit", ""),
-                         f"{src} [{conf}]" if conf else src))
+            unit = " | ".join(f.metadata["choices"]) if f.metadata.get("choices") else f.metadata.get("unit", "")
+            rows.append((f"{top.name}.{f.name}", repr(getattr(value, f.name)), unit, f"{src} [{conf}]" if conf else src))
     return rows

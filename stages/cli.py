@@ -67,15 +67,58 @@ app = typer.Typer(cls=_Group, add_completion=False, no_args_is_help=True, rich_m
 cache_app = typer.Typer(cls=_Group, no_args_is_help=True, rich_markup_mode=None, help="Inspect and tidy the artifact store.")
 config_app = typer.Typer(cls=_Group, no_args_is_help=True, rich_markup_mode=None, help="The effective configuration.")
 app.add_typer(cache_app, name="cache")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from ghcli import __version__
+
+        echo(f"ghcli {__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(version: Annotated[bool, typer.Option("--version", is_eager=True, callback=_print_version,
+                                                help="Print the version and exit.")] = False) -> None:
+    """Two-level optimal greenhouse control (economic day plan -> tracking NMPC -> imitating network)."""
+
 app.add_typer(config_app, name="config")
+
+def _from_config(dotted: str) -> str:
+    """'[default: VALUE UNIT, config KEY, range ...]' for an option that overrides configuration field KEY,
+    read from the configuration's own defaults and ranges so that the help never restates (and drifts from)
+    a number."""
+    from dataclasses import fields as _fields
+
+    from ghcli.config import Config, _num
+
+    section, _, name = dotted.rpartition(".")
+    owner = getattr(Config(), section) if section else Config()
+    value = getattr(owner, name)
+    meta = next(f.metadata for f in _fields(owner) if f.name == name)
+    if isinstance(value, bool):
+        shown = "on" if value else "off"
+    elif isinstance(value, tuple):
+        shown = ",".join(_num(v) for v in value)
+    elif isinstance(value, (int, float)):
+        shown = _num(value)
+    else:
+        shown = str(value)
+    unit = "" if meta.get("unit") in (None, "-") or isinstance(value, (tuple, str)) else " " + meta["unit"]
+    lo, hi = meta.get("lo"), meta.get("hi")
+    span = ""
+    if lo is not None and hi is not None and not isinstance(value, (tuple, bool)):
+        span = f", range {'(' if meta.get('lo_open') else '['}{_num(lo)}, {_num(hi)}{')' if meta.get('hi_open') else ']'}"
+    return f"[default: {shown}{unit}, config {dotted}{span}]"
+
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="TOML file overriding any parameter, price, bound or solver setting.")]
 CacheOpt = Annotated[str | None, typer.Option("--cache-dir", envvar=ENV_VAR, help="Artifact store folder [default: ./cache].")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object {stage, key, cached, artifacts, metrics} on stdout.")]
-WeatherOpt = Annotated[str | None, typer.Option("--weather", help="Bundled record (greensboro, bleiswijk) or a .epw / TMY3 .csv / schema .csv file [default: config weather.source].")]
+WeatherOpt = Annotated[str | None, typer.Option("--weather", help="Bundled record (greensboro, bleiswijk) or a .epw / TMY3 .csv / schema .csv file " + _from_config("weather.source"))]
 DateOpt = Annotated[str, typer.Option("--date", help="Day to plan, YYYY-MM-DD (typical-year records use month and day).")]
 UncOpt = Annotated[str, typer.Option("--uncertainty", help="Forecast error level(s) as fractions, e.g. 0.1 or 0.01,0.1,0.2,0.3.")]
-SeedOpt = Annotated[int | None, typer.Option("--seed", help="Root seed, 0 to 4294967295 [default: config seed].")]
+SeedOpt = Annotated[int | None, typer.Option("--seed", help="Root seed " + _from_config("seed"))]
 PlotOpt = Annotated[str | None, typer.Option("--plot", help="Write a PNG figure to this .png file.")]
 
 err_console = Console(stderr=True)
@@ -276,7 +319,7 @@ def main() -> None:
 def plan(
     date: DateOpt,
     weather: WeatherOpt = None,
-    x0: Annotated[str | None, typer.Option("--x0", help="Initial state T,C,RH,B [degC, ppm, %, kg m-2] inside the hard box [default: config plan.x0].")] = None,
+    x0: Annotated[str | None, typer.Option("--x0", help="Initial state T,C,RH,B [degC, ppm, %, kg m-2] inside the hard box " + _from_config("plan.x0"))] = None,
     plot: PlotOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
@@ -307,7 +350,7 @@ def nmpc(
     date: DateOpt,
     uncertainty: Annotated[str, typer.Option("--uncertainty", help="Forecast error level as a fraction in [0, 1] (0.1 = 10 %).")] = "0",
     seed: SeedOpt = None, weather: WeatherOpt = None, plot: PlotOpt = None,
-    replan_every: Annotated[float | None, typer.Option("--replan-every", help="Re-plan the rest of the day from the measured state every this many seconds (a multiple of plan.dt = 300 s, e.g. 3600); 0 = off [default: config replan.every_s = 0].")] = None,
+    replan_every: Annotated[float | None, typer.Option("--replan-every", help="Re-plan the rest of the day from the measured state every this many seconds (a multiple of plan.dt, e.g. 3600); 0 = off " + _from_config("replan.every_s"))] = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
     """Run one day of the closed loop: tracking NMPC every 60 s (N = 5) on the CVODES plant.
@@ -336,8 +379,8 @@ def nmpc(
                                  "solver_ms_median", "replans", "replans_skipped", "replan_failures", "replan_s"])
 
 
-MonthsOpt = Annotated[float | None, typer.Option("--months", help="Months of days to label (30.44 d each, at most the record's length) [default: config dataset.months = 8].")]
-StartOpt = Annotated[str | None, typer.Option("--start", help="First day, MM-DD or YYYY-MM-DD [default: config dataset.start].")]
+MonthsOpt = Annotated[float | None, typer.Option("--months", help="Months of days to label (30.44 d each, at most the record's length) " + _from_config("dataset.months"))]
+StartOpt = Annotated[str | None, typer.Option("--start", help="First day, MM-DD or YYYY-MM-DD " + _from_config("dataset.start"))]
 
 
 @app.command()
@@ -418,15 +461,15 @@ def export(
 @app.command()
 def evaluate(
     uncertainty: UncOpt = "0.1",
-    days: Annotated[int | None, typer.Option("--days", help="Days to evaluate, 1 to 366 [default: config evaluate.days = 10].")] = None,
+    days: Annotated[int | None, typer.Option("--days", help="Held-out days to evaluate " + _from_config("evaluate.days"))] = None,
     date: Annotated[str | None, typer.Option("--date", help="Evaluate this one day instead (YYYY-MM-DD).")] = None,
-    seeds: Annotated[int | None, typer.Option("--seeds", help="Noise draws per day, 1 to 1000 [default: config evaluate.seeds].")] = None,
-    safety: Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC [default: on].")] = None,
-    min_input: Annotated[float | None, typer.Option("--min-input", help="Actuator minimum for both controllers, a fraction of full scale: commands below it are applied as 0; 0 = the raw commands [default: config evaluate.min_input = 0].")] = None,
+    seeds: Annotated[int | None, typer.Option("--seeds", help="Noise draws per day " + _from_config("evaluate.seeds"))] = None,
+    safety: Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC " + _from_config("evaluate.safety"))] = None,
+    min_input: Annotated[float | None, typer.Option("--min-input", help="Actuator minimum for both controllers, a fraction of full scale: commands below it are applied as 0; 0 = the raw commands " + _from_config("evaluate.min_input"))] = None,
     model: Annotated[str | None, typer.Option("--model", help="A trained network (train key or unique prefix) to evaluate as it is, e.g. in another climate with --weather; days are spread over the record (or --start/--months).")] = None,
     plot: Annotated[str | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
     jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes for the closed loops (one day each) and, if it must be generated, the dataset [default: all cores].")] = None,
-    replan_every: Annotated[float | None, typer.Option("--replan-every", help="Also run both controllers re-planning the rest of the day from the measured state every this many seconds (a multiple of plan.dt = 300 s, e.g. 3600), side by side with the static plan; 0 = off [default: config replan.every_s = 0].")] = None,
+    replan_every: Annotated[float | None, typer.Option("--replan-every", help="Also run both controllers re-planning the rest of the day from the measured state every this many seconds (a multiple of plan.dt, e.g. 3600), side by side with the static plan; 0 = off " + _from_config("replan.every_s"))] = None,
     months: MonthsOpt = None, start: StartOpt = None,
     weather: WeatherOpt = None, seed: SeedOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
@@ -524,24 +567,26 @@ def bench(
             nmpc_ = b.bench_nmpc(cfg, plan["sols"][-1], b.DATES[-1], steps)
         pol = b.bench_policy(cfg)
         plan.pop("sols")
-        return {"planner": plan, "nmpc": nmpc_, "policy": pol}
+        return {"machine": b.machine(), "planner": plan, "nmpc": nmpc_, "policy": pol}
 
     out = _guard(go)
     if as_json:
         sys.stdout.write(json.dumps(out) + "\n")
         return
-    t = Table(title="ghcli bench")
+    t = Table(title=f"ghcli bench on {out['machine']['cpu']}, {out['machine']['cores']} cores")
     for col in ("component", "measure", "value"):
         t.add_column(col)
     p = out["planner"]
-    t.add_row("planner (IPOPT)", "build [s]", f"{p['build_s']:.2f}")
-    t.add_row("", "solve per day, median / max [s]", f"{p['solve_s_median']:.2f} / {p['solve_s_max']:.2f}")
+    t.add_row("planner (IPOPT)", "build", f"{p['build_s']:.2f} s")
+    t.add_row("", "solve per day, median / max", f"{p['solve_s_median']:.2f} s / {p['solve_s_max']:.2f} s")
     for solver, s in out["nmpc"].items():
-        t.add_row(f"NMPC ({solver})", "solve median / p95 / max [ms]", f"{s['ms_median']:.2f} / {s['ms_p95']:.2f} / {s['ms_max']:.2f}")
+        t.add_row(f"NMPC ({solver})", "solve median / p95 / max",
+                  f"{s['ms_median']:.2f} ms / {s['ms_p95']:.2f} ms / {s['ms_max']:.2f} ms")
     for name, s in out["policy"].items():
-        t.add_row(f"policy ({name})", "call median / p95 [us]", f"{s['us_median']:.2f} / {s['us_p95']:.2f}")
+        t.add_row(f"policy ({name})", "call median / p95", f"{s['us_median']:.2f} us / {s['us_p95']:.2f} us")
     fastest = min(s["us_median"] for s in out["policy"].values())
-    t.add_row("speed-up", "NMPC (sqp) / fastest policy, medians", f"{out['nmpc']['sqp']['ms_median'] * 1e3 / fastest:.0f}x")
+    t.add_row("speed-up", "NMPC (sqp) / fastest policy, medians",
+              f"{out['nmpc']['sqp']['ms_median'] * 1e3 / fastest:.0f}x")
     Console().print(t, markup=False)
 
 
