@@ -1,6 +1,6 @@
 """The closed loop: a controller every 60 s on the CVODES plant under the actual weather.
 
-Information pattern (README, "What the controller knows"): at step k the controller
+Information pattern (docs/model.md, "What the controller knows"): at step k the controller
 measures the plant state x_k and the current actual weather d_k; predictions beyond the
 current step use the forecast.  The policy input is w_k = [x_k, x_ref,k, u_ref,k, d_k].
 References: u_ref is the plan's input held over each 300 s plan step (it is piecewise

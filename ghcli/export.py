@@ -22,7 +22,6 @@ import numpy as np
 from ghcli.errors import GhcliError
 from ghcli.policy import N_IN, N_OUT, PolicyWeights
 
-
 CFLAGS = ("-O3", "-march=native", "-ffast-math")  # built where it runs; fast-math vectorises the dot products
 F64_WRAPPER = """/* Host-side convenience for ctypes: double in/out around the float32 policy. */
 #include "ghcli_policy.h"

@@ -8,7 +8,7 @@ State     x = [T degC, C ppm, RH %, B kg m-2]        (public, as in the paper)
 Input     u = [u_V, u_C, u_Qh, u_Qc] in [0, 1]        (vent, CO2 valve, heating, cooling)
 Weather   d = [T_out degC, C_out ppm, H_out g m-3, Q_rad W m-2]
 
-Changes to the paper's equations, each documented in the README's model section: the heater is
+Changes to the paper's equations, each documented in docs/model.md: the heater is
 a heat pump by default (no vapour, H_heat = 0; ``heater = "gas"`` restores k_eta and adds CO2);
 the crop loses maintenance respiration R_m of stems, fruit and roots (Q10 = 2) besides the
 leaves' dark respiration; k_C_gh is an effective heat capacity including canopy, pipes, cover
@@ -146,7 +146,7 @@ def cooler_heat(T: Any, H_a: Any, u_Qc: Any, p: GreenhouseParams) -> tuple[Any, 
     """Heat the cooler removes from the air: (sensible, latent) [W m-2], both >= 0.
 
     The coil at T_cool can take up at most its contact potential, sensible alpha A_pipe (T - T_cool)
-    with alpha = rho c_p k_cool Le^(2/3) (Lewis analogy, model.md 2.4) plus latent k_L A_pipe k_cool
+    with alpha = rho c_p k_cool Le^(2/3) (Lewis analogy; docs/model.md, Cooler) plus latent k_L A_pipe k_cool
     (H_a - H_sat(T_cool)); the chiller at most P_c_max.  At setting u_Qc the total is
     u_Qc min(P_c_max, potential), split in the ratio of the two potentials, so condensation is never
     free: the total is what ``economics.cost_parts`` prices.  Works on casadi symbols and arrays.

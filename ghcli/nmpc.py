@@ -26,7 +26,6 @@ import numpy as np
 from ghcli.config import Config
 from ghcli.model import ND, NU, NX, build_rk4
 
-
 _IN_USE: dict[str, int] = {}  # live instances per compiled library in this process
 
 

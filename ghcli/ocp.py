@@ -36,18 +36,15 @@ X_SCALE = np.array([10.0, 1000.0, 100.0, 1.0])
 WARM_MU_INIT = 1e-6  # barrier parameter at a primal-dual warm start (not a default: see benchmarks/bench_plan.py --warm)
 TAIL_SLACK = 1e3  # hard-bound slack fixed on the inactive tail of a re-plan [band widths]: never binding
 # MUMPS workspace beyond its estimate [%] (IPOPT's default 1000).  Only the workspace size: the factors and
-# iterates are the same (every plan of the 8-month dataset bit-identical), but a 10x workspace is fresh
-# memory on every factorisation (1.6 M page faults on 6 days, 12 % of the solve time in the kernel); at 100 %
-# it is reused (35 k faults): one solve 4-15 % faster, the 8-month generation 545 s against 592 s.  Too small a workspace is not an error:
-# IPOPT's MUMPS interface enlarges it and factorises again.
+# iterates are the same, but a 10x workspace is fresh memory (page faults) on every factorisation, while 100 % is
+# reused.  Too small a workspace is not an error: IPOPT's MUMPS interface enlarges it and factorises again.
 MUMPS_MEM_PERCENT = 100
-# plan.ordering -> MUMPS ICNTL(7), IPOPT's mumps_pivot_order. On the 30 slowest Greensboro days MUMPS's automatic
-# choice (auto) took AMF's time with AMF's iterates; the approximate-minimum-degree orders (amd, qamd) took 24 % less,
-# cheaper factorisations and often fewer iterations (README). Left out: 1 (a user-supplied order, none here),
-# METIS (auto's time) and SCOTCH (6 % less).
+# plan.ordering -> MUMPS ICNTL(7), IPOPT's mumps_pivot_order.  The approximate-minimum-degree orders (amd, qamd)
+# give cheaper factorisations of these KKT matrices than MUMPS's automatic choice (auto, which picks AMF), the
+# same problem solved (docs/experiments.md, planner).  1 (a user-supplied order) has no use here.
 MUMPS_ORDERING = {"amd": 0, "amf": 2, "pord": 4, "qamd": 6, "auto": 7}
-# Barrier parameter when starting from the refined coarse solution (plan.start = "coarse"); on 10 sampled days
-# 1e-6 ended 5 at the acceptable level, 1e-4 six, 1e-5 none, at equal iteration counts (README).
+# Barrier parameter when starting from the refined coarse solution (plan.start = "coarse"): low enough to keep
+# the coarse solution's progress, high enough not to stop at the acceptable level (docs/experiments.md, planner).
 COARSE_MU_INIT = 1e-5
 WARM_PUSH = ("warm_start_bound_push", "warm_start_bound_frac", "warm_start_slack_bound_push",
              "warm_start_slack_bound_frac", "warm_start_mult_bound_push")

@@ -141,7 +141,7 @@ def plant(cfg: Config) -> Plant:
 
 
 @functools.lru_cache(maxsize=2)
-def _plant(model, dt_s: float) -> Plant:  # noqa: ANN001
+def _plant(model, dt_s: float) -> Plant:
     return Plant(model, dt_s)
 
 

@@ -13,7 +13,7 @@ RH_out     %           outdoor relative humidity (derived, <= 100)
 
 Sources: the bundled records (``greensboro``: NREL TMY3, a typical year, hourly;
 ``bleiswijk``: measured, 5 min, 2009-10-20 to 2010-02-07), a user's EnergyPlus ``.epw`` or
-TMY3 ``.csv`` (read with ``pvlib.iotools``), or a CSV in the documented schema (README).
+TMY3 ``.csv`` (read with ``pvlib.iotools``), or a CSV in the documented schema (README.md, "Your own climate").
 Typical-year records are indexed by month and day; dated records by the full date.
 """
 

@@ -14,9 +14,9 @@ from ghcli.context import RunContext, StageResult
 from ghcli.economics import score
 from ghcli.errors import GhcliError
 from ghcli.interrupt import interruptible
+from ghcli.keys import stage_key
 from ghcli.model import DIST_NAMES, INPUT_NAMES, STATE_NAMES
 from ghcli.simulate import planner
-from ghcli.keys import stage_key
 from ghcli.store import Artifact
 from ghcli.weather import WeatherRecord, day_weather, resolve_day
 from stages import STAGE_VERSIONS

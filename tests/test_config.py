@@ -43,4 +43,5 @@ def test_bad_config(tmp_path, runner, text, words):
         load_config(p)
     res = runner.invoke(app, ["weather", "--config", str(p), "--cache-dir", str(tmp_path / "c")])
     assert res.exit_code == 2 and "Traceback" not in res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception  # CliRunner keeps tracebacks
     assert not (tmp_path / "c").exists()

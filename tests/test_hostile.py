@@ -57,7 +57,8 @@ def refuse(runner, args: list[str], cache: Path, words: str, code: int = 2, env:
     res = runner.invoke(app, [*args, "--cache-dir", str(cache)] if "--cache-dir" not in args else args, env=env)
     err = res.stderr
     assert res.exit_code == code, (args, res.exit_code, res.output)
-    assert "Traceback" not in res.output and res.exception is None or isinstance(res.exception, SystemExit), res.output
+    assert "Traceback" not in res.output, res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit), (res.exception, res.output)
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("ghcli: error:"), err
     assert words in lines[0], (words, lines[0])
@@ -438,6 +439,7 @@ def test_damaged_artifact_is_quarantined_reported_and_recomputed(runner, planned
     for cmd in (["cache", "ls"], ["cache", "verify"]):  # listing never crashes on it
         res = runner.invoke(app, [*cmd, "--cache-dir", str(cache)])
         assert res.exit_code in (0, 1) and "Traceback" not in res.output, res.output
+        assert res.exception is None or isinstance(res.exception, SystemExit), res.exception  # exit 1, not a crash
     assert runner.invoke(app, ["cache", "verify", "--cache-dir", str(cache)]).exit_code == 1
     res = runner.invoke(app, ["plan", "--date", "2009-11-05", "--weather", "bleiswijk", "--cache-dir", str(cache),
                               "--json"])

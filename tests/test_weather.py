@@ -119,6 +119,7 @@ def test_bad_weather_is_one_line_exit_2(runner, tmp_path, kind, words):
     assert res.exit_code == 2
     assert words in res.stderr and len(res.stderr.strip().splitlines()) <= 2  # one line (may wrap once)
     assert "Traceback" not in res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
     assert not cache.exists() or not any(cache.rglob("*.parquet"))
 
 

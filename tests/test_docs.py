@@ -1,0 +1,209 @@
+"""The documentation cannot drift silently: every ``ghcli ...`` command line in the README and in
+``docs/`` parses against the real command line with values that pass validation, every linked file,
+figure and heading exists, and the README stays a front page (at most 250 lines)."""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+import typer
+
+from ghcli.config import load_config
+from ghcli.errors import GhcliError
+from stages.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+LINKED = [*PAGES, ROOT / "CHANGELOG.md", ROOT / "benchmarks" / "README.md"]
+
+# Placeholders the pages use for values a reader fills in, and a valid stand-in for each.
+PLACEHOLDERS = {"KEY": "0123456789ab", "KEY2": "0123456789ab", "D": "2001-06-15", "W": "greensboro",
+                "N": "5", "K": "2", "U": "0.05", "DIR": "out", "FILE": "{config}", "FILE.toml": "{config}",
+                "f.png": "f.png", "tcp://host:port": "tcp://127.0.0.1:8786", "tcp://h:p": "tcp://127.0.0.1:8786"}
+
+# Options that are configuration overrides: checked by the same code as a TOML value.
+OVERRIDES = {"weather": "weather.source", "months": "dataset.months", "start": "dataset.start", "seed": "seed",
+             "days": "evaluate.days", "seeds": "evaluate.seeds", "safety": "evaluate.safety",
+             "min_input": "evaluate.min_input", "replan_every": "replan.every_s"}
+
+
+def command_lines(text: str) -> list[str]:
+    """``ghcli ...`` lines of code blocks and inline code spans (a trailing ``# comment`` dropped)."""
+    found = []
+    in_block = False
+    for line in text.splitlines():
+        if line.lstrip().startswith("```"):
+            in_block = not in_block
+            continue
+        if in_block and line.strip().startswith("ghcli "):
+            found.append(line.split(" #", 1)[0].strip())
+    found += [m.group(1) for m in re.finditer(r"`(ghcli [^`]+)`", text)]
+    return found
+
+
+def check_command(line: str, config: Path) -> None:
+    """Parse ``line`` as the real CLI would (options exist, types convert) and validate its values;
+    raise AssertionError naming the problem."""
+    from ghcli.weather import parse_date
+    from stages.nmpc import parse_levels
+    from stages.plan import parse_x0
+
+    words = [PLACEHOLDERS.get(w, w).replace("{config}", str(config)) for w in shlex.split(line)][1:]
+    if words and words[0].startswith("-"):  # options of ghcli itself (--version) run and exit at once
+        from typer.testing import CliRunner
+
+        res = CliRunner().invoke(app, words)
+        assert res.exit_code == 0, f"{line!r}: {res.output}"
+        return
+    group = typer.main.get_command(app)
+    ctx = group.make_context("ghcli", list(words), resilient_parsing=False)
+    name, cmd, rest = group.resolve_command(ctx, [*getattr(ctx, "protected_args", ctx._protected_args), *ctx.args])
+    while hasattr(cmd, "resolve_command") and rest and not rest[0].startswith("-"):  # cache ls, config show
+        sub = cmd.make_context(name, list(rest), parent=ctx)
+        name, cmd, rest = cmd.resolve_command(sub, [*getattr(sub, "protected_args", sub._protected_args), *sub.args])
+    if not rest:  # a command named in prose (`ghcli plan`): it exists; its required options are not given
+        return
+    try:
+        params = cmd.make_context(name, list(rest), parent=ctx).params
+    except Exception as exc:  # click's usage errors
+        raise AssertionError(f"{line!r}: {exc}") from None
+    try:
+        load_config(params.get("config"), {OVERRIDES[k]: (k, v) for k, v in params.items() if k in OVERRIDES})
+        if params.get("date"):
+            parse_date(params["date"])
+        if isinstance(params.get("uncertainty"), str):
+            parse_levels(params["uncertainty"])
+        if params.get("x0"):
+            parse_x0(params["x0"])
+    except GhcliError as exc:
+        raise AssertionError(f"{line!r}: {exc}") from None
+
+
+@pytest.fixture(scope="module")
+def config(tmp_path_factory) -> Path:
+    p = tmp_path_factory.mktemp("docs") / "override.toml"
+    p.write_text("[replan]\nmin_error = 0\n")
+    return p
+
+
+def _all_commands() -> list[tuple[str, str]]:
+    return [(page.name, line) for page in PAGES for line in command_lines(page.read_text(encoding="utf-8"))]
+
+
+def test_pages_hold_command_lines() -> None:
+    names = {page for page, _ in _all_commands()}
+    assert {"README.md", "results.md", "performance.md"} <= names
+    assert len(_all_commands()) >= 30
+
+
+@pytest.mark.parametrize("page,line", _all_commands())
+def test_documented_command_parses(page: str, line: str, config: Path) -> None:
+    check_command(line, config)
+
+
+@pytest.mark.parametrize("line,words", [
+    ("ghcli evaluate --uncertainty 0.1 --dayz 5", "--dayz"),            # no such option
+    ("ghcli evaluate --days ten", "ten"),                                 # not an integer
+    ("ghcli evaluate --days 0", "evaluate.days"),                         # outside the field's range
+    ("ghcli plan --date 2001-13-01", "2001-13-01"),                       # not a date
+    ("ghcli generate --start 02-30", "02-30"),                            # not a day of the year
+    ("ghcli nmpc --date 2001-06-15 --uncertainty 2", "uncertainty"),      # not a fraction
+    ("ghcli shout", "shout"),                                             # no such command
+])
+def test_a_broken_command_line_is_caught(line: str, words: str, config: Path) -> None:
+    with pytest.raises(Exception) as info:
+        check_command(line, config)
+    assert words in str(info.value)
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading."""
+    text = re.sub(r"[`*_]", "", heading.strip().lstrip("#").strip().lower())
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def _anchors(path: Path) -> set[str]:
+    return {_slug(line) for line in path.read_text(encoding="utf-8").splitlines() if line.startswith("#")}
+
+
+@pytest.mark.parametrize("page", LINKED, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_link_and_figure_exists(page: Path) -> None:
+    text = re.sub(r"```.*?```", "", page.read_text(encoding="utf-8"), flags=re.S)
+    links = re.findall(r"\]\(([^)\s]+)\)", text)
+    for link in links:
+        if re.match(r"^[a-z]+://", link):
+            continue
+        target, _, anchor = link.partition("#")
+        path = (page.parent / target).resolve() if target else page
+        assert path.exists(), f"{page.name}: {link} does not exist"
+        if anchor and path.suffix == ".md":
+            assert anchor in _anchors(path), f"{page.name}: {link}: no heading #{anchor}"
+
+
+def test_readme_is_a_front_page() -> None:
+    lines = (ROOT / "README.md").read_text(encoding="utf-8").splitlines()
+    assert len(lines) <= 250, len(lines)
+    prose = [ln for ln in lines if not ln.startswith("|")]
+    assert max(len(ln) for ln in prose) <= 100
+
+
+def test_no_page_labels_a_figure_by_a_relative_release() -> None:
+    words = re.compile(r"previous release|releases? ago|the one before|this release|next release|newest release", re.I)
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        hits = [ln for ln in page.read_text(encoding="utf-8").splitlines() if words.search(ln)]
+        assert not hits, (page.name, hits[:3])
+
+
+def _prose_and_literals(source: str) -> tuple[str, set[str]]:
+    """The comments and docstrings of a module, and its other string literals (names the code itself uses)."""
+    import ast
+    import io
+    import tokenize
+
+    comments = [t.string for t in tokenize.generate_tokens(io.StringIO(source).readline) if t.type == tokenize.COMMENT]
+    tree = ast.parse(source)
+    docs = {id(n.body[0].value) for n in ast.walk(tree)
+            if isinstance(n, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and n.body
+            and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    strings = [n for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)]
+    prose = "\n".join(comments + [n.value for n in strings if id(n) in docs])
+    return prose, {n.value for n in strings if id(n) not in docs}
+
+
+def test_code_cites_only_files_in_the_repository() -> None:
+    """Comments, docstrings and configuration sources name documents and files that exist here
+    (docs/model.md, not a model reference outside the repository); names the code writes are not citations."""
+    from ghcli.config import Config, describe
+
+    cited = re.compile(r"(?<![\w/.])((?:[\w.-]+/)*[\w-]+\.(?:md|py|toml|json))\b")
+    sources = [(path, *_prose_and_literals(path.read_text(encoding="utf-8")))
+               for path in [*ROOT.glob("ghcli/*.py"), *ROOT.glob("stages/*.py"), *ROOT.glob("benchmarks/*.py")]]
+    sources.append((ROOT / "ghcli" / "config.py", " ".join(r[3] for r in describe(Config())), set()))
+    for path, prose, literals in sources:
+        for name in cited.findall(prose):
+            if "/" not in name and not name.endswith(".md"):
+                continue  # a module or a file of another package (GreenLight's JSON), not a document
+            written = any(lit.endswith(name) for lit in literals)
+            here = any(c.exists() for c in (ROOT / name, ROOT / "docs" / name, path.parent / name))
+            assert here or written or name.startswith(("greenlight/", "pvlib/")), \
+                f"{path.relative_to(ROOT)} cites {name}, which is not in the repository"
+
+
+def test_configuration_sources_are_short() -> None:
+    from ghcli.config import Config, describe
+
+    for key, _value, _unit, source in describe(Config()):
+        text = source.rsplit(" [", 1)[0] if source.endswith("]") else source
+        assert len(text) <= 160, (key, len(text))
+
+
+def test_version_is_the_one_in_pyproject(runner) -> None:
+    import tomllib
+
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.stdout.strip() == f"ghcli {version}", res.output
+    assert f"## [{version}]" in (ROOT / "CHANGELOG.md").read_text(encoding="utf-8")
