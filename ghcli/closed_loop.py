@@ -12,24 +12,17 @@ from __future__ import annotations
 import datetime as dt
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from ghcli.config import Config
 from ghcli.model import DIST_NAMES, INPUT_NAMES, NX, STATE_NAMES
 from ghcli.plant import Plant
+from ghcli.session import Controller, ControlSession, Replan
 from ghcli.uncertainty import actual_weather, noise
 
 W_NAMES = (*STATE_NAMES, *(f"{n}_ref" for n in STATE_NAMES), *(f"{n}_ref" for n in INPUT_NAMES), *DIST_NAMES)
-
-
-class Controller(Protocol):
-    """What the loop needs of a controller."""
-
-    def reset(self) -> None: ...
-
-    def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> Any: ...
 
 
 class MinimumInput:
@@ -91,37 +84,25 @@ def run_loop(cfg: Config, plant: Plant, controller: Controller, refs: References
              d_actual_ext: np.ndarray, x0: np.ndarray, n: int,
              kick: Callable[[int, np.ndarray], np.ndarray] | None = None,
              on_step: Callable[[int], None] | None = None,
-             replan: Callable[[int, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray] | None] | None = None
-             ) -> LoopResult:
-    """Simulate ``n`` control steps from ``x0``.
+             replan: Replan | None = None) -> LoopResult:
+    """Simulate ``n`` control steps from ``x0``: the plant drives a ``ControlSession``.
 
     ``d_forecast_ext`` and ``d_actual_ext`` hold n + N rows (the horizon reaches past the
     last step).  ``kick(k, x)`` may return a perturbed plant state (dataset coverage).
     ``replan(k, x_k, d_k, forecast_k)`` may return new references (x_ref (n-k+1, 4), u_ref (n-k, 4))
     from step k on (``ghcli.replan``), which the controller tracks from this step.
     """
-    N = cfg.nmpc.n_horizon
     x = np.empty((n + 1, NX))
     x_next = np.empty((n, NX))
     u = np.empty((n, 4))
     w = np.empty((n, 16))
     x[0] = x0
     info: dict[str, list[Any]] = {}
-    controller.reset()
-    u_ext = np.vstack([refs.u_ref, np.repeat(refs.u_ref[-1:], N, axis=0)])
-    xr_ext = np.vstack([refs.x_ref, np.repeat(refs.x_ref[-1:], N, axis=0)])
+    session = ControlSession(cfg, controller, refs.x_ref, refs.u_ref, d_forecast_ext, n, replan=replan)
     for k in range(n):
         if kick is not None:
             x[k] = kick(k, x[k])
-        if replan is not None:
-            new = replan(k, x[k], d_actual_ext[k], d_forecast_ext[k])
-            if new is not None:
-                xr_ext[k:n + 1], xr_ext[n + 1:] = new[0], new[0][-1]
-                u_ext[k:n], u_ext[n:] = new[1], new[1][-1]
-        d_h = d_forecast_ext[k:k + N].copy()
-        d_h[0] = d_actual_ext[k]  # the current weather is measured
-        w[k] = np.concatenate([x[k], xr_ext[k], u_ext[k], d_actual_ext[k]])
-        res = controller.step(x[k], xr_ext[k:k + N + 1], u_ext[k:k + N], d_h)
+        w[k], res = session.step(k, x[k], d_actual_ext[k])
         u[k] = res.u
         for name, value in vars(res).items():
             if name != "u":
@@ -130,8 +111,9 @@ def run_loop(cfg: Config, plant: Plant, controller: Controller, refs: References
         x[k + 1] = x_next[k]
         if on_step is not None:
             on_step(k)
+    x_ref, u_ref = session.references()
     return LoopResult(x=x, u=u, w=w, d_actual=d_actual_ext[:n], info={k: np.asarray(v) for k, v in info.items()},
-                      x_next=x_next, x_ref=xr_ext[:n + 1].copy(), u_ref=u_ext[:n].copy())
+                      x_next=x_next, x_ref=x_ref, u_ref=u_ref)
 
 
 def tracking_rmse(x: np.ndarray, x_ref: np.ndarray) -> dict[str, float]:

@@ -84,6 +84,8 @@ def libraries(requests: list[tuple[str, Config, Callable[[Path], None]]], store:
         return {kind: None for kind, _, _ in requests}
     out: dict[str, Path | None] = {}
     keys = {kind: key(cfg, cc[1], kind) for kind, cfg, _ in requests}
+    if any(store.get(STAGE, k) is None for k in keys.values()):
+        store.ensure_store()  # a store that cannot be made is refused before minutes of compiling
     with tempfile.TemporaryDirectory(prefix="ghcli-cc-") as tmp:
         running: dict[str, subprocess.Popen] = {}
         try:

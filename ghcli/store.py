@@ -47,6 +47,7 @@ STAGE_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 TMP_RE = re.compile(r"^\.tmp-[0-9a-f]*-[0-9a-f]{32}-(\d+)$")
 STALE_TMP_S = 7 * 86400.0  # a temporary older than this is a leftover even if its PID was reused
 ADOPTABLE = {"README.md", ".gitignore", ".gitkeep"}
+RUNS = "runs"  # logs of ``ghcli control`` runs (append-only, named, not content-addressed): never listed or cleaned
 
 
 def canonical_json(obj: Any) -> str:
@@ -123,7 +124,7 @@ class Store:
         if not self.root.is_dir():
             return []
         return sorted(p.name for p in self.root.iterdir()
-                      if not (p.name.startswith(".") or p.name in ADOPTABLE
+                      if not (p.name.startswith(".") or p.name in ADOPTABLE or (p.name == RUNS and p.is_dir())
                               or (p.is_dir() and STAGE_RE.match(p.name) and self._store_shaped(p))))
 
     @staticmethod
@@ -280,7 +281,8 @@ class Store:
         if not self.is_marked() and self._foreign_entries():
             raise GhcliError(f"store: {self.root} is not a ghcli store (no {MARKER} marker and it holds other files)")
         now = time.time()
-        for stage_dir in sorted(p for p in self.root.iterdir() if p.is_dir() and STAGE_RE.match(p.name)):
+        for stage_dir in sorted(p for p in self.root.iterdir()
+                                if p.is_dir() and STAGE_RE.match(p.name) and p.name != RUNS):
             for d in sorted(p for p in stage_dir.iterdir() if p.is_dir()):
                 size = sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
                 m = TMP_RE.match(d.name)

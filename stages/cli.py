@@ -120,6 +120,10 @@ DateOpt = Annotated[str, typer.Option("--date", help="Day to plan, YYYY-MM-DD (t
 UncOpt = Annotated[str, typer.Option("--uncertainty", help="Forecast error level(s) as fractions, e.g. 0.1 or 0.01,0.1,0.2,0.3.")]
 SeedOpt = Annotated[int | None, typer.Option("--seed", help="Root seed " + _from_config("seed"))]
 PlotOpt = Annotated[str | None, typer.Option("--plot", help="Write a PNG figure to this .png file.")]
+# options evaluate and control share (declared once; their configuration keys are in OVERRIDES)
+ModelOpt = Annotated[str | None, typer.Option("--model", help="A trained network: train key or unique prefix (6+ hex digits), from ghcli cache ls or ghcli train --json.")]
+ReplanOpt = Annotated[float | None, typer.Option("--replan-every", help="Re-plan the rest of the day from the measured state every this many seconds (a multiple of plan.dt, e.g. 3600); 0 = off " + _from_config("replan.every_s"))]
+SafetyOpt = Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC " + _from_config("evaluate.safety"))]
 
 err_console = Console(stderr=True)
 
@@ -128,14 +132,28 @@ def _warn(message: str) -> None:
     echo(f"ghcli: warning: {' '.join(message.split())}", err=True)
 
 
-def _context(config: Path | None, cache_dir: str | None, quiet: bool = False, **options: tuple[str, Any]) -> RunContext:
-    """The one effective configuration: defaults < TOML < command-line options, all validated alike.
+# Every option that is a setting, declared once: option parameter -> (configuration key, option name).  Each
+# command's options reach the configuration through this table alone (``_context``), checked like TOML values.
+OVERRIDES: dict[str, tuple[str, str]] = {
+    "weather": ("weather.source", "--weather"), "forecast": ("weather.source", "--forecast"), "seed": ("seed", "--seed"),
+    "months": ("dataset.months", "--months"), "start": ("dataset.start", "--start"), "x0": ("plan.x0", "--x0"),
+    "days": ("evaluate.days", "--days"), "seeds": ("evaluate.seeds", "--seeds"),
+    "safety": ("evaluate.safety", "--safety"), "min_input": ("evaluate.min_input", "--min-input"),
+    "replan_every": ("replan.every_s", "--replan-every"),
+}
 
-    ``options`` maps a configuration key (``dataset__months`` for ``dataset.months``) to
-    (option name, value); a ``None`` value leaves the configuration as it is.
-    """
-    cfg = load_config(config, {k.replace("__", "."): v for k, v in options.items()})
-    return RunContext(config=cfg, store=Store(cache_dir, notice=_warn), console=err_console, quiet=quiet)
+
+def _context(params: dict[str, Any], quiet: bool | None = None) -> RunContext:
+    """The one effective configuration: defaults < TOML (``--config``) < the command's options, all validated
+    alike; ``params`` are the command's parameters (``locals()``), of which those in ``OVERRIDES`` are settings
+    (a ``None`` value leaves the configuration as it is)."""
+    from stages.plan import parse_x0
+
+    values = {p: (parse_x0(v) if p == "x0" else v) for p, v in params.items() if p in OVERRIDES}
+    options = {OVERRIDES[p][0]: (OVERRIDES[p][1], v) for p, v in values.items() if v is not None}
+    cfg = load_config(params.get("config"), options)
+    return RunContext(config=cfg, store=Store(params.get("cache_dir"), notice=_warn), console=err_console,
+                      quiet=bool(params.get("as_json")) if quiet is None else quiet)
 
 
 def _guard(fn: Callable[[], Any]) -> Any:
@@ -221,8 +239,8 @@ def weather(
     """
     from stages import weather as stage
 
-    res = _guard(lambda: stage.run(_context(config, cache_dir, quiet=as_json, weather__source=("--weather", weather)),
-                                   step))
+    params = dict(locals())
+    res = _guard(lambda: stage.run(_context(params), step))
     _emit(res, as_json, "weather")
 
 
@@ -331,11 +349,11 @@ def plan(
     from ghcli.weather import parse_date
     from stages import plan as stage
 
+    params = dict(locals())
+
     def go() -> StageResult:
         day, png = parse_date(date), _plot_path(plot)
-        x0_vals = stage.parse_x0(x0)
-        ctx = _context(config, cache_dir, quiet=as_json, weather__source=("--weather", weather),
-                       plan__x0=("--x0", x0_vals))
+        ctx = _context(params)
         with _plot_folder(png):
             return stage.run(ctx, day, png)
 
@@ -350,7 +368,7 @@ def nmpc(
     date: DateOpt,
     uncertainty: Annotated[str, typer.Option("--uncertainty", help="Forecast error level as a fraction in [0, 1] (0.1 = 10 %).")] = "0",
     seed: SeedOpt = None, weather: WeatherOpt = None, plot: PlotOpt = None,
-    replan_every: Annotated[float | None, typer.Option("--replan-every", help="Re-plan the rest of the day from the measured state every this many seconds (a multiple of plan.dt, e.g. 3600); 0 = off " + _from_config("replan.every_s"))] = None,
+    replan_every: ReplanOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
     """Run one day of the closed loop: tracking NMPC every 60 s (N = 5) on the CVODES plant.
@@ -362,13 +380,14 @@ def nmpc(
     from stages import nmpc as stage
     from stages.nmpc import parse_levels
 
+    params = dict(locals())
+
     def go() -> StageResult:
         levels = parse_levels(uncertainty)
         if len(levels) != 1:
             raise GhcliError(f"--uncertainty {uncertainty!r}: nmpc runs one level (evaluate compares several)")
         day, png = parse_date(date), _plot_path(plot)
-        ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
-                       replan__every_s=("--replan-every", replan_every))
+        ctx = _context(params)
         with _plot_folder(png):
             return stage.run(ctx, day, levels[0], png)
 
@@ -399,12 +418,8 @@ def generate(
     """
     from stages import generate as stage
 
-    def go() -> StageResult:
-        ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
-                       dataset__months=("--months", months), dataset__start=("--start", start))
-        return stage.run(ctx, jobs, backend, address)
-
-    _emit(_guard(go), as_json, "generate")
+    params = dict(locals())
+    _emit(_guard(lambda: stage.run(_context(params), jobs, backend, address)), as_json, "generate")
 
 
 @app.command()
@@ -421,12 +436,8 @@ def train(
     """
     from stages import train as stage
 
-    def go() -> StageResult:
-        ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
-                       dataset__months=("--months", months), dataset__start=("--start", start))
-        return stage.run(ctx, dataset, search, jobs)
-
-    res = _guard(go)
+    params = dict(locals())
+    res = _guard(lambda: stage.run(_context(params), dataset, search, jobs))
     if not as_json and res.tables.get("search") is not None:
         df = res.tables["search"]
         t = Table(title="random search")
@@ -448,9 +459,11 @@ def export(
     """Export the trained policy: ONNX file, or a dependency-free C source and header (no allocation)."""
     from stages import export as stage
 
+    params = dict(locals())
+
     def go() -> StageResult:
         stage.check_args(fmt, Path(out) if out.strip() else Path())
-        ctx = _context(config, cache_dir, quiet=as_json)
+        ctx = _context(params)
         with _out_dir(out, "--out") as folder:
             return stage.run(ctx, fmt, folder, model)
 
@@ -464,12 +477,12 @@ def evaluate(
     days: Annotated[int | None, typer.Option("--days", help="Held-out days to evaluate " + _from_config("evaluate.days"))] = None,
     date: Annotated[str | None, typer.Option("--date", help="Evaluate this one day instead (YYYY-MM-DD).")] = None,
     seeds: Annotated[int | None, typer.Option("--seeds", help="Noise draws per day " + _from_config("evaluate.seeds"))] = None,
-    safety: Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC " + _from_config("evaluate.safety"))] = None,
+    safety: SafetyOpt = None,
     min_input: Annotated[float | None, typer.Option("--min-input", help="Actuator minimum for both controllers, a fraction of full scale: commands below it are applied as 0; 0 = the raw commands " + _from_config("evaluate.min_input"))] = None,
-    model: Annotated[str | None, typer.Option("--model", help="A trained network (train key or unique prefix) to evaluate as it is, e.g. in another climate with --weather; days are spread over the record (or --start/--months).")] = None,
+    model: ModelOpt = None,
     plot: Annotated[str | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
     jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes for the closed loops (one day each) and, if it must be generated, the dataset [default: all cores].")] = None,
-    replan_every: Annotated[float | None, typer.Option("--replan-every", help="Also run both controllers re-planning the rest of the day from the measured state every this many seconds (a multiple of plan.dt, e.g. 3600), side by side with the static plan; 0 = off " + _from_config("replan.every_s"))] = None,
+    replan_every: ReplanOpt = None,
     months: MonthsOpt = None, start: StartOpt = None,
     weather: WeatherOpt = None, seed: SeedOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
@@ -484,15 +497,13 @@ def evaluate(
     from stages import evaluate as stage
     from stages.nmpc import parse_levels
 
+    params = dict(locals())
+
     def go() -> StageResult:
         levels = parse_levels(uncertainty)
         if plot is not None and Path(plot).exists() and not Path(plot).is_dir():
             raise GhcliError(f"--plot {plot}: expected a folder for the figures, not a file")
-        ctx = _context(config, cache_dir, quiet=as_json, seed=("--seed", seed), weather__source=("--weather", weather),
-                       dataset__months=("--months", months), dataset__start=("--start", start),
-                       evaluate__days=("--days", days), evaluate__seeds=("--seeds", seeds),
-                       evaluate__safety=("--safety", safety), evaluate__min_input=("--min-input", min_input),
-                       replan__every_s=("--replan-every", replan_every))
+        ctx = _context(params)
         window = start is not None or months is not None
         if plot is None:
             return stage.run(ctx, levels, date, None, jobs, model=model, window=window)
@@ -547,6 +558,192 @@ def evaluate_table(res: StageResult) -> Table:
                       f"{g['soft_violation_min']['mean']:+.0f}", f"{g['hard_violation_min']['mean']:+.1f}",
                       f"{entry[name + '_replan']['replan_s']:.0f}s", "", end_section=name == "network")
     return t
+
+@app.command()
+def control(
+    model: ModelOpt = None,
+    controller_kind: Annotated[str | None, typer.Option("--controller", help="network (needs --model) or nmpc [default: network with --model, else an error].")] = None,
+    forecast: Annotated[str | None, typer.Option("--forecast", help="Weather forecast the plans use: a file in any format ghcli reads (read again at every planning time) or a bundled record " + _from_config("weather.source"))] = None,
+    date: Annotated[str | None, typer.Option("--date", help="First day, YYYY-MM-DD (typical-year records use month and day) [default: today].")] = None,
+    start_time: Annotated[str | None, typer.Option("--start-time", help="Time of the first request, HH:MM (local standard time) [default: 00:00].")] = None,
+    replan_every: ReplanOpt = None, safety: SafetyOpt = None, seed: SeedOpt = None,
+    b_start: Annotated[float | None, typer.Option("--b-start", help="Crop fresh weight B [kg m-2] to start from when requests omit x.B [default: plan.x0's B].")] = None,
+    http: Annotated[str | None, typer.Option("--http", help="Serve HTTP on HOST:PORT instead of stdio (127.0.0.1 unless --token-file).")] = None,
+    token_file: Annotated[str | None, typer.Option("--token-file", help="File holding the bearer token every HTTP request must carry (required off 127.0.0.1).")] = None,
+    run: Annotated[str | None, typer.Option("--run", help="Name of the run's log in the store (runs/NAME) [default: DATE-CONTROLLER-random].")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run --run NAME (default: the latest) after a crash: same plans, same log.")] = False,
+    report_run: Annotated[str | None, typer.Option("--report", help="Print S, L, V [EUR], violation minutes and sources of run NAME, as evaluate scores them, and exit.")] = None,
+    wait_for_plans: Annotated[bool, typer.Option("--wait-for-plans", help="An answer that is due a plan waits for it (the evaluated controller, for simulation); default: plans are solved in the background and adopted when ready.")] = False,
+    config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
+) -> None:
+    """Run the controller for a greenhouse: one JSON measurement in, one JSON command out (protocol 1).
+
+    Over stdio (default) one request per line on stdin, one answer per line on stdout, logs on stderr;
+    with --http, POST /v1/step, GET /v1/plan, GET /v1/health. Every step is logged to the store.
+    See docs/control.md.
+    """
+    params = dict(locals())
+    code = _guard(lambda: _control(params))
+    raise typer.Exit(code)
+
+
+def _control(p: dict[str, Any]) -> int:
+    import datetime as dt
+
+    from ghcli.runlog import RunLog
+    from ghcli.weather import parse_date
+    from stages import control as stage
+    from stages import train as train_stage
+    from stages.control_serve import read_token, serve_http, serve_stdio
+
+    ctx = _context(p, quiet=True)
+    store = ctx.store
+    if p["report_run"] is not None:
+        out = stage.report(store, p["report_run"], ctx.config)
+        if p["as_json"]:
+            sys.stdout.write(json.dumps(out, default=float) + "\n")
+        else:
+            _print_report(out)
+        return 0
+    kind = p["controller_kind"] or ("network" if p["model"] else None)
+    if kind not in ("network", "nmpc"):
+        raise GhcliError("--controller: give --model KEY (the network) or --controller nmpc"
+                         if kind is None else f"--controller {kind!r}: expected network or nmpc")
+    if kind == "network" and not p["model"]:
+        raise GhcliError("--controller network needs --model KEY (a trained network)")
+    host, port, token = None, None, None
+    if p["http"] is not None:
+        host, _, port_s = p["http"].rpartition(":")
+        if not host or not port_s.isdigit() or not 0 < int(port_s) < 65536:
+            raise GhcliError(f"--http {p['http']!r}: expected HOST:PORT, e.g. 127.0.0.1:8080")
+        port = int(port_s)
+        if p["token_file"] is not None:
+            token = read_token(p["token_file"])
+        elif host not in ("127.0.0.1", "localhost", "::1"):
+            raise GhcliError(f"--http {p['http']}: serving off 127.0.0.1 needs --token-file")
+    start = stage.parse_start_time(p["start_time"])
+    weights, train_key = None, None
+    if kind == "network":
+        art = store.get(train_stage.STAGE, store.resolve(train_stage.STAGE, p["model"], "--model"))
+        if art is None:
+            raise GhcliError(f"--model {p['model']}: the train artifact was damaged and is quarantined; retrain it")
+        weights, train_key = train_stage.load_weights(art), art.key
+    if p["resume"]:
+        name = p["run"] or RunLog.latest(store)
+        log = RunLog.open(store, name)
+        state = stage.resume_state(log)
+        log.about["resumed"] = True
+        first = state.get("day") or dt.date.fromisoformat(log.about["first_day"])
+        if log.about.get("controller") != kind or log.about.get("model") != train_key:
+            raise GhcliError(f"--resume {name}: the run was made with --controller {log.about.get('controller')} "
+                             f"--model {log.about.get('model')}; resume it with the same")
+    else:
+        first = parse_date(p["date"]) if p["date"] else dt.date.today()
+        name = p["run"] or stage.default_run_name(first, kind)
+        from ghcli import __version__
+
+        log = RunLog.create(store, name, {"controller": kind, "model": train_key, "first_day": first.isoformat(),
+                                          "start_time": start.isoformat(), "version": __version__,
+                                          "config": ctx.config.to_dict()})
+        state = None
+    rt = stage.Runtime(ctx, kind, weights, train_key, first, log, b_start=p["b_start"],
+                       wait_for_plans=p["wait_for_plans"], notice=_warn)
+    if state is not None and state["last_time"] is not None:
+        rt.last_time, rt.steps, rt.B, rt.last_u = state["last_time"], state["steps"], state["B"], state["u"]
+        log.first_step = None
+    facts = {"run": name, "controller": kind, "plan": rt.session_plan, "resumed": bool(p["resume"])}
+    if host is None:
+        return serve_stdio(rt, facts=facts)
+    return serve_http(rt, host, port, token)
+
+
+def _print_report(out: dict[str, Any]) -> None:
+    t = Table(title=Text(f"control run {out['run']} ({out['controller']}): {out['first']} to {out['last']}"),
+              caption=Text("S = V - L, L, V [EUR/day]; soft, hard: minutes outside the bounds; refused: "
+                           "requests answered with an error"), caption_justify="left")
+    for col in ("day", "steps", "S", "L", "V", "soft", "hard", "sources", "p99 [ms]"):
+        t.add_column(col, justify="right")
+    for day, m in out["days"].items():
+        t.add_row(day, str(m["steps"]), f"{m['S_eur']:.2f}", f"{m['L_eur']:.2f}", f"{m['V_eur']:.2f}",
+                  f"{m['soft_violation_min']:.0f}", f"{m['hard_violation_min']:.1f}",
+                  " ".join(f"{k} {v}" for k, v in m["sources"].items()), f"{m['answer_ms_p99']:.2f}")
+    Console().print(t, markup=False)
+    echo(f"refused requests: {out['refused']}")
+
+
+@app.command("plant-sim")
+def plant_sim(
+    date: DateOpt,
+    uncertainty: Annotated[str, typer.Option("--uncertainty", help="Forecast error level of the simulated weather, a fraction (0.1 = 10 %).")] = "0",
+    draw: Annotated[int, typer.Option("--draw", help="Noise draw of the day, as evaluate's draws (0 = the first).")] = 0,
+    steps: Annotated[int | None, typer.Option("--steps", help="Control steps to simulate [default: a day, dataset.steps_per_day].")] = None,
+    connect: Annotated[str, typer.Option("--connect", help="stdio (start ghcli control here, with these settings) or http://HOST:PORT of a running one.")] = "stdio",
+    token_file: Annotated[str | None, typer.Option("--token-file", help="Bearer token file for --connect http://...")] = None,
+    out: Annotated[str | None, typer.Option("--out", help="Write the trajectory (state, command, source, latency per step) to this .parquet file.")] = None,
+    background_planning: Annotated[bool, typer.Option("--background-planning", help="With --connect stdio: let ghcli control plan in the background as on a greenhouse (default: answers wait for due plans, the evaluated controller).")] = False,
+    model: ModelOpt = None,
+    controller_kind: Annotated[str | None, typer.Option("--controller", help="network (with --model) or nmpc, for --connect stdio.")] = None,
+    replan_every: ReplanOpt = None, safety: SafetyOpt = None, seed: SeedOpt = None, weather: WeatherOpt = None,
+    config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
+) -> None:
+    """Play evaluate's simulated greenhouse (CVODES plant, seeded actual weather) to ghcli control.
+
+    The template of a bridge to a climate computer; prints the answers' latency [ms] as the client sees it.
+    """
+    params = dict(locals())
+
+    def go() -> dict[str, Any]:
+        import os as _os
+
+        from ghcli.weather import parse_date
+        from stages import plant_sim as stage
+        from stages.control_serve import read_token
+        from stages.nmpc import parse_levels
+
+        levels = parse_levels(params["uncertainty"])
+        if len(levels) != 1:
+            raise GhcliError(f"--uncertainty {uncertainty!r}: plant-sim runs one level")
+        day = parse_date(date)
+        target = Path(out) if out else None
+        if target is not None and target.suffix != ".parquet":
+            raise GhcliError(f"--out {out!r}: expected a .parquet file name")
+        ctx = _context(params)
+        n = steps if steps is not None else ctx.config.dataset.steps_per_day
+        if connect == "stdio":
+            args = ["--date", day.isoformat(), "--run", f"plant-sim-{_os.getpid()}-{_os.urandom(3).hex()}"]
+            if not background_planning:
+                args.append("--wait-for-plans")
+            for flag, value in (("--model", model), ("--controller", controller_kind), ("--config", config),
+                                ("--replan-every", replan_every), ("--seed", seed), ("--forecast", weather)):
+                if value is not None:
+                    args += [flag, str(value)]
+            if safety is not None:
+                args.append("--safety" if safety else "--no-safety")
+            if cache_dir is not None:
+                args += ["--cache-dir", cache_dir]
+            client = stage.StdioClient(args)
+        else:
+            client = stage.HttpClient(connect, read_token(token_file) if token_file else None)
+        try:
+            df = stage.drive(ctx, day, levels[0], draw, n, client)
+        finally:
+            client.close()
+        if target is not None:
+            stage.write(df, target)
+        return {"date": day.isoformat(), "uncertainty": levels[0], "draw": draw, **stage.latency(df),
+                "sources": {str(k): int(v) for k, v in df["source"].value_counts().items()},
+                "out": str(target) if target else None}
+
+    res = _guard(go)
+    if as_json:
+        sys.stdout.write(json.dumps(res) + "\n")
+        return
+    t = Table(title="plant-sim")
+    t.add_column("measure")
+    t.add_column("value", justify="right")
+    for k, v in res.items():
+        t.add_row(k, f"{v:.3f} ms" if k.startswith("latency") else str(v))
+    Console().print(t, markup=False)
 
 
 @app.command()

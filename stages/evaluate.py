@@ -154,11 +154,8 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
                     ctx.store.notice)  # once here, side by side, not in every worker
     if policy_override is not None:
         ext, path = None, "override"
-    elif compiler() is not None:
-        ctx.store.ensure_store()
-        ext, path = str(compile_extension(weights, ctx.store.root / ".build" / train_art.key[:16])), "c"
     else:
-        ext, path = None, "numpy"
+        ext, path = policy_extension(ctx, weights, train_art.key)
     plans = {d: plan_stage.get(ctx, rec, d)[0] for d in dates}
     root = str(ctx.store.root.resolve())
     tasks = [(d, plans[d].x, plans[d].u) for d in dates]
@@ -218,16 +215,7 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
     store = Store(root)
     n = cfg.dataset.steps_per_day
     rec = sim_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
-    nmpc = controller(cfg, store)
-    fallback = TrackingNmpc(cfg, library=controller_library(cfg, store)) if safety else None  # its own warm start
-    ref = NumpyPolicy(weights)
-    if policy_override is not None:
-        policy = policy_override
-    else:
-        policy = ExtensionPolicy(Path(ext)) if ext is not None else NumpyPolicy(weights)
-    net = NetworkController(cfg, policy, ref, safety, fallback)
-    if cfg.evaluate.min_input > 0:  # the actuators' minimum part load, for both controllers alike
-        nmpc, net = MinimumInput(nmpc, cfg.evaluate.min_input), MinimumInput(net, cfg.evaluate.min_input)
+    nmpc, net = controllers(cfg, store, weights, safety, ext, policy_override)
     rp = replanner(cfg, store) if cfg.replan.every_s > 0 else None
     variants = [(name, ctrl, None) for name, ctrl in (("nmpc", nmpc), ("network", net))]
     if rp is not None:
@@ -260,6 +248,36 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
                 tr.insert(0, "uncertainty", level)
                 trajs.append(tr)
     return runs, trajs
+
+
+def controllers(cfg: Config, store: Store, weights: PolicyWeights | None, safety: bool, ext: str | None,
+                policy_override: Any = None) -> tuple[Any, Any]:
+    """The evaluated controllers (NMPC, network with its safety layer and NMPC fallback), as ``evaluate``
+    and ``ghcli control`` run them; the network is None without ``weights``.  ``ext``: the compiled policy
+    extension (numpy without one); ``evaluate.min_input`` wraps both alike."""
+    nmpc = controller(cfg, store)
+    net = None
+    if weights is not None:
+        fallback = TrackingNmpc(cfg, library=controller_library(cfg, store)) if safety else None  # its own warm start
+        ref = NumpyPolicy(weights)
+        if policy_override is not None:
+            policy = policy_override
+        else:
+            policy = ExtensionPolicy(Path(ext)) if ext is not None else NumpyPolicy(weights)
+        net = NetworkController(cfg, policy, ref, safety, fallback)
+    if cfg.evaluate.min_input > 0:  # the actuators' minimum part load, for both controllers alike
+        nmpc = MinimumInput(nmpc, cfg.evaluate.min_input)
+        net = None if net is None else MinimumInput(net, cfg.evaluate.min_input)
+    return nmpc, net
+
+
+def policy_extension(ctx: RunContext, weights: PolicyWeights, train_key: str) -> tuple[str | None, str]:
+    """The compiled policy extension of ``weights`` (built once per store), or None without a compiler;
+    and the path's name ("c" or "numpy")."""
+    if compiler() is None:
+        return None, "numpy"
+    ctx.store.ensure_store()
+    return str(compile_extension(weights, ctx.store.root / ".build" / train_key[:16])), "c"
 
 
 def _paired(g: pd.DataFrame, a: str, b: str, col: str) -> tuple[float, float]:

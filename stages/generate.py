@@ -166,6 +166,7 @@ def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | No
     missing = [(d, k) for d, k in zip(todo_days, keys, strict=True) if found[k] is None]
     results: list[dict[str, Any]] = []
     if missing:
+        ctx.log("ghcli: generate: loading or compiling the planner and the NMPC (compiled once per store)")
         compile_solvers(cfg, ctx.store, ("plan", "nmpc"), ctx.store.notice)  # once here, side by side, not in every worker
         steps = cfg.dataset.steps_per_day
         columns = [TextColumn("[bold]labelling"), BarColumn(), MofNCompleteColumn(), TextColumn("days"),

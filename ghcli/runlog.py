@@ -1,0 +1,183 @@
+"""The log of a ``ghcli control`` run: every step appended, in Parquet chunks that survive a crash.
+
+``<store>/runs/<name>/`` holds ``run.json`` (what the run is: configuration, controller, network,
+first day; rewritten atomically when a plan changes), ``log-<first step>.parquet`` chunks of at
+most ``CHUNK_STEPS`` rows (one hour at 60 s), and ``plans/<day>-<step>.parquet``, the references
+adopted at that step.  A chunk is written to a temporary file and renamed, by a background thread
+so that no answer waits for the disk; ``kill -9`` loses at most the open chunk.  ``--resume``
+reads the chunks back and continues after the last logged step.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ghcli.errors import GhcliError
+from ghcli.store import RUNS, Store
+
+CHUNK_STEPS = 60  # rows per chunk: one hour of 60 s steps
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+
+
+def run_dir(store: Store, name: str) -> Path:
+    """The folder of run ``name`` (a plain name, never a path)."""
+    if not NAME_RE.match(name):
+        raise GhcliError(f"--run {name!r}: a run name is 1-64 letters, digits, '.', '_' or '-', starting with "
+                         "a letter or digit")
+    return store.root / RUNS / name
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _atomic_table(path: Path, table: pa.Table) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    pq.write_table(table, tmp)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class RunLog:
+    """Append-only step log of one run (``create`` a new one or ``open`` an existing one to resume)."""
+
+    def __init__(self, path: Path, about: dict[str, Any]) -> None:
+        self.path, self.about = path, about
+        self.rows: list[dict[str, Any]] = []
+        self.first_step: int | None = None  # global step index of the open chunk's first row
+        self._writer: Any = None  # a process of its own: building and writing Parquet never delays an answer
+        self._pending: list[Any] = []
+        self._error: BaseException | None = None
+
+    @classmethod
+    def create(cls, store: Store, name: str, about: dict[str, Any]) -> RunLog:
+        path = run_dir(store, name)
+        if path.exists():
+            raise GhcliError(f"--run {name}: a run of that name exists in {path.parent}; use --resume to continue it")
+        store.ensure_store()
+        (path / "plans").mkdir(parents=True)
+        log = cls(path, about)
+        log.save_about()
+        return log
+
+    @classmethod
+    def open(cls, store: Store, name: str) -> RunLog:
+        path = run_dir(store, name)
+        try:
+            about = json.loads((path / "run.json").read_text())
+        except FileNotFoundError:
+            raise GhcliError(f"--run {name}: no such run in {path.parent}") from None
+        except (OSError, json.JSONDecodeError) as exc:
+            raise GhcliError(f"--run {name}: run.json cannot be read ({type(exc).__name__})") from None
+        return cls(path, about)
+
+    @staticmethod
+    def latest(store: Store) -> str:
+        """The name of the most recently changed run."""
+        root = store.root / RUNS
+        runs = sorted((p for p in root.iterdir() if (p / "run.json").is_file()), key=lambda p: p.stat().st_mtime) \
+            if root.is_dir() else []
+        if not runs:
+            raise GhcliError(f"--resume: no run to resume in {root}")
+        return runs[-1].name
+
+    def save_about(self) -> None:
+        _atomic_write(self.path / "run.json", json.dumps(self.about, indent=1, default=str).encode())
+
+    def save_plan(self, day: str, step: int, x_ref: Any, u_ref: Any, key: str) -> None:
+        """References adopted at ``step`` of ``day`` (x_ref (m+1, 4), u_ref (m, 4)), for a resume."""
+        cols = {f"x{j}": list(x_ref[:-1, j]) for j in range(4)} | {f"u{j}": list(u_ref[:, j]) for j in range(4)}
+        table = pa.table(cols, metadata={"key": key, "x_end": json.dumps(list(map(float, x_ref[-1])))})
+        _atomic_table(self.path / "plans" / f"{day}-{step:05d}.parquet", table)
+
+    def latest_plan(self, day: str) -> tuple[int, Any, Any, str] | None:
+        """The last references adopted on ``day``: (step, x_ref, u_ref, key), or None."""
+        import numpy as np
+
+        files = sorted((self.path / "plans").glob(f"{day}-*.parquet"))
+        if not files:
+            return None
+        t = pq.read_table(files[-1])
+        meta = {k.decode(): v.decode() for k, v in (t.schema.metadata or {}).items()}
+        x = np.column_stack([t.column(f"x{j}").to_numpy() for j in range(4)])
+        x = np.vstack([x, json.loads(meta["x_end"])])
+        u = np.column_stack([t.column(f"u{j}").to_numpy() for j in range(4)])
+        return int(files[-1].stem.rsplit("-", 1)[1]), x, u, meta["key"]
+
+    def append(self, index: int, row: dict[str, Any]) -> None:
+        """Row ``index`` (the run's step count); a full chunk is written by the writer process."""
+        self._check()
+        if self.first_step is None:
+            self.first_step = index
+        self.rows.append(row)
+        if len(self.rows) >= CHUNK_STEPS:
+            self._flush(background=True)
+
+    def _check(self) -> None:
+        done = [f for f in self._pending if f.done()]
+        for f in done:
+            self._pending.remove(f)
+            if f.exception() is not None:
+                self._error = f.exception()
+        if self._error is not None:
+            raise GhcliError(f"control log: writing a chunk failed ({self._error})")
+
+    def _flush(self, background: bool) -> None:
+        if self.rows:
+            if background:
+                if self._writer is None:
+                    from joblib.externals.loky.process_executor import ProcessPoolExecutor
+
+                    self._writer = ProcessPoolExecutor(max_workers=1)
+                self._pending.append(self._writer.submit(write_chunk, self.path, self.first_step, self.rows))
+            else:
+                write_chunk(self.path, self.first_step, self.rows)
+            self.rows, self.first_step = [], None
+
+    def start_writer(self) -> None:
+        """Start the writer process now (a second at start), not at the first full chunk."""
+        from joblib.externals.loky.process_executor import ProcessPoolExecutor
+
+        if self._writer is None:
+            self._writer = ProcessPoolExecutor(max_workers=1)
+            self._writer.submit(int).result()
+
+    def close(self) -> None:
+        """Write the open chunk (a clean end: end of input, a signal) and wait for the writer."""
+        for f in list(self._pending):
+            f.result()
+        self._check()
+        self._flush(background=False)
+        if self._writer is not None:
+            self._writer.shutdown(wait=True)
+            self._writer = None
+
+    def table(self) -> pd.DataFrame:
+        """Every logged row, in step order."""
+        return read_log(self.path)
+
+
+def write_chunk(path: Path, first: int, rows: list[dict[str, Any]]) -> None:
+    """Rows ``first``... as ``log-<first>.parquet``, atomically."""
+    _atomic_table(path / f"log-{first:08d}.parquet", pa.Table.from_pandas(pd.DataFrame(rows), preserve_index=False))
+
+
+def read_log(path: Path) -> pd.DataFrame:
+    files = sorted(path.glob("log-*.parquet"))
+    if not files:
+        return pd.DataFrame()
+    return pd.concat([pq.read_table(f).to_pandas() for f in files], ignore_index=True)

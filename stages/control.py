@@ -1,0 +1,468 @@
+"""Stage ``control``: the controller as a running service (``ghcli control``).
+
+A ``Runtime`` holds the day's plan and a ``ghcli.session.ControlSession`` (the same object the
+evaluation's simulated loop drives) and answers one measurement with one command.  The day is planned
+at start (the plan ``ghcli plan`` makes) and the next day an hour before midnight from the plan's state
+at midnight; with ``replan.every_s`` the rest of the day is re-planned from the measured state and
+forecast error (``ghcli.replan``).  Planning runs in a worker process, so no answer waits for IPOPT:
+while a plan is being solved, or if it fails, the controller keeps tracking the previous plan (its tail,
+held at its end) and says so in its answers.  With ``control.wait_for_plans`` an answer that is due a
+plan waits for it instead: the evaluated controller exactly (``ghcli plant-sim`` uses it).
+
+The weather the plans use is ``--forecast`` (or ``weather.source``), read again at every planning time,
+so that a job that replaces the file with the newest forecast is seen at the next plan.  Every step is
+appended to the run's log (``ghcli.runlog``); ``--resume`` continues a run after a crash.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import time
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from joblib.externals.loky.process_executor import ProcessPoolExecutor
+
+from ghcli import __version__
+from ghcli.config import Config
+from ghcli.context import RunContext
+from ghcli.errors import GhcliError
+from ghcli.model import INPUT_NAMES, STATE_NAMES, build_rhs
+from ghcli.protocol import Measurement, ProtocolError, answer, parse_request
+from ghcli.runlog import RunLog
+from ghcli.session import ControlSession
+from ghcli.store import Store
+
+STAGE = "control"
+PREPLAN_S = 3600.0  # the next day is planned this long before midnight
+
+
+# ---------------------------------------------------------------- the planning worker (its own process)
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_plan(cfg: Config, root: str, date: str, x0: tuple[float, ...] | None) -> dict[str, Any]:
+    """The plan of ``date`` from ``x0`` (None: plan.x0) on the forecast read now; what the runtime needs of it."""
+    from ghcli.weather import day_weather
+    from stages import plan as plan_stage
+    from stages import weather as weather_stage
+
+    if x0 is not None:
+        cfg = dataclasses.replace(cfg, plan=dataclasses.replace(cfg.plan, x0=tuple(float(v) for v in x0)))
+    ctx = RunContext(config=cfg, store=Store(root), quiet=True)
+    day = dt.date.fromisoformat(date)
+    try:
+        rec = weather_stage.record(ctx)
+        plan, _ = plan_stage.get(ctx, rec, day)
+        _, d_fc = day_weather(rec, day, cfg.nmpc.dt, cfg.dataset.steps_per_day + cfg.nmpc.n_horizon)
+    except GhcliError as exc:
+        return {"date": date, "ok": False, "status": str(exc)}
+    ok = bool(plan.metrics.get("success")) and bool(np.all(np.isfinite(plan.x)))
+    return {"date": date, "ok": ok, "status": plan.metrics.get("status"), "key": plan.key, "x": plan.x,
+            "u": plan.u, "d_plan": plan.d, "d_forecast": d_fc, "weather_key": weather_stage.key(ctx, rec, 300)}
+
+
+def _worker_replan(cfg: Config, root: str, plan: dict[str, Any], k: int, x: np.ndarray, d_now: np.ndarray,
+                   f_now: np.ndarray) -> dict[str, Any]:
+    """Re-plan the rest of ``plan``'s day at control step ``k`` (``ghcli.replan.Replanner``, one per plan and
+    worker, so that re-plans warm-start from the previous one)."""
+    from ghcli.replan import Replanner
+    from ghcli.simulate import replanner
+
+    key = (plan["key"], cfg.replan)
+    rp = _WORKER.get("replanner")
+    if rp is None or _WORKER.get("replan_key") != key:
+        rp = Replanner(cfg, replanner(cfg, Store(root)), dt.date.fromisoformat(plan["date"]), plan["x"], plan["u"],
+                       plan["d_plan"], cfg.dataset.steps_per_day)
+        _WORKER["replanner"], _WORKER["replan_key"] = rp, key
+    before = len(rp.records)
+    new = rp(k, x, d_now, f_now)
+    rec = rp.records[-1] if len(rp.records) > before else None
+    return {"step": k, "refs": new, "skipped": rec is None and new is None,
+            "status": None if rec is None else rec.status, "success": None if rec is None else rec.success,
+            "solve_s": None if rec is None else rec.solve_s}
+
+
+def _worker_warm(cfg: Config, root: str) -> bool:
+    """Load the compiled planners once, so that the first plan does not pay for it."""
+    from ghcli.simulate import planner, replanner
+
+    planner(cfg, Store(root))
+    if cfg.replan.every_s > 0:
+        replanner(cfg, Store(root))
+    return True
+
+
+# ---------------------------------------------------------------- the runtime
+
+
+@dataclasses.dataclass
+class DayPlan:
+    """A day's plan as the runtime uses it."""
+
+    date: dt.date
+    key: str
+    x: np.ndarray
+    u: np.ndarray
+    d_plan: np.ndarray
+    d_forecast: np.ndarray
+    raw: dict[str, Any]
+
+
+class Runtime:
+    """One controller for one greenhouse: ``step`` turns a request into an answer, never raises on bad input.
+
+    ``kind`` is "network" (``weights``, with its safety layer and NMPC fallback) or "nmpc".
+    """
+
+    def __init__(self, ctx: RunContext, kind: str, weights: Any, train_key: str | None, first_date: dt.date,
+                 log: RunLog, b_start: float | None = None, wait_for_plans: bool = False,
+                 notice: Any = None) -> None:
+        from stages import evaluate as evaluate_stage
+
+        self.ctx, self.cfg, self.kind, self.log = ctx, ctx.config, kind, log
+        self.notice = notice or (lambda _m: None)
+        self.wait = wait_for_plans
+        cfg = self.cfg
+        self.dt_c = cfg.nmpc.dt
+        self.n = cfg.dataset.steps_per_day
+        ext = None
+        if kind == "network":
+            ext, _ = evaluate_stage.policy_extension(ctx, weights, train_key or "policy")
+        from ghcli.simulate import compile_solvers
+
+        compile_solvers(cfg, ctx.store, ("plan", "nmpc", "replan") if cfg.replan.every_s > 0 else ("plan", "nmpc"),
+                        ctx.store.notice)
+        nmpc, net = evaluate_stage.controllers(cfg, ctx.store, weights if kind == "network" else None,
+                                                cfg.evaluate.safety, ext)
+        self.controller = net if kind == "network" else nmpc
+        self.f = build_rhs(cfg.model)
+        self.B = float(cfg.plan.x0[3] if b_start is None else b_start)
+        self.last_u = np.zeros(4)  # the last safe command: everything off until the first answer
+        self._crop_step: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.last_time: dt.datetime | None = None
+        self.steps = 0  # requests answered (the log's row index)
+        self.plans: dict[dt.date, DayPlan] = {}
+        self.day: dt.date | None = None
+        self.session: ControlSession | None = None
+        self.session_plan: str | None = None
+        self.holding: str | None = None  # why the session tracks a held reference, if it does
+        self.pending_plan: dict[dt.date, Future] = {}
+        self.pending_replan: Future | None = None
+        self.replan_due_at: int | None = None
+        self.failed_plans: dict[dt.date, str] = {}
+        root = str(ctx.store.root.resolve())
+        self.root = root
+        ctx.store.ensure_store()
+        # loky's executor (joblib's): a fresh interpreter that does not re-import the caller's __main__
+        self.pool = ProcessPoolExecutor(max_workers=1)
+        self.pool.submit(_worker_warm, cfg, root).result()
+        self.log.start_writer()
+        self.request_plan(first_date, None)
+        self.install(first_date, wait=True)
+
+    # ---- plans
+    def request_plan(self, date: dt.date, x0: tuple[float, ...] | None) -> None:
+        if date in self.plans or date in self.pending_plan:
+            return
+        self.pending_plan[date] = self.pool.submit(_worker_plan, self.cfg, self.root, date.isoformat(), x0)
+
+    def collect(self, date: dt.date, wait: bool) -> DayPlan | None:
+        """The plan of ``date`` if it is ready (waiting for it with ``wait``), else None."""
+        if date in self.plans:
+            return self.plans[date]
+        fut = self.pending_plan.get(date)
+        if fut is None or (not wait and not fut.done()):
+            return None
+        del self.pending_plan[date]
+        try:
+            raw = fut.result()
+        except Exception as exc:  # the worker died: keep running, plan again later
+            raw = {"ok": False, "status": f"planning worker failed ({type(exc).__name__}: {exc})"}
+        if not raw.get("ok"):
+            self.failed_plans[date] = str(raw.get("status"))
+            self.notice(f"plan of {date} failed ({raw.get('status')}); tracking the previous plan")
+            return None
+        plan = DayPlan(date, raw["key"], raw["x"], raw["u"], raw["d_plan"], raw["d_forecast"], raw)
+        self.plans[date] = plan
+        return plan
+
+    def refs_of(self, plan: DayPlan) -> tuple[np.ndarray, np.ndarray]:
+        from ghcli.closed_loop import references
+
+        refs = references(plan.x, plan.u, plan.d_forecast, self.cfg.plan.dt, self.dt_c, self.n)
+        return refs.x_ref, refs.u_ref
+
+    def install(self, date: dt.date, wait: bool) -> None:
+        """Make ``date`` the session's day: its plan if ready, else a held reference on its forecast."""
+        plan = self.collect(date, wait)
+        self.day = date
+        self.replan_due_at, self.pending_replan = None, None
+        self.log.about.setdefault("plans", {})
+        if plan is not None:
+            x_ref, u_ref = self.refs_of(plan)
+            saved = self.log.latest_plan(date.isoformat()) if self.log.about.get("resumed") else None
+            self.session = ControlSession(self.cfg, self.controller, x_ref, u_ref, plan.d_forecast, self.n,
+                                          replan=self._replan_inline if self.wait else None)
+            self.session_plan, self.holding = plan.key, None
+            if saved is not None:  # a resumed run continues on the references it last adopted
+                step, xs, us, key = saved
+                self.session.adopt(step, xs, us)
+                self.session_plan = key
+            self.log.about["plans"][date.isoformat()] = plan.key
+            self.log.save_about()
+            return
+        # no plan yet (being solved, or failed): hold the previous session's end, on this day's forecast
+        d_fc = self._forecast_of(date)
+        if self.session is not None:
+            x_end, u_end = self.session.xr_ext[self.n], self.session.u_ext[self.n - 1]
+        else:
+            x_end, u_end = np.asarray(self.cfg.plan.x0, float), np.zeros(4)
+        x_ref = np.repeat(x_end[None, :], self.n + 1, axis=0)
+        u_ref = np.repeat(u_end[None, :], self.n, axis=0)
+        self.session = ControlSession(self.cfg, self.controller, x_ref, u_ref, d_fc, self.n)
+        why = self.failed_plans.get(date)
+        self.holding = f"plan of {date} failed ({why}): tracking the previous plan's end" if why else \
+            f"plan of {date} is being solved: tracking the previous plan's end"
+        self.session_plan = self.session_plan if self.session_plan else None
+
+    def _forecast_of(self, date: dt.date) -> np.ndarray:
+        from ghcli.weather import day_weather
+        from stages import weather as weather_stage
+
+        try:
+            rec = weather_stage.record(self.ctx)
+            _, d = day_weather(rec, date, self.dt_c, self.n + self.cfg.nmpc.n_horizon)
+            return d
+        except GhcliError:  # no forecast for that day: persistence of the last measurement
+            return np.repeat(self._last_d[None, :], self.n + self.cfg.nmpc.n_horizon, axis=0)
+
+    # ---- re-planning
+    def _due(self, k: int) -> bool:
+        every = round(self.cfg.replan.every_s / self.dt_c)
+        ratio = round(self.cfg.plan.dt / self.dt_c)
+        return every > 0 and k > 0 and k % every == 0 and k // ratio < self.cfg.plan.n_steps
+
+    def _replan_inline(self, k: int, x: np.ndarray, d_now: np.ndarray, f_now: np.ndarray) -> Any:
+        """The session's ``replan`` in wait mode: the worker solves, the answer waits."""
+        if not self._due(k) or self.day not in self.plans:
+            return None
+        out = self.pool.submit(_worker_replan, self.cfg, self.root, self.plans[self.day].raw, k, x, d_now,
+                               f_now).result()
+        self._replan_done(out)
+        return out["refs"]
+
+    def _replan_done(self, out: dict[str, Any]) -> None:
+        if out.get("success") is False:
+            self.warnings.append(f"re-plan at step {out['step']} failed ({out['status']}): keeping the current plan")
+        if out.get("refs") is not None:
+            self.session_plan = f"{self.plans[self.day].key}+replan@{out['step']}"
+            self.log.save_plan(self.day.isoformat(), out["step"], *out["refs"], self.session_plan)
+
+    def _replan_background(self, k: int, x: np.ndarray, d_now: np.ndarray) -> None:
+        """Adopt a finished re-plan; start a due one (background mode)."""
+        fut = self.pending_replan
+        if fut is not None and fut.done():
+            self.pending_replan = None
+            try:
+                out = fut.result()
+            except Exception as exc:
+                out = {"step": k, "refs": None, "success": False, "status": f"worker failed ({exc})"}
+            self._replan_done(out)
+            if out.get("refs") is not None:
+                j = k - out["step"]
+                xs, us = out["refs"]
+                if j < len(us):
+                    self.session.adopt(k, xs[j:], us[j:])
+        elif fut is not None:
+            self.warnings.append("re-plan being solved: tracking the current plan")
+        if self.pending_replan is None and self._due(k) and self.day in self.plans and self.holding is None:
+            f_now = self.session.d_forecast[k]
+            self.pending_replan = self.pool.submit(_worker_replan, self.cfg, self.root, self.plans[self.day].raw,
+                                                   k, x, d_now, f_now)
+
+    # ---- one step
+    def step(self, raw: str | bytes | dict[str, Any]) -> dict[str, Any]:
+        """The answer to one request (a refused request: an error and the last safe command)."""
+        t0 = time.perf_counter()
+        self.warnings: list[str] = []
+        self._x_used = None
+        try:
+            m = parse_request(raw, self.cfg.weather.co2_out_ppm, self.last_time)
+        except ProtocolError as exc:
+            out = answer(None, None, self.last_u, "hold", self.session_plan, error=str(exc))
+            self._log(None, None, out, t0, error=str(exc))
+            return out
+        try:
+            out = self._control(m)
+        except Exception as exc:  # never leave the greenhouse without a command
+            out = answer(m.time, None, self.last_u, "hold", self.session_plan,
+                         error=f"controller failed ({type(exc).__name__}: {str(exc)[:120]}); holding the last command")
+        self._log(m, out.get("step"), out, t0, error=out.get("error"))
+        return out
+
+    def _control(self, m: Measurement) -> dict[str, Any]:
+        self.last_time = m.time
+        self._last_d = m.d
+        date = m.time.date()
+        k = int(round((m.time - dt.datetime.combine(date, dt.time())).total_seconds(), 6) // self.dt_c)
+        if date != self.day:
+            self.request_plan(date, self._midnight_state(date))
+            self.install(date, wait=self.wait)
+        elif self.holding is not None:  # the day's plan may have arrived
+            if date in self.pending_plan and (self.wait or self.pending_plan[date].done()):
+                self.install(date, wait=self.wait)
+            elif date not in self.pending_plan and date not in self.plans:
+                self.request_plan(date, self._midnight_state(date))
+        if self.holding is not None:
+            self.warnings.append(self.holding)
+        seconds_left = 86400 - (m.time - dt.datetime.combine(date, dt.time())).total_seconds()
+        if seconds_left <= PREPLAN_S and self.session is not None:  # tomorrow's plan, from tonight's reference
+            self.request_plan(date + dt.timedelta(days=1), self._midnight_state(date + dt.timedelta(days=1)))
+        x = m.x.copy()
+        if np.isnan(x[3]):  # carry the crop forward from the last step with the model's crop equation
+            if self._crop_step is not None:
+                xp, up, dp = self._crop_step
+                dB = float(np.asarray(self.f(xp, up, dp)).ravel()[3]) * self.dt_c  # one Euler step: B is slow
+                b = self.cfg.bounds
+                self.B = float(np.clip(xp[3] + dB, b.x_hard_min[3], b.x_hard_max[3]))
+            x[3] = self.B
+        else:
+            self.B = float(x[3])
+        self._x_used = x
+        if self.cfg.replan.every_s > 0 and not self.wait:
+            self._replan_background(k, x, m.d)
+        _w, res = self.session.step(k, x, m.d)
+        u = np.asarray(res.u, float)
+        if not np.all(np.isfinite(u)):
+            self.warnings.append("the controller's command was not finite: holding the last command")
+            u, source = self.last_u, "hold"
+        elif self.kind == "network":
+            source = "fallback" if getattr(res, "fallback", False) else "network"
+        else:
+            source = "nmpc"
+        if not getattr(res, "success", True):
+            self.warnings.append(f"NMPC solve failed ({getattr(res, 'status', '?')}): the shifted previous "
+                                 "solution is applied")
+        u = np.clip(u, 0.0, 1.0)
+        self.last_u = u
+        self._crop_step = (x, u, m.d)  # B of the next step, if it is not measured
+        return answer(m.time, k, u, source, self.session_plan, m.estimated, self.warnings,
+                      solve_ms=float(getattr(res, "wall_ms", float("nan"))))
+
+    def _midnight_state(self, date: dt.date) -> tuple[float, ...] | None:
+        """The state a plan of ``date`` starts from: the current plan's reference at midnight, in the hard box
+        (None for the first day: plan.x0, the plan ``ghcli plan`` makes)."""
+        if self.session is None:
+            return None
+        b = self.cfg.bounds
+        x = np.clip(self.session.xr_ext[self.n], b.x_hard_min, b.x_hard_max)
+        if not np.isnan(self.B):
+            x[3] = self.B
+        return tuple(float(v) for v in x)
+
+    def _log(self, m: Measurement | None, k: int | None, out: dict[str, Any], t0: float, error: str | None) -> None:
+        row: dict[str, Any] = {"index": self.steps, "time": None if m is None else m.time.isoformat(),
+                               "day": None if m is None else m.time.date().isoformat(),
+                               "step": -1 if k is None else int(k)}
+        x = getattr(self, "_x_used", None) if m is not None else None
+        for j, name in enumerate(STATE_NAMES):
+            row[name] = float("nan") if x is None else float(x[j])
+        for j, name in enumerate(("T_out", "C_out", "H_out", "Q_rad")):
+            row[name] = float("nan") if m is None else float(m.d[j])
+        for name in INPUT_NAMES:
+            row[name] = float(out["u"][name])
+        row.update({"source": out["source"], "plan": out.get("plan") or "", "error": error or "",
+                    "warnings": "; ".join(out.get("warnings", [])), "estimated": ",".join(out.get("estimated", [])),
+                    "solve_ms": float(out.get("solve_ms", float("nan"))),
+                    "answer_ms": (time.perf_counter() - t0) * 1e3})
+        self.log.append(self.steps, row)
+        self.steps += 1
+
+    def plan_json(self) -> dict[str, Any]:
+        """Today's references as JSON (``GET /v1/plan``)."""
+        if self.session is None:
+            return {"date": None, "plan": None}
+        x_ref, u_ref = self.session.references()
+        t = [(dt.datetime.combine(self.day, dt.time()) + dt.timedelta(seconds=i * self.dt_c)).isoformat()
+             for i in range(self.n)]
+        return {"date": self.day.isoformat(), "plan": self.session_plan, "holding": self.holding, "time": t,
+                **{f"{n}_ref": x_ref[:-1, j].tolist() for j, n in enumerate(STATE_NAMES)},
+                **{f"{n}_ref": u_ref[:, j].tolist() for j, n in enumerate(INPUT_NAMES)}}
+
+    def health(self) -> dict[str, Any]:
+        return {"status": "ok", "version": __version__, "controller": self.kind, "day": str(self.day),
+                "plan": self.session_plan, "holding": self.holding, "steps": self.steps,
+                "planning": sorted(str(d) for d in self.pending_plan), "replanning": self.pending_replan is not None}
+
+    def close(self) -> None:
+        self.log.close()
+        self.pool.shutdown(wait=False, kill_workers=True)
+
+
+def resume_state(log: RunLog) -> dict[str, Any]:
+    """What a resumed runtime continues from: the last logged row (time, B, command)."""
+    df = log.table()
+    ok = df[df["time"].notna()] if len(df) else df
+    if not len(ok):
+        return {"last_time": None, "steps": len(df), "B": None, "u": None}
+    last = ok.iloc[-1]
+    return {"last_time": dt.datetime.fromisoformat(last["time"]), "steps": int(df["index"].max()) + 1,
+            "B": float(last["B"]), "u": np.array([float(last[n]) for n in INPUT_NAMES]),
+            "day": dt.date.fromisoformat(last["day"])}
+
+
+def report(store: Store, name: str, cfg: Config) -> dict[str, Any]:
+    """S, L, V [EUR], violation minutes and the answers' sources of a run, per day, as ``evaluate`` scores them."""
+    from ghcli.economics import score
+
+    log = RunLog.open(store, name)
+    df = log.table()
+    if not len(df):
+        raise GhcliError(f"--report {name}: the run has no complete chunk of steps yet")
+    days = {}
+    for day, g in df[df["step"] >= 0].groupby("day"):
+        g = g.sort_values("step")
+        x = g[list(STATE_NAMES)].to_numpy()
+        u = g[list(INPUT_NAMES)].to_numpy()
+        if len(g) < 2:
+            continue
+        m = score(x, u[:-1], cfg.nmpc.dt, cfg)  # x[i+1] is the state command i led to
+        m["steps"] = int(len(g))
+        m["sources"] = {str(k): int(v) for k, v in g["source"].value_counts().items()}
+        m["errors"] = int((g["error"] != "").sum())
+        m["answer_ms_p99"] = float(np.percentile(g["answer_ms"], 99))
+        days[str(day)] = m
+    refused = int((df["step"] < 0).sum())
+    return {"run": name, "controller": log.about.get("controller"), "days": days, "refused": refused,
+            "rows": int(len(df)), "first": str(df["time"].dropna().iloc[0]), "last": str(df["time"].dropna().iloc[-1])}
+
+
+def check_paths(forecast: str | None) -> None:
+    if forecast is not None and not forecast.strip():
+        raise GhcliError("--forecast '': expected a weather file or a bundled record name")
+
+
+def parse_start_time(text: str | None) -> dt.time:
+    if text is None:
+        return dt.time()
+    try:
+        return dt.time.fromisoformat(text)
+    except ValueError:
+        raise GhcliError(f"--start-time {text!r}: expected HH:MM or HH:MM:SS") from None
+
+
+def default_run_name(date: dt.date, kind: str) -> str:
+    import uuid
+
+    return f"{date.isoformat()}-{kind}-{uuid.uuid4().hex[:6]}"
+
+
+def path_of(store: Store, name: str) -> Path:
+    from ghcli.runlog import run_dir
+
+    return run_dir(store, name)

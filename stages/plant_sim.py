@@ -1,0 +1,153 @@
+"""``ghcli plant-sim``: the simulated greenhouse of ``evaluate``, played to a running ``ghcli control``.
+
+It is the template of a bridge to a climate computer: each minute it sends the measurement (the CVODES
+plant's state under the seeded actual weather of (seed, day, draw) at the forecast-error level, exactly
+the closed loop ``evaluate`` runs) as a protocol-1 request, applies the answer's command to the plant, and
+records the trajectory and the latency of every answer as the client sees it.  ``connect`` is
+``stdio`` (it starts ``ghcli control`` itself, with the same configuration) or ``http://host:port``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import http.client
+import json
+import os
+import subprocess
+import sys
+import time
+import urllib.parse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ghcli.context import RunContext
+from ghcli.errors import GhcliError
+from ghcli.model import INPUT_NAMES, STATE_NAMES
+
+
+class StdioClient:
+    """``ghcli control`` as a child process, protocol 1 on its standard streams."""
+
+    def __init__(self, args: list[str], env: dict[str, str] | None = None, stderr: Any = None) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "stages.cli", "control", *args], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=stderr, text=True, bufsize=1,
+                                     env={**os.environ, **(env or {})})
+        line = self.proc.stdout.readline()
+        if not line:
+            code = self.proc.wait()
+            raise GhcliError(f"plant-sim: ghcli control ended before its hello line (exit {code})")
+        self.hello = json.loads(line)
+
+    def send(self, request: dict[str, Any] | str) -> dict[str, Any]:
+        self.proc.stdin.write((request if isinstance(request, str) else json.dumps(request)) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise GhcliError(f"plant-sim: ghcli control stopped answering (exit {self.proc.poll()})")
+        return json.loads(line)
+
+    def close(self) -> int:
+        if self.proc.stdin and not self.proc.stdin.closed:
+            self.proc.stdin.close()
+        return self.proc.wait(timeout=120)
+
+
+class HttpClient:
+    """A running ``ghcli control --http``, one keep-alive connection."""
+
+    def __init__(self, url: str, token: str | None = None) -> None:
+        u = urllib.parse.urlparse(url)
+        if u.scheme != "http" or not u.hostname or not u.port:
+            raise GhcliError(f"--connect {url}: expected http://host:port")
+        self.conn = http.client.HTTPConnection(u.hostname, u.port, timeout=120)
+        self.headers = {"Content-Type": "application/json"}
+        if token:
+            self.headers["Authorization"] = f"Bearer {token}"
+
+    def request(self, method: str, path: str, body: bytes | None = None) -> tuple[int, dict[str, Any]]:
+        self.conn.request(method, path, body=body, headers=self.headers)
+        res = self.conn.getresponse()
+        return res.status, json.loads(res.read() or b"{}")
+
+    def send(self, request: dict[str, Any] | str) -> dict[str, Any]:
+        body = (request if isinstance(request, str) else json.dumps(request)).encode()
+        status, out = self.request("POST", "/v1/step", body)
+        if status != 200:
+            raise GhcliError(f"plant-sim: POST /v1/step answered {status}: {out.get('error')}")
+        return out
+
+    def close(self) -> int:
+        self.conn.close()
+        return 0
+
+
+def measurement(time_: dt.datetime, x: np.ndarray, d: np.ndarray, send_b: bool = True,
+                send_c_out: bool = True) -> dict[str, Any]:
+    """The protocol-1 request of one step (state and weather as the plant has them)."""
+    xs = {n: float(v) for n, v in zip(STATE_NAMES, x, strict=True)}
+    if not send_b:
+        del xs["B"]
+    ds = {"T_out": float(d[0]), "C_out": float(d[1]), "H_out": float(d[2]), "Q_rad": float(d[3])}
+    if not send_c_out:
+        del ds["C_out"]
+    return {"time": time_.isoformat(), "x": xs, "d": ds}
+
+
+def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, client: Any,
+          on_step: Any = None) -> pd.DataFrame:
+    """Play ``steps`` control steps of ``date`` to ``client``; the trajectory with each answer's latency [ms]."""
+    from ghcli.closed_loop import day_inputs
+    from ghcli.simulate import plant
+    from stages import generate as generate_stage
+    from stages import plan as plan_stage
+    from stages import weather as weather_stage
+
+    cfg = generate_stage.worker_config(ctx.config)
+    rec = weather_stage.record(ctx)
+    n = cfg.dataset.steps_per_day
+    if not 1 <= steps <= n:
+        raise GhcliError(f"--steps {steps}: expected 1 to {n} (dataset.steps_per_day)")
+    p, _ = plan_stage.get(ctx, rec, date)
+    _refs, _d_fc, d_act = day_inputs(cfg, rec, date, p.x, p.u, level, draw, n)
+    sim = plant(cfg)
+    x = np.asarray(p.x[0], float).copy()
+    midnight = dt.datetime.combine(date, dt.time())
+    rows = []
+    import gc
+
+    gc.collect()
+    gc.freeze()  # the client's own collections are not the controller's latency
+    for k in range(steps):
+        req = measurement(midnight + dt.timedelta(seconds=k * cfg.nmpc.dt), x, d_act[k])
+        t0 = time.perf_counter()
+        ans = client.send(req)
+        latency = (time.perf_counter() - t0) * 1e3
+        if "error" in ans:
+            raise GhcliError(f"plant-sim: the controller refused step {k}: {ans['error']}")
+        u = np.array([ans["u"][n_] for n_ in INPUT_NAMES])
+        x_next = sim.step(x, u, d_act[k])
+        rows.append({"step": k, **{n_: x[j] for j, n_ in enumerate(STATE_NAMES)},
+                     **{n_: u[j] for j, n_ in enumerate(INPUT_NAMES)},
+                     **{f"{n_}_next": x_next[j] for j, n_ in enumerate(STATE_NAMES)},
+                     "source": ans["source"], "plan": ans.get("plan"), "warnings": "; ".join(ans["warnings"]),
+                     "latency_ms": latency})
+        x = x_next
+        if on_step is not None:
+            on_step(k)
+    return pd.DataFrame(rows)
+
+
+def write(df: pd.DataFrame, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    df.to_parquet(tmp, index=False)
+    os.replace(tmp, out)
+
+
+def latency(df: pd.DataFrame) -> dict[str, float]:
+    ms = df["latency_ms"].to_numpy()
+    return {"steps": int(len(ms)), "latency_ms_median": float(np.median(ms)), "latency_ms_p99": float(np.percentile(ms, 99)),
+            "latency_ms_max": float(ms.max())}
