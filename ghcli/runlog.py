@@ -23,7 +23,13 @@ import pyarrow.parquet as pq
 from ghcli.errors import GhcliError
 from ghcli.store import RUNS, Store
 
-CHUNK_STEPS = 60  # rows per chunk: one hour of 60 s steps
+# rows per chunk: one hour of 60 s steps (GHCLI_CONTROL_CHUNK_STEPS, 1 to 60, makes them smaller: tests)
+def _chunk_steps() -> int:
+    text = os.environ.get("GHCLI_CONTROL_CHUNK_STEPS", "60")
+    return max(1, min(60, int(text))) if text.isdigit() else 60
+
+
+CHUNK_STEPS = _chunk_steps()
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
 

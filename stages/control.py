@@ -144,6 +144,8 @@ class Runtime:
         self.B = float(cfg.plan.x0[3] if b_start is None else b_start)
         self.last_u = np.zeros(4)  # the last safe command: everything off until the first answer
         self._crop_step: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._last_d: np.ndarray | None = None
+        self._x_used: np.ndarray | None = None
         self.last_time: dt.datetime | None = None
         self.steps = 0  # requests answered (the log's row index)
         self.plans: dict[dt.date, DayPlan] = {}
@@ -239,7 +241,8 @@ class Runtime:
             _, d = day_weather(rec, date, self.dt_c, self.n + self.cfg.nmpc.n_horizon)
             return d
         except GhcliError:  # no forecast for that day: persistence of the last measurement
-            return np.repeat(self._last_d[None, :], self.n + self.cfg.nmpc.n_horizon, axis=0)
+            last = self._last_d if self._last_d is not None else np.array([15.0, self.cfg.weather.co2_out_ppm, 8.0, 0.0])
+            return np.repeat(last[None, :], self.n + self.cfg.nmpc.n_horizon, axis=0)
 
     # ---- re-planning
     def _due(self, k: int) -> bool:
@@ -310,6 +313,9 @@ class Runtime:
         self._last_d = m.d
         date = m.time.date()
         k = int(round((m.time - dt.datetime.combine(date, dt.time())).total_seconds(), 6) // self.dt_c)
+        if k >= self.n:  # past the steps a day has here (dataset.steps_per_day < a day): the day's last step
+            self.warnings.append(f"step {k} is past the day's {self.n} planned steps: tracking its last step")
+            k = self.n - 1
         if date != self.day:
             self.request_plan(date, self._midnight_state(date))
             self.install(date, wait=self.wait)

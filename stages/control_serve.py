@@ -10,8 +10,7 @@ every request without ``Authorization: Bearer <token>`` gets 401 and changes not
 64 kB get 413.  No endpoint reads or writes a path a request names.
 """
 
-from __future__ import annotations
-
+# no ``from __future__ import annotations`` here: FastAPI reads the endpoints' annotations as objects
 import hmac
 import json
 import sys
@@ -21,8 +20,8 @@ from typing import IO, Any
 from ghcli.protocol import MAX_REQUEST_BYTES, hello
 
 
-def serve_stdio(runtime: Any, stdin: IO[str] | None = None, stdout: IO[str] | None = None,
-                facts: dict[str, Any] | None = None) -> int:
+def serve_stdio(runtime: Any, stdin: "IO[str] | None" = None, stdout: "IO[str] | None" = None,
+                facts: "dict[str, Any] | None" = None) -> int:
     """Answer every request line of ``stdin`` on ``stdout``; 0 at the end of input."""
     from ghcli import __version__
 
