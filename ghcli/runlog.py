@@ -12,7 +12,11 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import re
+import struct
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +26,7 @@ import pyarrow.parquet as pq
 
 from ghcli.errors import GhcliError
 from ghcli.store import RUNS, Store
+
 
 # rows per chunk: one hour of 60 s steps (GHCLI_CONTROL_CHUNK_STEPS, 1 to 60, makes them smaller: tests)
 def _chunk_steps() -> int:
@@ -65,8 +70,7 @@ class RunLog:
         self.path, self.about = path, about
         self.rows: list[dict[str, Any]] = []
         self.first_step: int | None = None  # global step index of the open chunk's first row
-        self._writer: Any = None  # a process of its own: building and writing Parquet never delays an answer
-        self._pending: list[Any] = []
+        self._writer: subprocess.Popen | None = None  # a process of its own: Parquet never delays an answer
         self._error: BaseException | None = None
 
     @classmethod
@@ -125,7 +129,7 @@ class RunLog:
         return int(files[-1].stem.rsplit("-", 1)[1]), x, u, meta["key"]
 
     def append(self, index: int, row: dict[str, Any]) -> None:
-        """Row ``index`` (the run's step count); a full chunk is written by the writer process."""
+        """Row ``index`` (the run's step count); a full chunk goes to the writer process."""
         self._check()
         if self.first_step is None:
             self.first_step = index
@@ -134,43 +138,50 @@ class RunLog:
             self._flush(background=True)
 
     def _check(self) -> None:
-        done = [f for f in self._pending if f.done()]
-        for f in done:
-            self._pending.remove(f)
-            if f.exception() is not None:
-                self._error = f.exception()
+        if self._writer is not None and self._writer.poll() not in (None, 0):
+            self._error = RuntimeError(f"the log writer exited with {self._writer.returncode}: "
+                                       f"{self._writer.stderr.read().decode(errors='replace')[-300:]}")
         if self._error is not None:
             raise GhcliError(f"control log: writing a chunk failed ({self._error})")
+
+    def start_writer(self) -> None:
+        """Start the writer: a plain child process that turns pickled chunks on its stdin into Parquet files.
+        The answer's process only pickles and writes a pipe (microseconds); a chunk already handed over is
+        written even if this process is killed (the writer reads to the end of the pipe)."""
+        if self._writer is None:
+            self._writer = subprocess.Popen([sys.executable, "-c", "from ghcli.runlog import writer_main; writer_main()"],
+                                            stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+            try:  # a pipe that holds several chunks, so that handing one over never waits for the writer
+                import fcntl
+
+                fcntl.fcntl(self._writer.stdin.fileno(), 1031, 1 << 20)  # F_SETPIPE_SZ (Linux)
+            except (ImportError, OSError):
+                pass
 
     def _flush(self, background: bool) -> None:
         if self.rows:
             if background:
-                if self._writer is None:
-                    from joblib.externals.loky.process_executor import ProcessPoolExecutor
-
-                    self._writer = ProcessPoolExecutor(max_workers=1)
-                self._pending.append(self._writer.submit(write_chunk, self.path, self.first_step, self.rows))
+                self.start_writer()
+                cols = {n: [r[n] for r in self.rows] for n in self.rows[0]}  # a third of the rows' size
+                blob = pickle.dumps((str(self.path), self.first_step, cols), protocol=pickle.HIGHEST_PROTOCOL)
+                try:
+                    self._writer.stdin.write(struct.pack("<Q", len(blob)) + blob)
+                    self._writer.stdin.flush()
+                except OSError as exc:
+                    self._error = exc
+                    self._check()
             else:
                 write_chunk(self.path, self.first_step, self.rows)
             self.rows, self.first_step = [], None
 
-    def start_writer(self) -> None:
-        """Start the writer process now (a second at start), not at the first full chunk."""
-        from joblib.externals.loky.process_executor import ProcessPoolExecutor
-
-        if self._writer is None:
-            self._writer = ProcessPoolExecutor(max_workers=1)
-            self._writer.submit(int).result()
-
     def close(self) -> None:
         """Write the open chunk (a clean end: end of input, a signal) and wait for the writer."""
-        for f in list(self._pending):
-            f.result()
-        self._check()
-        self._flush(background=False)
         if self._writer is not None:
-            self._writer.shutdown(wait=True)
+            self._writer.stdin.close()
+            self._writer.wait()
+            self._check()
             self._writer = None
+        self._flush(background=False)
 
     def table(self) -> pd.DataFrame:
         """Every logged row, in step order."""
@@ -179,7 +190,23 @@ class RunLog:
 
 def write_chunk(path: Path, first: int, rows: list[dict[str, Any]]) -> None:
     """Rows ``first``... as ``log-<first>.parquet``, atomically."""
-    _atomic_table(path / f"log-{first:08d}.parquet", pa.Table.from_pandas(pd.DataFrame(rows), preserve_index=False))
+    _atomic_table(path / f"log-{first:08d}.parquet", pa.table({n: [r[n] for r in rows] for n in rows[0]}))
+
+
+def writer_main() -> None:
+    """The writer process: length-prefixed pickled (folder, first step, rows) chunks from stdin, until its end."""
+    import io
+
+    os.nice(19)  # the answers' processes come first; the log can wait milliseconds
+    pq.write_table(pa.table({"warm": [0.0]}), io.BytesIO())  # Arrow loaded before the first chunk
+    src = sys.stdin.buffer
+    while True:
+        head = src.read(8)
+        if len(head) < 8:
+            return
+        (size,) = struct.unpack("<Q", head)
+        path, first, cols = pickle.loads(src.read(size))
+        _atomic_table(Path(path) / f"log-{first:08d}.parquet", pa.table(cols))
 
 
 def read_log(path: Path) -> pd.DataFrame:

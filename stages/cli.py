@@ -565,7 +565,7 @@ def control(
     controller_kind: Annotated[str | None, typer.Option("--controller", help="network (needs --model) or nmpc [default: network with --model, else an error].")] = None,
     forecast: Annotated[str | None, typer.Option("--forecast", help="Weather forecast the plans use: a file in any format ghcli reads (read again at every planning time) or a bundled record " + _from_config("weather.source"))] = None,
     date: Annotated[str | None, typer.Option("--date", help="First day, YYYY-MM-DD (typical-year records use month and day) [default: today].")] = None,
-    start_time: Annotated[str | None, typer.Option("--start-time", help="Time of the first request, HH:MM (local standard time) [default: 00:00].")] = None,
+    start_time: Annotated[str | None, typer.Option("--start-time", help="Time of the first request, HH:MM (local standard time); earlier requests are refused [default: 00:00].")] = None,
     replan_every: ReplanOpt = None, safety: SafetyOpt = None, seed: SeedOpt = None,
     b_start: Annotated[float | None, typer.Option("--b-start", help="Crop fresh weight B [kg m-2] to start from when requests omit x.B [default: plan.x0's B].")] = None,
     http: Annotated[str | None, typer.Option("--http", help="Serve HTTP on HOST:PORT instead of stdio (127.0.0.1 unless --token-file).")] = None,
@@ -648,6 +648,8 @@ def _control(p: dict[str, Any]) -> int:
         state = None
     rt = stage.Runtime(ctx, kind, weights, train_key, first, log, b_start=p["b_start"],
                        wait_for_plans=p["wait_for_plans"], notice=_warn)
+    if not p["resume"]:
+        rt.not_before = dt.datetime.combine(first, start)
     if state is not None and state["last_time"] is not None:
         rt.last_time, rt.steps, rt.B, rt.last_u = state["last_time"], state["steps"], state["B"], state["u"]
         log.first_step = None

@@ -127,6 +127,7 @@ class Runtime:
         self.ctx, self.cfg, self.kind, self.log = ctx, ctx.config, kind, log
         self.notice = notice or (lambda _m: None)
         self.wait = wait_for_plans
+        self.not_before: dt.datetime | None = None  # requests before the run's start are refused
         cfg = self.cfg
         self.dt_c = cfg.nmpc.dt
         self.n = cfg.dataset.steps_per_day
@@ -290,7 +291,9 @@ class Runtime:
 
     # ---- one step
     def step(self, raw: str | bytes | dict[str, Any]) -> dict[str, Any]:
-        """The answer to one request (a refused request: an error and the last safe command)."""
+        """The answer to one request (a refused request: an error and the last safe command).  The step is
+        logged by ``after`` (called once the answer is on its way) or at the latest by the next step."""
+        self.after()
         t0 = time.perf_counter()
         self.warnings: list[str] = []
         self._x_used = None
@@ -302,6 +305,8 @@ class Runtime:
             return out
         try:
             out = self._control(m)
+        except ProtocolError as exc:
+            out = answer(None, None, self.last_u, "hold", self.session_plan, error=str(exc))
         except Exception as exc:  # never leave the greenhouse without a command
             out = answer(m.time, None, self.last_u, "hold", self.session_plan,
                          error=f"controller failed ({type(exc).__name__}: {str(exc)[:120]}); holding the last command")
@@ -309,6 +314,9 @@ class Runtime:
         return out
 
     def _control(self, m: Measurement) -> dict[str, Any]:
+        if self.not_before is not None and m.time < self.not_before:
+            raise ProtocolError(f"time {m.time.isoformat()} is before the run's start "
+                                f"{self.not_before.isoformat()} (--date, --start-time)")
         self.last_time = m.time
         self._last_d = m.d
         date = m.time.date()
@@ -371,6 +379,12 @@ class Runtime:
             x[3] = self.B
         return tuple(float(v) for v in x)
 
+    def after(self) -> None:
+        """Log the last step (after its answer was sent, so that writing never delays an answer)."""
+        row, self._row = getattr(self, "_row", None), None
+        if row is not None:
+            self.log.append(row["index"], row)
+
     def _log(self, m: Measurement | None, k: int | None, out: dict[str, Any], t0: float, error: str | None) -> None:
         row: dict[str, Any] = {"index": self.steps, "time": None if m is None else m.time.isoformat(),
                                "day": None if m is None else m.time.date().isoformat(),
@@ -386,7 +400,7 @@ class Runtime:
                     "warnings": "; ".join(out.get("warnings", [])), "estimated": ",".join(out.get("estimated", [])),
                     "solve_ms": float(out.get("solve_ms", float("nan"))),
                     "answer_ms": (time.perf_counter() - t0) * 1e3})
-        self.log.append(self.steps, row)
+        self._row = row
         self.steps += 1
 
     def plan_json(self) -> dict[str, Any]:
@@ -406,6 +420,7 @@ class Runtime:
                 "planning": sorted(str(d) for d in self.pending_plan), "replanning": self.pending_replan is not None}
 
     def close(self) -> None:
+        self.after()
         self.log.close()
         self.pool.shutdown(wait=False, kill_workers=True)
 

@@ -29,6 +29,13 @@ def serve_stdio(runtime: Any, stdin: "IO[str] | None" = None, stdout: "IO[str] |
     stdout = sys.stdout if stdout is None else stdout
     quiet_gc()
     write = stdout.write
+
+    def stop(_signum: int, _frame: Any) -> None:  # a service manager's stop: write the log, then exit
+        raise KeyboardInterrupt
+
+    import signal
+
+    signal.signal(signal.SIGTERM, stop)
     write(json.dumps(hello(__version__, **(facts or {}))) + "\n")
     stdout.flush()
     try:
@@ -37,6 +44,7 @@ def serve_stdio(runtime: Any, stdin: "IO[str] | None" = None, stdout: "IO[str] |
                 continue
             write(json.dumps(runtime.step(line)) + "\n")
             stdout.flush()
+            runtime.after()  # the log, once the answer is out
     finally:
         runtime.close()
     return 0
@@ -67,6 +75,7 @@ def make_app(runtime: Any, token: str | None) -> Any:
     """The FastAPI application serving ``runtime`` (one step at a time)."""
     from fastapi import FastAPI, Request
     from fastapi.responses import JSONResponse
+    from starlette.background import BackgroundTask
 
     app = FastAPI(title="ghcli control", version="1", docs_url=None, redoc_url=None, openapi_url=None)
     lock = threading.Lock()
@@ -95,7 +104,11 @@ def make_app(runtime: Any, token: str | None) -> Any:
                 return JSONResponse({"error": f"request body over {MAX_REQUEST_BYTES} bytes"}, status_code=413)
         with lock:
             out = runtime.step(body)
-        return JSONResponse(out)
+        return JSONResponse(out, background=BackgroundTask(after))
+
+    def after() -> None:  # the log, once the answer is sent
+        with lock:
+            runtime.after()
 
     @app.get("/v1/plan")
     def plan(request: Request) -> JSONResponse:

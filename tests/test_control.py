@@ -280,6 +280,11 @@ def test_kill_then_resume_loses_at_most_the_open_chunk(small_toml, shared_store,
     steps = log["step"].tolist()
     assert len(steps) == len(set(steps))  # nothing twice
     assert steps == [*range(20), *range(25, 41)]  # only the open chunk (20-24) is missing
+    rep = _cli("control", "--report", f"crash-{os.getpid()}", "--config", str(small_toml), "--cache-dir",
+               str(shared_store.root), "--json")
+    assert rep.returncode == 0, rep.stderr
+    day = json.loads(rep.stdout)["days"][DATE]
+    assert day["steps"] == 36 and day["sources"] == {"nmpc": 36} and np.isfinite(day["S_eur"])
 
 
 # ---------------------------------------------------------------- HTTP: the token and the limits

@@ -13,7 +13,7 @@ import typer
 
 from ghcli.config import load_config
 from ghcli.errors import GhcliError
-from stages.cli import app
+from stages.cli import OVERRIDES, app
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -24,10 +24,6 @@ PLACEHOLDERS = {"KEY": "0123456789ab", "KEY2": "0123456789ab", "D": "2001-06-15"
                 "N": "5", "K": "2", "U": "0.05", "DIR": "out", "FILE": "{config}", "FILE.toml": "{config}",
                 "f.png": "f.png", "tcp://host:port": "tcp://127.0.0.1:8786", "tcp://h:p": "tcp://127.0.0.1:8786"}
 
-# Options that are configuration overrides: checked by the same code as a TOML value.
-OVERRIDES = {"weather": "weather.source", "months": "dataset.months", "start": "dataset.start", "seed": "seed",
-             "days": "evaluate.days", "seeds": "evaluate.seeds", "safety": "evaluate.safety",
-             "min_input": "evaluate.min_input", "replan_every": "replan.every_s"}
 
 
 def command_lines(text: str) -> list[str]:
@@ -71,7 +67,8 @@ def check_command(line: str, config: Path) -> None:
     except Exception as exc:  # click's usage errors
         raise AssertionError(f"{line!r}: {exc}") from None
     try:
-        load_config(params.get("config"), {OVERRIDES[k]: (k, v) for k, v in params.items() if k in OVERRIDES})
+        load_config(params.get("config"), {OVERRIDES[k][0]: (OVERRIDES[k][1], v) for k, v in params.items()
+                                           if k in OVERRIDES and k != "x0" and v is not None})
         if params.get("date"):
             parse_date(params["date"])
         if isinstance(params.get("uncertainty"), str):
