@@ -87,6 +87,7 @@ def main() -> None:
     ap.add_argument("--date", default="2001-03-05")
     ap.add_argument("--uncertainty", default="0.1")
     ap.add_argument("--out", default="bench-out/control.json")
+    ap.add_argument("--pace", default="0.05", help="seconds between requests in the background-planning runs")
     a = ap.parse_args()
     common = ["--cache-dir", a.cache_dir]
     net, nmpc = ["--model", a.model], ["--controller", "nmpc"]
@@ -96,10 +97,15 @@ def main() -> None:
     rows["NMPC, stdio"] = plant_sim(common, a.date, a.uncertainty, nmpc, tmp / "nmpc.parquet")
     rows["network, HTTP"] = over_http(common, a.date, a.uncertainty, net, tmp / "net_http.parquet")
     replan = ["--replan-every", "3600"]
+    paced = ["--background-planning", "--pace", a.pace]  # re-plans land while the day runs
     rows["network, stdio, re-planning in the background"] = plant_sim(
-        common, a.date, a.uncertainty, [*net, *replan], tmp / "net_bg.parquet", "--background-planning")
+        common, a.date, a.uncertainty, [*net, *replan], tmp / "net_bg.parquet", *paced)
     rows["NMPC, stdio, re-planning in the background"] = plant_sim(
-        common, a.date, a.uncertainty, [*nmpc, *replan], tmp / "nmpc_bg.parquet", "--background-planning")
+        common, a.date, a.uncertainty, [*nmpc, *replan], tmp / "nmpc_bg.parquet", *paced)
+    for name, file in (("network, stdio, re-planning in the background", "net_bg.parquet"),
+                       ("NMPC, stdio, re-planning in the background", "nmpc_bg.parquet")):
+        bg = pd.read_parquet(tmp / file)
+        rows[name]["replans_adopted"] = int(bg["plan"].nunique() - 1)
     rows["network, stdio, answers wait for re-plans"] = plant_sim(
         common, a.date, a.uncertainty, [*net, *replan], tmp / "net_wait.parquet")
     rows["NMPC, stdio, answers wait for re-plans"] = plant_sim(
@@ -116,12 +122,13 @@ def main() -> None:
 
     m = machine()
     print(f"ghcli control, one day ({a.date}, {float(a.uncertainty) * 100:g} %), {m['cpu']}, {m['cores']} cores\n")
-    print("| run | answers | median [ms] | p99 [ms] | max [ms] | largest state difference to evaluate (relative) |")
-    print("|---|---|---|---|---|---|")
+    print("| run | answers | median [ms] | p99 [ms] | max [ms] | re-plans adopted | largest state difference "
+          "to evaluate (relative) |")
+    print("|---|---|---|---|---|---|---|")
     for name, r in rows.items():
         diff = r.get("max_state_difference_rel")
         print(f"| {name} | {r['steps']} | {r['latency_ms_median']:.2f} | {r['latency_ms_p99']:.2f} | "
-              f"{r['latency_ms_max']:.2f} | {'-' if diff is None else f'{diff:.1e}'} |")
+              f"{r['latency_ms_max']:.2f} | {r.get('replans_adopted', '-')} | {'-' if diff is None else f'{diff:.1e}'} |")
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps({"machine": m, "date": a.date, "uncertainty": a.uncertainty, "runs": rows},
                                       indent=1))

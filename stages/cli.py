@@ -682,6 +682,7 @@ def plant_sim(
     connect: Annotated[str, typer.Option("--connect", help="stdio (start ghcli control here, with these settings) or http://HOST:PORT of a running one.")] = "stdio",
     token_file: Annotated[str | None, typer.Option("--token-file", help="Bearer token file for --connect http://...")] = None,
     out: Annotated[str | None, typer.Option("--out", help="Write the trajectory (state, command, source, latency per step) to this .parquet file.")] = None,
+    pace: Annotated[float, typer.Option("--pace", help="Seconds of wall time between requests, at least (60 = real time; 0 = as fast as the controller answers).")] = 0.0,
     background_planning: Annotated[bool, typer.Option("--background-planning", help="With --connect stdio: let ghcli control plan in the background as on a greenhouse (default: answers wait for due plans, the evaluated controller).")] = False,
     model: ModelOpt = None,
     controller_kind: Annotated[str | None, typer.Option("--controller", help="network (with --model) or nmpc, for --connect stdio.")] = None,
@@ -727,7 +728,9 @@ def plant_sim(
         else:
             client = stage.HttpClient(connect, read_token(token_file) if token_file else None)
         try:
-            df = stage.drive(ctx, day, levels[0], draw, n, client)
+            if not 0 <= pace <= 3600:
+                raise GhcliError(f"--pace {pace}: expected 0 to 3600 s")
+            df = stage.drive(ctx, day, levels[0], draw, n, client, pace_s=pace)
         finally:
             client.close()
         if target is not None:

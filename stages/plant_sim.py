@@ -97,8 +97,9 @@ def measurement(time_: dt.datetime, x: np.ndarray, d: np.ndarray, send_b: bool =
 
 
 def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, client: Any,
-          on_step: Any = None) -> pd.DataFrame:
-    """Play ``steps`` control steps of ``date`` to ``client``; the trajectory with each answer's latency [ms]."""
+          on_step: Any = None, pace_s: float = 0.0) -> pd.DataFrame:
+    """Play ``steps`` control steps of ``date`` to ``client``, a request at most every ``pace_s`` seconds of
+    wall time (0: as fast as the controller answers); the trajectory with each answer's latency [ms]."""
     from ghcli.closed_loop import day_inputs
     from ghcli.simulate import plant
     from stages import generate as generate_stage
@@ -120,7 +121,11 @@ def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, c
 
     gc.collect()
     gc.freeze()  # the client's own collections are not the controller's latency
+    next_at = time.perf_counter()
     for k in range(steps):
+        if pace_s > 0:
+            time.sleep(max(0.0, next_at - time.perf_counter()))
+            next_at = max(next_at + pace_s, time.perf_counter())
         req = measurement(midnight + dt.timedelta(seconds=k * cfg.nmpc.dt), x, d_act[k])
         t0 = time.perf_counter()
         ans = client.send(req)

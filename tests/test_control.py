@@ -345,3 +345,34 @@ def test_http_off_loopback_needs_a_token(small_toml, tmp_path):
                "--cache-dir", str(tmp_path / "c"))
     assert res.returncode == 2 and "needs --token-file" in res.stderr and "Traceback" not in res.stderr
     assert not (tmp_path / "c").exists()
+
+
+def test_background_replans_never_block_and_are_adopted(replan_toml, shared_store, small_policy):
+    """Without --wait-for-plans a due re-plan is solved by the worker while answers go on from the current
+    plan (and say so); the first answer after it is done tracks the new plan."""
+    proc = subprocess.Popen([sys.executable, "-m", "stages.cli", "control", "--controller", "nmpc", "--date", DATE,
+                             "--config", str(replan_toml), "--cache-dir", str(shared_store.root)],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+    try:
+        json.loads(proc.stdout.readline())
+
+        def send(k: int) -> dict:
+            t = dt.datetime.fromisoformat(f"{DATE}T00:00:00") + dt.timedelta(minutes=k)
+            proc.stdin.write(json.dumps({"time": t.isoformat(), **GOOD}) + "\n")
+            proc.stdin.flush()
+            return json.loads(proc.stdout.readline())
+
+        answers = [send(k) for k in range(11)]  # the re-plan due at step 10 goes to the worker
+        assert "replan" not in answers[10]["plan"]
+        k, deadline = 11, time.monotonic() + 300
+        while "replan" not in answers[-1]["plan"]:
+            assert time.monotonic() < deadline and k < 60, "the background re-plan was never adopted"
+            time.sleep(0.5)
+            answers.append(send(k))
+            k += 1
+        waiting = [a for a in answers[11:-1]]
+        assert all("re-plan being solved" in " ".join(a["warnings"]) for a in waiting)
+        assert answers[-1]["plan"].endswith("replan@10") and answers[-1]["source"] == "nmpc"
+    finally:
+        proc.stdin.close()
+        assert proc.wait(timeout=120) == 0
