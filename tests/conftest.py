@@ -30,6 +30,18 @@ days = 1
 """
 
 
+# A test that needs one of these is slow whatever it asserts: they label days, train, or plan with the
+# full planner (tests/test_*.py mark the rest explicitly; ``pytest -m "not slow"`` is the fast tier).
+HEAVY_FIXTURES = {"small_dataset", "small_policy", "planned", "solve", "solve_cold", "other_weather", "stdio_nmpc",
+                  "replan_toml"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if HEAVY_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def small_toml(tmp_path_factory: pytest.TempPathFactory) -> Path:
     p = tmp_path_factory.mktemp("cfg") / "small.toml"

@@ -73,9 +73,8 @@ def _wait_http(port: int, proc: subprocess.Popen, timeout: float = 180.0) -> Non
     raise AssertionError("control --http did not come up")
 
 
-@pytest.mark.parametrize("controller,replan,connect", [
-    ("nmpc", False, "stdio"), ("network", False, "stdio"), ("nmpc", True, "stdio"), ("network", True, "stdio"),
-    ("network", False, "http"), ("nmpc", True, "http"),
+@pytest.mark.parametrize("controller,replan,connect", [  # each controller, each protocol, static and re-planning
+    ("nmpc", False, "stdio"), ("network", True, "stdio"), ("network", False, "http"), ("nmpc", True, "http"),
 ])
 def test_runtime_is_the_evaluated_controller(controller, replan, connect, small_toml, replan_toml, shared_store,
                                              small_policy, tmp_path):

@@ -10,6 +10,8 @@ import pytest
 
 from stages import evaluate
 
+pytestmark = pytest.mark.slow  # solves NLPs or runs closed loops
+
 
 @pytest.fixture(scope="module")
 def result(small_ctx, small_policy):

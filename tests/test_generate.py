@@ -12,10 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from ghcli.closed_loop import W_NAMES
 from ghcli.store import Store
 from stages import generate
+
+pytestmark = pytest.mark.slow  # solves NLPs or runs closed loops
 
 TIMING = list(generate.TIMING_COLUMNS)
 

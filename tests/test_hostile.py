@@ -226,6 +226,7 @@ def test_paths_of_the_wrong_kind(runner, cache, tmp_path):
     assert a_file.read_text() == "x" and a_dir.is_dir()
 
 
+@pytest.mark.slow  # the nmpc refusal comes after the day is planned
 def test_outputs_where_no_folder_can_be(runner, cache, tmp_path):
     """A figure or a store below a file is refused before any work, with the folder named."""
     a_file = tmp_path / "file.txt"
@@ -432,6 +433,7 @@ DAMAGE = {
 }
 
 
+@pytest.mark.slow  # plans a day
 @pytest.mark.parametrize("damage", list(DAMAGE))
 def test_damaged_artifact_is_quarantined_reported_and_recomputed(runner, planned, tmp_path, damage):
     cache, art, out = _plan_copy(planned, tmp_path)
@@ -589,6 +591,7 @@ def _interrupt_when(args: list[str], marker: str, cache: Path, delay: float) -> 
     return subprocess.CompletedProcess(args, proc.returncode, out, "".join(seen) + err)
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_a_plan_stores_nothing(tmp_path):
     cache = tmp_path / "c"
     res = _interrupt_when(["plan", "--date", "2001-04-01"], "solving the plan", cache, 1.0)
@@ -597,6 +600,7 @@ def test_ctrl_c_during_a_plan_stores_nothing(tmp_path):
     assert not (cache / "plan").exists() or not any((cache / "plan").iterdir())
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_the_nmpc_loop_exits_130(tmp_path):
     cache = tmp_path / "c"
     subprocess.run([sys.executable, "-m", "stages.cli", "plan", "--date", "2001-07-15", "--cache-dir", str(cache)],

@@ -117,6 +117,7 @@ def other_weather(tmp_path_factory) -> str:
     return str(path)
 
 
+@pytest.mark.slow
 def test_every_field_changes_exactly_the_keys_of_the_stages_that_read_it(other_weather):
     base_cfg = Config()
     base = all_keys(base_cfg)
@@ -142,6 +143,7 @@ def test_declarations_name_real_fields():
         assert set(ups) <= set(READS), (stage, ups)
 
 
+@pytest.mark.slow
 def test_a_field_at_its_legacy_value_stays_out_of_keys():
     """Fields added after artifacts were keyed (``par(legacy=...)``) enter a key only away from the value
     that reproduces the code before them (plan.start = "cold", plan.mid_factor = 1, plan.acceptable_iter = 3,

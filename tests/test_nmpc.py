@@ -18,6 +18,8 @@ from ghcli.simulate import planner
 from ghcli.weather import load_weather
 from tests.regen_golden import DATE, GOLDEN, golden_loop
 
+pytestmark = pytest.mark.slow  # solves NLPs or runs closed loops
+
 
 def test_golden_closed_loop():
     """40 steps against tests/data/nmpc_golden.parquet (regenerate: python -m tests.regen_golden)."""

@@ -14,6 +14,8 @@ from ghcli.economics import score
 from ghcli.simulate import planner
 from tests.conftest import invoke_json
 
+pytestmark = pytest.mark.slow  # solves NLPs or runs closed loops
+
 CFG = Config()
 COLD = dataclasses.replace(CFG, plan=dataclasses.replace(CFG.plan, start="cold"))  # the start before plan.start
 N = CFG.plan.n_steps

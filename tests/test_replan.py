@@ -17,6 +17,8 @@ from ghcli.simulate import controller, planner, record, replanner, simulate_day
 from ghcli.weather import day_weather
 from tests.conftest import replace
 
+pytestmark = pytest.mark.slow  # solves NLPs or runs closed loops
+
 DAY = dt.date(2001, 7, 10)
 
 

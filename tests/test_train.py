@@ -204,6 +204,7 @@ def test_export_cli(runner, small_ctx, small_policy, small_toml, tmp_path):
     assert res.exit_code == 2 and "--format" in res.stderr
 
 
+@pytest.mark.slow
 def test_dagger_drives_the_climate_the_dataset_was_labelled_on(runner, small_toml, tmp_path):
     """generate --weather bleiswijk, then train --dataset KEY under a Greensboro configuration: the DAgger
     round plans and relabels Bleiswijk days (it once read weather.source and drove Greensboro)."""
