@@ -20,7 +20,6 @@ import dataclasses
 import datetime as dt
 import time
 from concurrent.futures import Future
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -156,7 +155,6 @@ class Runtime:
         self.holding: str | None = None  # why the session tracks a held reference, if it does
         self.pending_plan: dict[dt.date, Future] = {}
         self.pending_replan: Future | None = None
-        self.replan_due_at: int | None = None
         self.failed_plans: dict[dt.date, str] = {}
         root = str(ctx.store.root.resolve())
         self.root = root
@@ -204,7 +202,7 @@ class Runtime:
         """Make ``date`` the session's day: its plan if ready, else a held reference on its forecast."""
         plan = self.collect(date, wait)
         self.day = date
-        self.replan_due_at, self.pending_replan = None, None
+        self.pending_replan = None
         self.log.about.setdefault("plans", {})
         if plan is not None:
             x_ref, u_ref = self.refs_of(plan)
@@ -231,7 +229,6 @@ class Runtime:
         why = self.failed_plans.get(date)
         self.holding = f"plan of {date} failed ({why}): tracking the previous plan's end" if why else \
             f"plan of {date} is being solved: tracking the previous plan's end"
-        self.session_plan = self.session_plan if self.session_plan else None
 
     def _forecast_of(self, date: dt.date) -> np.ndarray:
         from ghcli.weather import day_weather
@@ -463,11 +460,6 @@ def report(store: Store, name: str, cfg: Config) -> dict[str, Any]:
             "rows": int(len(df)), "first": str(df["time"].dropna().iloc[0]), "last": str(df["time"].dropna().iloc[-1])}
 
 
-def check_paths(forecast: str | None) -> None:
-    if forecast is not None and not forecast.strip():
-        raise GhcliError("--forecast '': expected a weather file or a bundled record name")
-
-
 def parse_start_time(text: str | None) -> dt.time:
     if text is None:
         return dt.time()
@@ -482,8 +474,3 @@ def default_run_name(date: dt.date, kind: str) -> str:
 
     return f"{date.isoformat()}-{kind}-{uuid.uuid4().hex[:6]}"
 
-
-def path_of(store: Store, name: str) -> Path:
-    from ghcli.runlog import run_dir
-
-    return run_dir(store, name)
