@@ -103,10 +103,14 @@ def test_c_export_of_an_untrained_network_matches_numpy(tmp_path):
 
     torch.manual_seed(1)
     w = PolicyWeights.from_net(PolicyNet((6, 6)))
-    if compiler() is None:
-        pytest.skip("no C compiler on this machine")  # CI installs gcc; the C path is also in the slow tests
-    lib = compile_c(w, tmp_path)
+    from ghcli.errors import GhcliError
     from ghcli.export import CPolicy
+
+    if compiler() is None:  # without one the C export says so (CI installs gcc, so the numbers are checked)
+        with pytest.raises(GhcliError, match="no C compiler"):
+            compile_c(w, tmp_path)
+        return
+    lib = compile_c(w, tmp_path)
 
     c, ref = CPolicy(lib), NumpyPolicy(w)
     x = np.random.default_rng(0).normal(size=(20, 16)) * 10 + 50
