@@ -73,14 +73,17 @@ def _number(obj: dict[str, Any], where: str, name: str, lo: float, hi: float, re
 
 
 def parse_time(text: Any) -> dt.datetime:
-    """An ISO 8601 time without a UTC offset (the record's local standard time); an offset is converted away."""
+    """An ISO 8601 time without a UTC offset: the weather record's local standard time (an offset is refused,
+    since the runtime cannot know which offset the record's standard time has)."""
     if not isinstance(text, str):
         raise ProtocolError(f"time must be an ISO 8601 string, got {json.dumps(text)[:40]}")
     try:
         t = dt.datetime.fromisoformat(text)
     except ValueError:
         raise ProtocolError(f"time {text[:40]!r} is not an ISO 8601 time") from None
-    return t.replace(tzinfo=None) if t.tzinfo is None else t.astimezone(dt.UTC).replace(tzinfo=None)
+    if t.tzinfo is not None:
+        raise ProtocolError(f"time {text[:40]!r} has a UTC offset: send the weather record's local standard time")
+    return t
 
 
 def parse_request(raw: str | bytes | dict[str, Any], co2_out_ppm: float,

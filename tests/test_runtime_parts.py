@@ -37,6 +37,11 @@ def test_missing_b_and_c_out_are_marked_estimated():
     assert np.isnan(m.x[3]) and m.d[1] == 420.0 and m.estimated == ["B", "C_out"]
 
 
+def test_a_time_with_an_offset_is_refused():
+    with pytest.raises(ProtocolError, match="UTC offset"):
+        parse_request({**REQ, "time": "2001-06-15T00:01:00+02:00"}, 415.0)
+
+
 def test_times_must_increase():
     m = parse_request(REQ, 415.0)
     with pytest.raises(ProtocolError, match="not after the previous"):
