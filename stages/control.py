@@ -44,8 +44,10 @@ PREPLAN_S = 3600.0  # the next day is planned this long before midnight
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_plan(cfg: Config, root: str, date: str, x0: tuple[float, ...] | None) -> dict[str, Any]:
-    """The plan of ``date`` from ``x0`` (None: plan.x0) on the forecast read now; what the runtime needs of it."""
+def _worker_plan(cfg: Config, root: str, date: str, x0: tuple[float, ...] | None,
+                 key: str | None = None) -> dict[str, Any]:
+    """The plan of ``date`` from ``x0`` (None: plan.x0) on the forecast read now, or the stored plan ``key`` (a
+    resumed run's); what the runtime needs of it."""
     from ghcli.weather import day_weather
     from stages import plan as plan_stage
     from stages import weather as weather_stage
@@ -56,7 +58,8 @@ def _worker_plan(cfg: Config, root: str, date: str, x0: tuple[float, ...] | None
     day = dt.date.fromisoformat(date)
     try:
         rec = weather_stage.record(ctx)
-        plan, _ = plan_stage.get(ctx, rec, day)
+        art = ctx.store.get(plan_stage.STAGE, key) if key is not None else None
+        plan = plan_stage.from_artifact(art) if art is not None else plan_stage.get(ctx, rec, day)[0]
         _, d_fc = day_weather(rec, day, cfg.nmpc.dt, cfg.dataset.steps_per_day + cfg.nmpc.n_horizon)
     except GhcliError as exc:
         return {"date": date, "ok": False, "status": str(exc)}
@@ -170,7 +173,8 @@ class Runtime:
     def request_plan(self, date: dt.date, x0: tuple[float, ...] | None) -> None:
         if date in self.plans or date in self.pending_plan:
             return
-        self.pending_plan[date] = self.pool.submit(_worker_plan, self.cfg, self.root, date.isoformat(), x0)
+        known = self.log.about.get("plans", {}).get(date.isoformat()) if self.log.about.get("resumed") else None
+        self.pending_plan[date] = self.pool.submit(_worker_plan, self.cfg, self.root, date.isoformat(), x0, known)
 
     def collect(self, date: dt.date, wait: bool) -> DayPlan | None:
         """The plan of ``date`` if it is ready (waiting for it with ``wait``), else None."""

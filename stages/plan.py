@@ -59,7 +59,7 @@ def key(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...
                      {"weather": weather_stage.key(ctx, rec, ctx.config.plan.dt)})
 
 
-def _from_artifact(art: Artifact) -> Plan:
+def from_artifact(art: Artifact) -> Plan:
     df = art.table().to_pandas()
     x = df[[f"{n}_ref" for n in STATE_NAMES]].to_numpy()
     x = np.vstack([x, np.asarray(art.meta["metrics"]["x_end"])])
@@ -75,7 +75,7 @@ def get(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...
     k = key(ctx, rec, date, x0)
     art = ctx.store.get(STAGE, k)
     if art is not None:
-        return _from_artifact(art), True
+        return from_artifact(art), True
     solver = planner(cfg, ctx.store, notice=ctx.store.notice)
     ctx.log(f"solving the plan of {date} ({cfg.plan.n_steps} x {cfg.plan.dt:g} s, IPOPT)")
     with interruptible():
@@ -97,7 +97,7 @@ def get(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...
                "weather_key": weather_stage.key(ctx, rec, 300)}
     art = ctx.store.put(STAGE, k, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
                         metrics=metrics)
-    return _from_artifact(art), False
+    return from_artifact(art), False
 
 
 def run(ctx: RunContext, date: dt.date, plot: Path | None = None) -> StageResult:
