@@ -19,11 +19,9 @@ from __future__ import annotations
 import argparse
 import json
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -43,29 +41,14 @@ def plant_sim(common: list[str], date: str, level: str, who: list[str], out: Pat
     return cli("plant-sim", "--date", date, "--uncertainty", level, *who, *common, "--out", str(out), *extra)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def over_http(common: list[str], date: str, level: str, who: list[str], out: Path) -> dict:
-    import http.client
+    from stages.plant_sim import free_port, wait_for_server
 
     port = free_port()
     server = subprocess.Popen([sys.executable, "-m", "stages.cli", "control", *who, *common, "--date", date,
                                "--wait-for-plans", "--http", f"127.0.0.1:{port}"], stderr=subprocess.PIPE, text=True)
     try:
-        while True:
-            try:
-                c = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
-                c.request("GET", "/v1/health")
-                c.getresponse().read()
-                break
-            except OSError:
-                if server.poll() is not None:
-                    raise SystemExit(f"control --http failed: {server.stderr.read()}") from None
-                time.sleep(0.3)
+        wait_for_server(port, server)
         return cli("plant-sim", "--date", date, "--uncertainty", level, "--connect", f"http://127.0.0.1:{port}",
                    *common, "--out", str(out))
     finally:

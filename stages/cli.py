@@ -646,13 +646,13 @@ def _control(p: dict[str, Any]) -> int:
                                           "start_time": start.isoformat(), "version": __version__,
                                           "config": ctx.config.to_dict()})
         state = None
+    echo(f"ghcli: control: loading the solvers (compiled once per store) and planning {first}", err=True)
     rt = stage.Runtime(ctx, kind, weights, train_key, first, log, b_start=p["b_start"],
                        wait_for_plans=p["wait_for_plans"], notice=_warn)
     if not p["resume"]:
         rt.not_before = dt.datetime.combine(first, start)
-    if state is not None and state["last_time"] is not None:
-        rt.last_time, rt.steps, rt.B, rt.last_u = state["last_time"], state["steps"], state["B"], state["u"]
-        log.first_step = None
+    if state is not None:
+        rt.resume_from(state)
     facts = {"run": name, "controller": kind, "plan": rt.session_plan, "resumed": bool(p["resume"])}
     if host is None:
         return serve_stdio(rt, facts=facts)

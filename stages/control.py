@@ -420,6 +420,11 @@ class Runtime:
                 "plan": self.session_plan, "holding": self.holding, "steps": self.steps,
                 "planning": sorted(str(d) for d in self.pending_plan), "replanning": self.pending_replan is not None}
 
+    def resume_from(self, state: dict[str, Any]) -> None:
+        """Continue after the last logged step of a crashed run (``resume_state``)."""
+        if state["last_time"] is not None:
+            self.last_time, self.steps, self.B, self.last_u = state["last_time"], state["steps"], state["B"], state["u"]
+
     def close(self) -> None:
         self.after()
         self.log.close()

@@ -84,6 +84,34 @@ class HttpClient:
         return 0
 
 
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free on ``host`` now (for a controller started on loopback)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind((host, 0))
+        return sock.getsockname()[1]
+
+
+def wait_for_server(port: int, proc: subprocess.Popen | None = None, host: str = "127.0.0.1",
+                    timeout_s: float = 180.0) -> None:
+    """Wait until ``ghcli control --http`` answers on ``host:port`` (any status, a token may be required);
+    an error if ``proc`` (the server, if started here) exits first or ``timeout_s`` passes."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if proc is not None and proc.poll() is not None:
+            raise GhcliError(f"plant-sim: ghcli control --http exited {proc.returncode} before answering")
+        try:
+            conn = http.client.HTTPConnection(host, port, timeout=2)
+            conn.request("GET", "/v1/health")
+            conn.getresponse().read()
+            conn.close()
+            return
+        except OSError:
+            time.sleep(0.3)
+    raise GhcliError(f"plant-sim: nothing answered on http://{host}:{port} within {timeout_s:g} s")
+
+
 def measurement(time_: dt.datetime, x: np.ndarray, d: np.ndarray, send_b: bool = True,
                 send_c_out: bool = True) -> dict[str, Any]:
     """The protocol-1 request of one step (state and weather as the plant has them)."""

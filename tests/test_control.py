@@ -8,7 +8,6 @@ import datetime as dt
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,6 +18,7 @@ import pandas as pd
 import pytest
 
 from ghcli.model import INPUT_NAMES, STATE_NAMES
+from stages.plant_sim import free_port, wait_for_server
 
 pytestmark = pytest.mark.slow
 
@@ -50,29 +50,6 @@ def _evaluated(cfg_path: Path, store_root: Path, controller: str) -> pd.DataFram
     return t[t["controller"] == controller].sort_values("step").reset_index(drop=True)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_http(port: int, proc: subprocess.Popen, timeout: float = 180.0) -> None:
-    import http.client
-
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if proc.poll() is not None:
-            raise AssertionError(f"control --http exited {proc.returncode}: {proc.stderr.read()}")
-        try:
-            c = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
-            c.request("GET", "/v1/health")
-            c.getresponse().read()
-            return
-        except OSError:
-            time.sleep(0.3)
-    raise AssertionError("control --http did not come up")
-
-
 @pytest.mark.parametrize("controller,replan,connect", [  # each controller, each protocol, static and re-planning
     ("nmpc", False, "stdio"), ("network", True, "stdio"), ("network", False, "http"), ("nmpc", True, "http"),
 ])
@@ -89,12 +66,12 @@ def test_runtime_is_the_evaluated_controller(controller, replan, connect, small_
         res = _cli("plant-sim", "--date", DATE, "--uncertainty", "0.1", *who, *common, "--out", str(out), "--json")
         assert res.returncode == 0, res.stderr
     else:
-        port = _free_port()
+        port = free_port()
         server = subprocess.Popen([sys.executable, "-m", "stages.cli", "control", *who, *common, "--date", DATE,
                                    "--wait-for-plans", "--http", f"127.0.0.1:{port}"],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            _wait_http(port, server)
+            wait_for_server(port, server)
             res = _cli("plant-sim", "--date", DATE, "--uncertainty", "0.1", "--connect", f"http://127.0.0.1:{port}",
                        *common, "--out", str(out), "--json")
             assert res.returncode == 0, res.stderr
@@ -294,23 +271,17 @@ def test_http_needs_the_token_and_refuses_large_bodies(small_toml, shared_store,
 
     token = tmp_path / "token"
     token.write_text("s3cret-token-of-some-length\n")
-    port = _free_port()
+    port = free_port()
     server = subprocess.Popen([sys.executable, "-m", "stages.cli", "control", "--controller", "nmpc", "--date", DATE,
                                "--config", str(small_toml), "--cache-dir", str(shared_store.root), "--http",
                                f"127.0.0.1:{port}", "--token-file", str(token)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 180
-        while True:
-            try:
-                c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
-                c.request("GET", "/v1/health")
-                r = c.getresponse()
-                r.read()
-                break
-            except OSError:
-                assert server.poll() is None and time.monotonic() < deadline
-                time.sleep(0.3)
+        wait_for_server(port, server)
+        c = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+        c.request("GET", "/v1/health")
+        r = c.getresponse()
+        r.read()
         assert r.status == 401
         c = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
         body = json.dumps({"time": f"{DATE}T00:00:00", **GOOD}).encode()
