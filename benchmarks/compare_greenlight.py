@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import hashlib
 import json
 import math
 import subprocess
@@ -46,10 +47,20 @@ from ghcli.model import greenhouse_fluxes
 from ghcli.plant import Plant
 from ghcli.weather import WeatherRecord, load_weather, sample
 
-DAYS = {
-    "bleiswijk": ["2009-10-25", "2009-11-15", "2009-12-10", "2010-01-10", "2010-02-01"],
-    "greensboro": ["2001-01-15", "2001-04-15", "2001-06-15", "2001-08-01", "2001-10-15"],
+# Two sets of days, both covering the seasons of both records, with hot and dull days: the crop is
+# calibrated on CALIBRATION (the ten days first compared) and reported on REPORT (chosen before
+# either model was run on them).
+DAY_SETS = {
+    "calibration": {
+        "bleiswijk": ["2009-10-25", "2009-11-15", "2009-12-10", "2010-01-10", "2010-02-01"],
+        "greensboro": ["2001-01-15", "2001-04-15", "2001-06-15", "2001-08-01", "2001-10-15"],
+    },
+    "report": {
+        "bleiswijk": ["2009-10-30", "2009-11-28", "2009-12-22", "2010-01-22", "2010-02-05"],
+        "greensboro": ["2001-02-20", "2001-05-15", "2001-07-10", "2001-09-15", "2001-11-25"],
+    },
 }
+SERIES = ["tAir", "tCan", "co2InPpm", "rhIn", "iGlob", "tOut"]  # kept per 300 s for the compared day
 DRIVER = Path(__file__).with_name("greenlight_driver.py")
 DM_CONTENT = 0.065  # dry-matter content of fresh biomass behind k_B_CO2 [-]
 T_SET, T_VENT, RH_VENT, CO2_SET = 18.0, 26.0, 90.0, 800.0
@@ -156,14 +167,28 @@ def run_greenlight(python: str, weather: Path, mods: list[dict], out: Path) -> p
     return read_greenlight(out)
 
 
-def greenlight_day(python: str, rec: WeatherRecord, day: dt.date, work: Path, gl_file: Path | None) -> dict[str, float]:
+def greenlight_day(python: str, rec: WeatherRecord, day: dt.date, work: Path, gl_file: Path | None,
+                   cache: dict) -> dict:
+    """GreenLight's figures for one day, from ``cache`` when its inputs (weather file, modifications) are unchanged."""
     weather = work / f"w_{rec.name}_{day}.csv"
     greenlight_weather(rec, day, weather, gl_file)
+    key = hashlib.sha256(weather.read_bytes() + json.dumps([greenlight_mods(None), greenlight_mods(1.0)]).encode()
+                         ).hexdigest()[:16]
+    if key not in cache:
+        cache[key] = {"record": rec.name, "day": str(day), **_greenlight_run_day(python, rec, day, work, weather)}
+    return cache[key]
+
+
+def _greenlight_run_day(python: str, rec: WeatherRecord, day: dt.date, work: Path, weather: Path) -> dict:
     with ThreadPoolExecutor(2) as pool:
         f_heat = pool.submit(run_greenlight, python, weather, greenlight_mods(None), work / f"h_{rec.name}_{day}.csv")
         f_free = pool.submit(run_greenlight, python, weather, greenlight_mods(1.0), work / f"f_{rec.name}_{day}.csv")
         h, f = f_heat.result(), f_free.result()
     s = h[(h["Time"] >= 86400) & (h["Time"] < 2 * 86400)]
+    crop = {k: float((s[k] * 300).sum() / 1000) for k in ("mcAirBuf", "mcBufAir", "mcOrgAir")}  # [g CH2O m-2 d-1]
+    crop["buffer_change"] = float((h.loc[h["Time"] == 2 * 86400 - 300, "cBuf"].iloc[0]
+                                   - h.loc[h["Time"] == 86400, "cBuf"].iloc[0]) / 1000)
+    series = {k: [round(float(v), 4) for v in s[k]] for k in SERIES}
     heat = float(((s["hBoilPipe"] + s["hBoilGroPipe"]) * 300).sum() / 3.6e6)
     trans = float((s["mvCanAir"] * 300).sum())
     growth = float(((s["mcAirBuf"] - s["mcBufAir"] - s["mcOrgAir"]) * 300).sum() / 1000)
@@ -171,7 +196,8 @@ def greenlight_day(python: str, rec: WeatherRecord, day: dt.date, work: Path, gl
     t_1h = float(f.loc[f["Time"] == 86400 + 3600, "tAir"].iloc[0])
     t_out = float(f.loc[f["Time"] == 86400, "tOut"].iloc[0])
     return {"heat_kWh_m2": heat, "transpiration_kg_m2": trans, "growth_gDM_m2": growth,
-            "free_cooling_K_h": t_mid - t_1h, "T_minus_Tout_K": t_mid - t_out, "T_max": float(s["tAir"].max())}
+            "free_cooling_K_h": t_mid - t_1h, "T_minus_Tout_K": t_mid - t_out, "T_max": float(s["tAir"].max()),
+            "crop": crop, "series": series}
 
 
 def greenlight_resources(python: str) -> Path:
@@ -201,24 +227,35 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--greenlight-python", default=sys.executable, help="interpreter with greenlight 2.0.5 installed")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/greenlight.json"))
+    ap.add_argument("--reference", type=Path, default=Path("benchmarks/results/greenlight_reference.json"),
+                    help="cache of GreenLight's figures, keyed by a hash of its inputs (reused when they match)")
+    ap.add_argument("--sets", default="calibration,report", help=f"day sets, of {sorted(DAY_SETS)}")
     ap.add_argument("--records", default="bleiswijk,greensboro")
     args = ap.parse_args()
     cfg = Config()
     gl_root = greenlight_resources(args.greenlight_python)
     gl_blw = gl_root / "models/katzin_2021/input_data/test_data/Bleiswijk_from_20091020.csv"
+    cache = json.loads(args.reference.read_text()) if args.reference.exists() else {}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for name in args.records.split(","):
-            rec = load_weather(name)
-            for text in DAYS[name]:
-                day = dt.date.fromisoformat(text)
-                g = ghcli_day(cfg, rec, day)
-                gl = greenlight_day(args.greenlight_python, rec, day, Path(tmp), gl_blw if name == "bleiswijk" else None)
-                rows.append({"record": name, "day": text, "ghcli": g, "greenlight": gl})
-                print(f"{name} {text}: " + ", ".join(f"{k} {g[k]:.2f}/{gl[k]:.2f}" for k, _ in METRICS), flush=True)
+        for set_name in args.sets.split(","):
+            for name in args.records.split(","):
+                rec = load_weather(name)
+                for text in DAY_SETS[set_name][name]:
+                    day = dt.date.fromisoformat(text)
+                    g = ghcli_day(cfg, rec, day)
+                    gl = greenlight_day(args.greenlight_python, rec, day, Path(tmp),
+                                        gl_blw if name == "bleiswijk" else None, cache)
+                    args.reference.parent.mkdir(parents=True, exist_ok=True)
+                    args.reference.write_text(json.dumps(cache, indent=0))
+                    gl = {k: v for k, v in gl.items() if k not in ("record", "day", "series")}
+                    rows.append({"set": set_name, "record": name, "day": text, "ghcli": g, "greenlight": gl})
+                    print(f"{set_name} {name} {text}: " + ", ".join(f"{k} {g[k]:.2f}/{gl[k]:.2f}" for k, _ in METRICS),
+                          flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"rows": rows, "ghcli_config": cfg.section("model")}, indent=1, default=str))
-    print(table(rows))
+    for set_name in args.sets.split(","):
+        print(f"\n{set_name} days\n" + table([r for r in rows if r["set"] == set_name]))
 
 
 if __name__ == "__main__":

@@ -59,7 +59,7 @@ class GreenhouseParams:
     k_rho_air: float = par(1.2, "kg m-3", "Vanthoor rhoAir0", "E", **POS)
     k_u_vent: float = par(0.03, "m3 m-2 s-1", "max ventilation, from Vanthoor eq. 8.65", "A", **NONNEG, hi=1.0)
     k_leak: float = par(0.75e-4, "m s-1", "leakage, van Henten c_leak (flag F6)", "R", **NONNEG, hi=0.1)
-    k_U: float = par(4.8, "W m-2 K-1", "cover U per cover area, matches van Henten c_ai_ou", "R", **POS, hi=100.0)
+    k_U: float = par(6.0, "W m-2 K-1", "cover U per cover area, single glass; calibrated to GreenLight (docs/validation.md)", "R", **POS, hi=100.0)
     k_LAI: float = par(3.0, "m2 m-2", "Vanthoor laiMax", "R", **POS, hi=10.0)
     r_b: float = par(275.0, "s m-1", "leaf boundary layer resistance, Vanthoor rB", "R", **POS, hi=1e4)
     k_L: float = par(2450.0, "J g-1", "latent heat of vaporisation, Vanthoor L", "E", **POS)
@@ -77,11 +77,17 @@ class GreenhouseParams:
     k_cool: float = par(9.4e-3, "m s-1", "vapour transfer to cooling surface (Lewis analogy)", "A", **NONNEG, hi=1.0)
     T_cool: float = par(12.0, "degC", "cooling-pipe temperature", "A", lo=-20.0, hi=40.0)
     k_cvr: float = par(0.7, "-", "T - T_cvr = k_cvr (T - T_out), from the paper's bracket (docs/model.md, Cover temperature)", "A", lo=0.0, lo_open=True, hi=1.0)
-    k_B_CO2: float = par(7.5e-6, "kg (mg CO2)-1", "(30/44) CH2O per CO2 x 0.72 growth conversion / 0.065 dry-matter content "
+    k_B_CO2: float = par(8.18e-6, "kg (mg CO2)-1", "(30/44) CH2O per CO2 x 0.78 growth conversion (Vanthoor 2011 c_G 0.28) / 0.065 dry-matter content "
                          "(docs/model.md, Crop conversion)", "A", **POS, hi=1e-3)
-    R_m25: float = par(0.132, "mg CO2 m-2 s-1", "maintenance of stems, fruit, roots at 25 degC: TOMSIM (Heuvelink 1996) on a standing crop "
+    R_m25: float = par(0.105, "mg CO2 m-2 s-1", "maintenance of stems and fruit at 25 degC: Vanthoor 2011 cStemM, cFruitM on a standing crop "
                        "(docs/model.md, Crop respiration)", "R", **NONNEG, hi=10.0)
     Q10_m: float = par(2.0, "-", "temperature sensitivity of maintenance respiration (Heuvelink 1996, Vanthoor 2011)", "R", lo=1.0, hi=5.0)
+    R_d25: float = par(0.435, "umol CO2 m-2 leaf s-1", "leaf respiration at 25 degC: TOMSIM leaf maintenance (Heuvelink 1996) "
+                       "(docs/model.md, Crop respiration)", "R", **NONNEG, hi=10.0)
+    Q10_d: float = par(2.0, "-", "temperature sensitivity of leaf respiration (Heuvelink 1996)", "R", lo=1.0, hi=5.0)
+    n_co2_sides: float = par(2.0, "-", "leaf sides CO2 enters by: 2, tomato's leaves are amphistomatous, as in the "
+                             "transpiration's 2 LAI (docs/model.md, Crop photosynthesis)", "R",
+                             lo=1.0, hi=2.0)
     gamma: float = par(1e-4, "-", "smooth-max parameter (paper)", "E", **POS, hi=1.0)
 
 

@@ -122,11 +122,11 @@ def canopy_photosynthesis(T: Any, C: Any, Q_rad: Any, r_s: Any, p: GreenhousePar
     lue_raw = (M_CO2 / 4) * ((1 - 0.3) / 2) * 4.59 * (C - Gamma) / (C + 2 * Gamma)
     LUE = smooth_max(0, 1e3 * lue_raw, p.gamma) * 1e-3  # scaled to ug J-1 inside the max
     r_c = K_M / (V_Cmax * M_CO2)
-    r_t = 1.6 * r_s + 1.37 * p.r_b + r_c
+    r_t = (1.6 * r_s + 1.37 * p.r_b) / p.n_co2_sides + r_c  # stomata and boundary layer of each side in parallel
     P_NC = (C - Gamma) * rho_C / r_t
     theta = 0.7
     P_nmax = (P_J + P_NC - ca.sqrt((P_J + P_NC) ** 2 - 4 * theta * P_J * P_NC)) / (2 * theta)
-    R_d = 1.1 * M_CO2 * ca.exp(13.6e-6 * 66405) ** ((T - 25) / 10)
+    R_d = p.R_d25 * M_CO2 * p.Q10_d ** ((T - 25) / 10)
     P_gmax = P_nmax + R_d
     I_par = 0.5 * p.k_tot * Q_rad
     k_d, sigma = 0.8, 0.2

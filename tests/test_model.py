@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import math
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -54,10 +59,10 @@ def test_venting_pulls_towards_outdoor():
         assert (dHa_open - dHa_closed) * sign_H > 0  # H_a moves towards H_out
 
 
-def _pnc(T, C, Q, RH=75.0):
+def _pnc(T, C, Q, RH=75.0, p=P):
     H_a = RH / 100 * float(h_sat(T))
-    R_n = 0.86 * (1 - np.exp(-0.7 * P.k_LAI)) * P.k_tot * Q
-    return float(canopy_photosynthesis(T, C, Q, stomatal_resistance(T, C, H_a, R_n, P), P))
+    R_n = 0.86 * (1 - np.exp(-0.7 * p.k_LAI)) * p.k_tot * Q
+    return float(canopy_photosynthesis(T, C, Q, stomatal_resistance(T, C, H_a, R_n, p), p))
 
 
 def test_photosynthesis_dark_light_and_co2():
@@ -73,14 +78,17 @@ def test_photosynthesis_dark_light_and_co2():
     assert (co2[-1] - co2[-2]) / 800 < (co2[1] - co2[0]) / 200  # saturating in CO2
 
 
-# model reference section 3.4: Option A, LAI 3, k_tot 0.7, RH 75 %, r_b 275 [mg CO2 m-2 s-1]
+# model reference section 3.4: Option A, LAI 3, k_tot 0.7, RH 75 %, r_b 275 [mg CO2 m-2 s-1], with the
+# leaf model's own respiration (R_d 1.1 umol m-2 s-1 at 25 degC, Q10 exp(13.6e-6 x 66405)) and CO2 through
+# one leaf side: the implementation at the reference's settings, before the calibration to GreenLight
+P_REFERENCE = dataclasses.replace(P, R_d25=1.1, Q10_d=math.exp(13.6e-6 * 66405), n_co2_sides=1.0)
 REFERENCE = {(20, 400): [-0.092, 0.244, 0.668, 0.914, 1.130], (20, 800): [-0.092, 0.314, 0.900, 1.291, 1.674],
              (25, 800): [-0.145, 0.259, 0.866, 1.292, 1.725], (30, 800): [-0.228, 0.154, 0.697, 1.056, 1.404]}
 
 
 @pytest.mark.parametrize(("T", "C"), list(REFERENCE))
 def test_photosynthesis_reference_values(T, C):
-    got = [_pnc(T, C, q) for q in (0, 100, 300, 500, 800)]
+    got = [_pnc(T, C, q, p=P_REFERENCE) for q in (0, 100, 300, 500, 800)]
     assert_allclose(got, REFERENCE[(T, C)], rtol=0.02, atol=1e-3)
 
 
@@ -167,14 +175,36 @@ def _sunny_day(total_MJ: float, daylength_h: float, C: float) -> tuple[float, fl
     return dm, par_mol
 
 
-def test_daily_growth_on_a_sunny_day_lies_in_the_measured_range():
+def test_daily_growth_on_a_sunny_day_against_the_measured_range():
     """Radin et al. (2003, Pesq. agropec. bras. 38:1017) measured the radiation use efficiency of greenhouse
-    tomato at 0.44-0.60 g DM per mol of intercepted PAR (ambient CO2).  A 28 MJ m-2 June day must give a
-    gain in that band; without maintenance respiration the model gave ~31 g at 800 ppm, above the top."""
+    tomato at 0.44-0.60 g DM per mol of intercepted PAR (ambient CO2).  The crop calibrated to GreenLight
+    gains more than that on a 28 MJ m-2 June day (docs/validation.md, Calibration: about 0.7 g per mol),
+    but less than twice the band's top, and a dull winter day grows little or nothing."""
     dm, par_mol = _sunny_day(28.0, 16.0, 415.0)
-    assert 0.44 * par_mol <= dm <= 0.60 * par_mol, (dm, par_mol)
+    assert 0.44 * par_mol <= dm <= 2 * 0.60 * par_mol, (dm, par_mol)
     dull, _ = _sunny_day(5.0, 8.0, 415.0)
-    assert dull < dm / 4  # a dull winter day grows little or nothing
+    assert dull < dm / 4
+
+
+REFERENCE_DAYS = Path(__file__).parents[1] / "benchmarks" / "results" / "greenlight_reference.json"
+
+
+def test_crop_on_greenlights_climate_grows_within_the_calibration_band():
+    """Along GreenLight's own climate (air T, CO2, RH, radiation every 300 s, cached by
+    benchmarks/compare_greenlight.py), ghcli's crop grows within a factor 1.5 of GreenLight's crop on
+    every cached day on which GreenLight's grows more than 5 g DM m-2 d-1: the crop alone, without
+    ghcli's single air node."""
+    ref = json.loads(REFERENCE_DAYS.read_text())
+    bright = [v for v in ref.values() if v["growth_gDM_m2"] > 5]
+    assert len(bright) >= 8
+    for v in bright:
+        s = {k: np.asarray(x) for k, x in v["series"].items()}
+        gain = 0.0
+        for T, C, RH, Q in zip(s["tAir"], s["co2InPpm"], s["rhIn"], s["iGlob"], strict=True):
+            f = greenhouse_fluxes(np.array([T, C, RH, 1.0]), np.zeros(4), np.array([10.0, 420.0, 5.0, Q]), P)
+            gain += float(f["P_crop"]) * 300 * P.k_B_CO2 * 0.065 * 1000
+        ratio = gain / v["growth_gDM_m2"]
+        assert 1 / 1.5 <= ratio <= 1.5, (v["record"], v["day"], ratio)
 
 
 def test_maintenance_respiration_doubles_per_10_K():
