@@ -30,7 +30,7 @@ from ghcli.model import greenhouse_fluxes
 from ghcli.weather import load_weather
 
 sys.path.insert(0, str(Path(__file__).parent))
-from compare_greenlight import DAY_SETS, DM_CONTENT, ghcli_day  # noqa: E402
+from compare_greenlight import DAY_SETS, DM_CONTENT, ghcli_day
 
 # the model before calibration (ghcli 0.12.0)
 BASE = {"R_d25": 1.1, "Q10_d": math.exp(13.6e-6 * 66405), "k_tot": 0.7, "R_m25": 0.132, "k_B_CO2": 7.5e-6,

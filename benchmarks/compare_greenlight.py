@@ -32,7 +32,6 @@ import argparse
 import datetime as dt
 import hashlib
 import json
-import math
 import subprocess
 import sys
 import tempfile
@@ -45,6 +44,8 @@ import pandas as pd
 from ghcli.config import Config
 from ghcli.model import greenhouse_fluxes
 from ghcli.plant import Plant
+from ghcli.rules import RuleSettings
+from ghcli.rules import rules as ghcli_rules
 from ghcli.weather import WeatherRecord, load_weather, sample
 
 # Two sets of days, both covering the seasons of both records, with hot and dull days: the crop is
@@ -63,25 +64,14 @@ DAY_SETS = {
 SERIES = ["tAir", "tCan", "co2InPpm", "rhIn", "iGlob", "tOut"]  # kept per 300 s for the compared day
 DRIVER = Path(__file__).with_name("greenlight_driver.py")
 DM_CONTENT = 0.065  # dry-matter content of fresh biomass behind k_B_CO2 [-]
-T_SET, T_VENT, RH_VENT, CO2_SET = 18.0, 26.0, 90.0, 800.0
+SETTINGS = RuleSettings.from_config(Config(), cooling=False)
+T_SET, T_VENT, RH_VENT, CO2_SET = SETTINGS.T_heat, SETTINGS.T_vent, SETTINGS.RH_vent, SETTINGS.CO2_day
 CROP_INIT = {"cLeaf": 2.9 / 2.66e-5, "cStem": 2.5e5, "cFruit": 3.5e5, "cBuf": 1.0e3, "tCanSum": 2000.0}
 
 
-def prop(pv: float, sp: float, band: float, lo: float = 0.0, hi: float = 1.0) -> float:
-    """GreenLight's proportionalControl: a logistic ramp over ``band`` ending at ``sp`` + band."""
-    z = -2 / band * math.log(100) * (pv - sp - band / 2)
-    return lo + (hi - lo) / (1 + math.exp(min(max(z, -700.0), 700.0)))
-
-
 def rules(x: np.ndarray, q_rad: float, heating: bool = True) -> np.ndarray:
-    """The matched controller: u = [u_V, u_C, u_Qh, u_Qc] from x = [T, C, RH, B]."""
-    T, C, RH = x[0], x[1], x[2]
-    vent_cold = prop(T, T_SET - 1, -1, 1, 0)
-    vent = min(vent_cold, max(prop(T, T_VENT, 4), prop(RH, RH_VENT, 50)))
-    day = q_rad > 0
-    co2 = prop(C, CO2_SET if day else 0.0, -100)
-    heat = prop(T, T_SET, -1) if heating else 0.0
-    return np.array([vent, co2, heat, 0.0])
+    """The matched controller (``ghcli.rules``, without the cooler): u = [u_V, u_C, u_Qh, u_Qc] from x."""
+    return ghcli_rules(x, q_rad, SETTINGS, heating)
 
 
 def ghcli_day(cfg: Config, rec: WeatherRecord, day: dt.date) -> dict[str, float]:

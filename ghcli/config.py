@@ -231,6 +231,15 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class PlantConfig:
+    """The simulated greenhouse the controllers run on in ``evaluate`` and ``plant-sim``."""
+
+    model: str = par("ghcli", "-", "ghcli: the controllers' own model, integrated by CVODES; greenlight: GreenLight 2.0.5's "
+                     "Katzin 2021 greenhouse (docs/greenlight.md)", choices=("ghcli", "greenlight"))
+    greenlight_python: str = par("", "-", "interpreter of GreenLight's own environment (it pins numpy < 2); not in any key")
+
+
+@dataclass(frozen=True)
 class ReplanConfig:
     """Re-planning in the closed loop (not in the paper; ``ghcli.replan``)."""
 
@@ -257,6 +266,7 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     evaluate: EvalConfig = field(default_factory=EvalConfig)
     replan: ReplanConfig = field(default_factory=ReplanConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain nested dict (tuples as lists), the canonical form that enters keys."""

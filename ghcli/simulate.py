@@ -8,6 +8,7 @@ Building a planner or an NMPC costs seconds, so each process keeps one per confi
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import functools
 from collections.abc import Callable
@@ -145,6 +146,33 @@ def _plant(model, dt_s: float) -> Plant:
     return Plant(model, dt_s)
 
 
+def evaluation_plant(cfg: Config, store: Store | None) -> Any:
+    """The plant ``evaluate`` runs the controllers on (``plant.model``): ghcli's own model on CVODES, or
+    GreenLight's greenhouse (``ghcli.greenlight``; its export is cached in the store, built once)."""
+    if cfg.plant.model == "ghcli":
+        return plant(cfg)
+    root = None if store is None else str(store.root.resolve())
+    return _greenlight_plant(cfg.model, cfg.economics, cfg.nmpc.dt, cfg.plant.greenlight_python, root)
+
+
+def greenlight_export(cfg: Config, store: Store | None) -> dict:
+    """GreenLight's model with ghcli's actuators (``ghcli.greenlight.plant_mods``), exported once per store."""
+    from ghcli import greenlight
+
+    cache = (store.root if store is not None else Path.home() / ".cache" / "ghcli") / "greenlight"
+    python = str(Path(cfg.plant.greenlight_python).expanduser()) if cfg.plant.greenlight_python else ""
+    return greenlight.export(python, greenlight.plant_mods(cfg.model, cfg.economics), cache)
+
+
+@functools.lru_cache(maxsize=2)
+def _greenlight_plant(model, economics, dt_s: float, python: str, root: str | None) -> Any:
+    from ghcli.greenlight import GreenLightPlant
+
+    cfg = Config(model=model, economics=economics)
+    cfg = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, model="greenlight", greenlight_python=python))
+    return GreenLightPlant(greenlight_export(cfg, None if root is None else Store(root)), dt_s, model)
+
+
 @functools.lru_cache(maxsize=4)
 def record(source: str, co2_ppm: float, max_gap_s: float) -> WeatherRecord:
     """A weather record, read once per process (workers label many days of one record)."""
@@ -186,7 +214,7 @@ class DayRun:
 def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray,
                  ctrl: Controller, level: float, draw: int, n: int, x_start: np.ndarray | None = None,
                  kicks: dict[int, np.ndarray] | None = None, on_step: Callable[[int], None] | None = None,
-                 replanner: DayPlanner | None = None) -> DayRun:
+                 replanner: DayPlanner | None = None, plant_: Any = None) -> DayRun:
     """``n`` control steps of ``date`` under ``ctrl`` on the CVODES plant.
 
     The plan (x (N+1, 4), u (N, 4)) gives the references; the plant sees the forecast plus the
@@ -194,6 +222,8 @@ def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndar
     the plan's x0) and ``kicks`` {step: dx} perturb the plant state (clipped to the hard box).
     With ``replanner`` (``replanner(cfg, store)``) the rest of the day is re-planned every
     ``replan.every_s`` from the measured state (``ghcli.replan``); ``DayRun.replan`` has its facts.
+    ``plant_`` (default ghcli's CVODES plant) may be ``evaluation_plant``'s GreenLight plant, which starts
+    the day from its own spun-up state (``GreenLightPlant.start``) and takes no kicks.
     """
     refs, d_fc, d_act = day_inputs(cfg, rec, date, plan_x, plan_u, level, draw, n)
     kick = None
@@ -204,6 +234,11 @@ def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndar
             return np.clip(x + kicks[k], lo, hi) if k in kicks else x
 
     x0 = plan_x[0] if x_start is None else x_start
+    sim = plant(cfg) if plant_ is None else plant_
+    if hasattr(sim, "start"):
+        if kicks:
+            raise ValueError("simulate_day: the GreenLight plant takes no kicks")
+        x0 = sim.start(cfg, rec, date, x0)
     rp = None
     if replanner is not None and cfg.replan.every_s > 0:
         from ghcli.replan import Replanner
@@ -211,7 +246,7 @@ def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndar
 
         _, d_plan = day_weather(rec, date, cfg.plan.dt, cfg.plan.n_steps)
         rp = Replanner(cfg, replanner, date, np.asarray(plan_x), np.asarray(plan_u), d_plan, n)
-    res = run_loop(cfg, plant(cfg), ctrl, refs, d_fc, d_act, x0, n, kick=kick, on_step=on_step, replan=rp)
+    res = run_loop(cfg, sim, ctrl, refs, d_fc, d_act, x0, n, kick=kick, on_step=on_step, replan=rp)
     if rp is not None:  # the references the loop tracked
         refs = References(x_ref=res.x_ref, u_ref=res.u_ref, d_forecast=refs.d_forecast)
     return DayRun(res, refs, d_fc, d_act, rp.summary() if rp is not None else {})

@@ -9,8 +9,11 @@ network's held-out test days.  Results: per-run rows, per (level, controller) me
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
+import json
 import math
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +24,7 @@ import pyarrow as pa
 from ghcli.closed_loop import MinimumInput, timing_stats, tracking_rmse
 from ghcli.config import Config
 from ghcli.context import RunContext, StageResult
-from ghcli.economics import score
+from ghcli.economics import PART_NAMES, score
 from ghcli.errors import GhcliError
 from ghcli.export import ExtensionPolicy, compile_extension, compiler
 from ghcli.interrupt import interruptible
@@ -30,7 +33,16 @@ from ghcli.model import INPUT_NAMES, STATE_NAMES
 from ghcli.network_controller import NetworkController
 from ghcli.nmpc import TrackingNmpc
 from ghcli.policy import NumpyPolicy, PolicyWeights
-from ghcli.simulate import compile_solvers, controller, controller_library, replanner, simulate_day
+from ghcli.rules import RulesController
+from ghcli.simulate import (
+    compile_solvers,
+    controller,
+    controller_library,
+    evaluation_plant,
+    greenlight_export,
+    replanner,
+    simulate_day,
+)
 from ghcli.simulate import record as sim_record
 from ghcli.store import Store
 from ghcli.weather import parse_date, resolve_day
@@ -43,13 +55,14 @@ from stages import weather as weather_stage
 STAGE = "evaluate"
 VERSION = STAGE_VERSIONS[STAGE]
 READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed",
-         "dataset.steps_per_day", "evaluate", "replan")
+         "dataset.steps_per_day", "evaluate", "replan", "plant.model")
 UPSTREAM = ("train", "weather")
-CONTROLLERS = ("nmpc", "network", "nmpc_replan", "network_replan")  # the last two with replan.every_s > 0
+CONTROLLERS = ("rules", "nmpc", "network", "nmpc_replan", "network_replan")  # the last two with replan.every_s > 0
 REPLAN_REPORT = ("replans", "replans_skipped", "replan_failures", "replan_iterations", "replan_s", "replan_s_max")
-REPORT = ("S_eur", "L_eur", "V_eur", "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg", "soft_violation_min",
+GREENLIGHT_REPORT = ("gl_heat_kWh", "gl_co2_kg", "gl_cool_el_kWh", "gl_ch2o_g_m2", "gl_transpiration_kg_m2")
+REPORT = ("S_eur", "L_eur", "V_eur", *PART_NAMES, "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg", "soft_violation_min",
           "hard_violation_min", "rmse_T", "rmse_C", "rmse_RH", "step_ms_mean", "step_ms_sd", "step_ms_median",
-          "step_ms_p95", "step_ms_max", "fallbacks", "clipped_steps", "failures", *REPLAN_REPORT)
+          "step_ms_p95", "step_ms_max", "fallbacks", "clipped_steps", "failures", "wall_s", *REPLAN_REPORT, *GREENLIGHT_REPORT)
 T975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23, 15: 2.13,
         20: 2.09, 30: 2.04}
 
@@ -73,6 +86,9 @@ def mean_ci(v: np.ndarray) -> tuple[float, float]:
 def key(ctx: RunContext, train_key: str, weather_key: str, levels: list[float], dates: list[dt.date],
         policy_override: Any = None) -> str:
     extra = {"levels": levels, "dates": [d.isoformat() for d in dates], "override": repr(policy_override)}
+    if ctx.config.plant.model == "greenlight":  # GreenLight's model as exported (its version and ghcli's actuators)
+        exp = greenlight_export(ctx.config, ctx.store)
+        extra["greenlight"] = hashlib.sha256(json.dumps([exp["greenlight_version"], exp["commands"]]).encode()).hexdigest()
     return stage_key(STAGE, VERSION, ctx.config, READS, extra, {"train": train_key, "weather": weather_key})
 
 
@@ -192,10 +208,17 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
                "replan_every_s": cfg.replan.every_s}
     tables = {"runs.parquet": pa.Table.from_pandas(runs_df, preserve_index=False),
               "trajectories.parquet": pa.Table.from_pandas(pd.concat(trajs, ignore_index=True), preserve_index=False)}
-    import json
-
     files = {"results.md": md.encode(), "results.json": json.dumps(summary, indent=1, default=float).encode()}
     return ctx.store.put(STAGE, key, payload, tables=tables, files=files, metrics=summary)
+
+
+def greenlight_figures(totals: dict[str, float], cfg: Config) -> dict[str, float]:
+    """GreenLight's own use of the day for the compartment: heat into its pipes, CO2 injected, cooling
+    electricity [kWh, kg], its crop's net CH2O gain [g m-2] and transpiration [kg m-2]."""
+    A = cfg.model.k_A_gh
+    return {"gl_heat_kWh": totals["heat_J"] / 3.6e6 * A, "gl_co2_kg": totals["co2_mg"] / 1e6 * A,
+            "gl_cool_el_kWh": totals["cool_el_J"] / 3.6e6 * A, "gl_ch2o_g_m2": totals["ch2o_mg"] / 1e3,
+            "gl_transpiration_kg_m2": totals["transpiration_kg"]}
 
 
 def _eval_date_job(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray,
@@ -216,18 +239,24 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
     n = cfg.dataset.steps_per_day
     rec = sim_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     nmpc, net = controllers(cfg, store, weights, safety, ext, policy_override)
+    rules = RulesController(cfg) if cfg.evaluate.min_input <= 0 else MinimumInput(RulesController(cfg), cfg.evaluate.min_input)
+    sim = evaluation_plant(cfg, store)
     rp = replanner(cfg, store) if cfg.replan.every_s > 0 else None
-    variants = [(name, ctrl, None) for name, ctrl in (("nmpc", nmpc), ("network", net))]
+    variants = [(name, ctrl, None) for name, ctrl in (("rules", rules), ("nmpc", nmpc), ("network", net))]
     if rp is not None:
         variants += [(f"{name}_replan", ctrl, rp) for name, ctrl in (("nmpc", nmpc), ("network", net))]
     runs, trajs = [], []
     for level in levels:
         for draw in range(seeds):
             for name, ctrl, planner_ in variants:
+                t_day = time.perf_counter()
                 day = simulate_day(cfg, rec, date, plan_x, plan_u, ctrl, level, draw, n, on_step=on_step,
-                                   replanner=planner_)
+                                   replanner=planner_, plant_=sim)
                 res, refs = day.result, day.refs
                 m = score(res.x, res.u, cfg.nmpc.dt, cfg)
+                m["wall_s"] = time.perf_counter() - t_day  # the simulated day, plant and controller [s]
+                if hasattr(sim, "totals"):  # GreenLight's own figures of the day
+                    m.update(greenlight_figures(sim.totals, cfg))
                 m.update(tracking_rmse(res.x, refs.x_ref))
                 m.update({k.replace("wall_ms", "step_ms"): v for k, v in timing_stats(res.info["wall_ms"], "wall_ms").items()})
                 m["fallbacks"] = int(np.sum(res.info["fallback"]))
@@ -290,6 +319,8 @@ def _paired(g: pd.DataFrame, a: str, b: str, col: str) -> tuple[float, float]:
 def summarise(runs: pd.DataFrame) -> dict[str, Any]:
     """Per level and controller: mean and CI95 of the report columns; paired differences.
 
+    ``paired_vs_rules``: each controller's S less the rules' S, paired by (date, draw).
+
     ``paired_S_diff_eur``: network - NMPC on the static plan; with re-planning also
     ``paired_S_diff_replan_eur`` (network - NMPC, both re-planning) and ``replan_gain``: re-planned
     minus static, per controller, for S and the violation minutes.
@@ -309,6 +340,9 @@ def summarise(runs: pd.DataFrame) -> dict[str, Any]:
             stats["runs"] = len(sub)
             entry[name] = stats
         entry["paired_S_diff_eur"], entry["paired_S_diff_ci95"] = _paired(g, "nmpc", "network", "S_eur")
+        if "rules" in present:  # what optimal control gains over the grower's rules, paired
+            entry["paired_vs_rules"] = {name: dict(zip(("mean", "ci95"), _paired(g, "rules", name, "S_eur"), strict=True))
+                                        for name in present if name != "rules"}
         a, b = entry["nmpc"]["S_eur"], entry["network"]["S_eur"]
         entry["S_ratio"] = float(b / a) if a != 0 else float("nan")
         entry["speedup"] = entry["nmpc"]["step_ms_mean"] / entry["network"]["step_ms_mean"]
@@ -338,6 +372,12 @@ def markdown(summary: dict[str, Any], runs: pd.DataFrame) -> str:
             lines.append(f"| {float(level) * 100:g} % | {name} | {s['S_eur']:.2f} ± {ci:.2f} | {s['L_eur']:.2f} | "
                          f"{s['V_eur']:.2f} | {s['soft_violation_min']:.1f} | {s['hard_violation_min']:.1f} | "
                          f"{s['step_ms_mean']:.4f} | {s['step_ms_sd']:.4f} | {s['fallbacks']:.1f} | {s['runs']} |")
+    lines.append("")
+    lines.append("| uncertainty | controller | paired S - rules' S [EUR] |")
+    lines.append("|---|---|---|")
+    for level, entry in summary.items():
+        for name, d in (entry.get("paired_vs_rules", {}) if isinstance(entry, dict) else {}).items():
+            lines.append(f"| {float(level) * 100:g} % | {name} | {d['mean']:+.2f} ± {d['ci95']:.2f} |")
     lines.append("")
     lines.append("| uncertainty | paired S diff network - NMPC [EUR] | S ratio network/NMPC | speed-up per step |")
     lines.append("|---|---|---|---|")
