@@ -200,6 +200,21 @@ METRICS = [("heat_kWh_m2", "heating [kWh m-2 d-1]"), ("transpiration_kg_m2", "tr
            ("T_max", "max air T [degC]")]
 
 
+# the calibration bands (issue: growth within 1.5x where GreenLight grows more than 5 g DM m-2 d-1,
+# heating within 30 % above 1 kWh m-2 d-1, transpiration within 35 %); other figures: a factor of two
+BANDS = {"growth_gDM_m2": (1.5, 5.0), "heat_kWh_m2": (1.3, 1.0), "transpiration_kg_m2": (1.35, 0.0)}
+
+
+def outside(key: str, a: float, b: float) -> bool:
+    """Whether ghcli's ``a`` lies outside the band around GreenLight's ``b`` where the band applies."""
+    factor, floor = BANDS.get(key, (2.0, 0.0))
+    if key in BANDS and b <= floor:
+        return False
+    if key not in BANDS and not (b and a * b > 0):
+        return False
+    return not (b / factor <= a <= b * factor) if b > 0 else False
+
+
 def table(rows: list[dict]) -> str:
     head = "| record | day | " + " | ".join(f"{label} ghcli / GreenLight" for _, label in METRICS) + " |"
     lines = [head, "|" + "---|" * (2 + len(METRICS))]
@@ -207,8 +222,7 @@ def table(rows: list[dict]) -> str:
         cells = []
         for key, _ in METRICS:
             a, b = r["ghcli"][key], r["greenlight"][key]
-            flag = " **x%.1f**" % (a / b) if b and a * b > 0 and max(a / b, b / a) > 2 else ""
-            cells.append(f"{a:.2f} / {b:.2f}{flag}")
+            cells.append(f"**{a:.2f} / {b:.2f}**" if outside(key, a, b) else f"{a:.2f} / {b:.2f}")
         lines.append(f"| {r['record']} | {r['day']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -10,8 +10,8 @@ Weather   d = [T_out degC, C_out ppm, H_out g m-3, Q_rad W m-2]
 
 Changes to the paper's equations, each documented in docs/model.md: the heater is
 a heat pump by default (no vapour, H_heat = 0; ``heater = "gas"`` restores k_eta and adds CO2);
-the crop loses maintenance respiration R_m of stems, fruit and roots (Q10 = 2) besides the
-leaves' dark respiration; k_C_gh is an effective heat capacity including canopy, pipes, cover
+the crop loses maintenance respiration R_m of stems and fruit (Q10 = 2) besides the leaves'
+respiration (both calibrated to GreenLight, docs/model.md, Crop respiration); k_C_gh is an effective heat capacity including canopy, pipes, cover
 and the top floor layer.
 
 Internally the humidity balance is written in absolute humidity H_a [g m-3] and the CO2
@@ -24,7 +24,8 @@ k_tot Q_rad;  F3 H_cool is driven by u_Qc, and the cooler's capacity u_Qc P_c_ma
 (sensible + latent) heat removal, split by the coil's sensible heat ratio;  F4 cover condensation g_C max(0, H_a -
 H_sat_exact(T_cvr));  F5 costs carry Delta t (see economics.py);  F6 leakage k_leak > 0;
 F7 the planner integrates with Radau collocation (degree 4) and the NMPC with one RK4 step of
-60 s, never explicit Euler at 300 s.
+60 s, never explicit Euler at 300 s;  F8 the leaf model standing in for the paper's CG4 takes CO2 in
+through both leaf sides (``n_co2_sides``).
 """
 
 from __future__ import annotations

@@ -221,6 +221,20 @@ def greenlight_figures(totals: dict[str, float], cfg: Config) -> dict[str, float
             "gl_transpiration_kg_m2": totals["transpiration_kg"]}
 
 
+def greenlight_costs(m: dict[str, float], cfg: Config) -> dict[str, float]:
+    """L's energy and CO2 parts priced on GreenLight's own use (``greenlight_figures``) instead of the
+    commands, and L and S again [EUR].  Heat and CO2 equal the commanded use; the cooler's electricity is
+    at most it (its command is limited by the coil, ``ghcli.greenlight``)."""
+    e, p = cfg.economics, cfg.model
+    heat_price = e.p_gas / p.eta_gas if p.heater == "gas" else e.p_E / e.COP_h  # [EUR per kWh of heat]
+    out = {"L_heat": m["gl_heat_kWh"] * heat_price, "L_co2": m["gl_co2_kg"] * e.p_C,
+           "L_cool": m["gl_cool_el_kWh"] * e.p_E, "heat_kWh": m["gl_heat_kWh"], "co2_kg": m["gl_co2_kg"],
+           "cool_kWh": m["gl_cool_el_kWh"] * e.COP_c}
+    out["L_eur"] = m["L_vent"] + out["L_heat"] + out["L_co2"] + out["L_cool"] + m["L_penalty"]
+    out["S_eur"] = m["V_eur"] - out["L_eur"]
+    return out
+
+
 def _eval_date_job(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray,
                    levels: list[float], seeds: int, safety: bool, weights: PolicyWeights,
                    ext: str | None) -> tuple[dt.date, tuple[list[dict], list[pd.DataFrame]]]:
@@ -255,8 +269,9 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
                 res, refs = day.result, day.refs
                 m = score(res.x, res.u, cfg.nmpc.dt, cfg)
                 m["wall_s"] = time.perf_counter() - t_day  # the simulated day, plant and controller [s]
-                if hasattr(sim, "totals"):  # GreenLight's own figures of the day
+                if hasattr(sim, "totals"):  # GreenLight's own figures of the day price L
                     m.update(greenlight_figures(sim.totals, cfg))
+                    m.update(greenlight_costs(m, cfg))
                 m.update(tracking_rmse(res.x, refs.x_ref))
                 m.update({k.replace("wall_ms", "step_ms"): v for k, v in timing_stats(res.info["wall_ms"], "wall_ms").items()})
                 m["fallbacks"] = int(np.sum(res.info["fallback"]))

@@ -1,8 +1,9 @@
 """``ghcli plant-sim``: the simulated greenhouse of ``evaluate``, played to a running ``ghcli control``.
 
-It is the template of a bridge to a climate computer: each minute it sends the measurement (the CVODES
-plant's state under the seeded actual weather of (seed, day, draw) at the forecast-error level, exactly
-the closed loop ``evaluate`` runs) as a protocol-1 request, applies the answer's command to the plant, and
+It is the template of a bridge to a climate computer: each minute it sends the measurement (the state of
+the ``plant.model`` plant, ghcli's own on CVODES or GreenLight's greenhouse, under the seeded actual
+weather of (seed, day, draw) at the forecast-error level, exactly the closed loop ``evaluate`` runs) as a
+protocol-1 request, applies the answer's command to the plant, and
 records the trajectory and the latency of every answer as the client sees it.  ``connect`` is
 ``stdio`` (it starts ``ghcli control`` itself, with the same configuration) or ``http://host:port``.
 """
@@ -129,7 +130,7 @@ def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, c
     """Play ``steps`` control steps of ``date`` to ``client``, a request at most every ``pace_s`` seconds of
     wall time (0: as fast as the controller answers); the trajectory with each answer's latency [ms]."""
     from ghcli.closed_loop import day_inputs
-    from ghcli.simulate import plant
+    from ghcli.simulate import evaluation_plant
     from stages import generate as generate_stage
     from stages import plan as plan_stage
     from stages import weather as weather_stage
@@ -141,8 +142,10 @@ def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, c
         raise GhcliError(f"--steps {steps}: expected 1 to {n} (dataset.steps_per_day)")
     p, _ = plan_stage.get(ctx, rec, date)
     _refs, _d_fc, d_act = day_inputs(cfg, rec, date, p.x, p.u, level, draw, n)
-    sim = plant(cfg)
+    sim = evaluation_plant(cfg, ctx.store)  # plant.model: ghcli's own model or GreenLight's greenhouse
     x = np.asarray(p.x[0], float).copy()
+    if hasattr(sim, "start"):  # GreenLight: its state after a spin-up day, the same evaluate starts from
+        x = sim.start(cfg, rec, date, x)
     midnight = dt.datetime.combine(date, dt.time())
     rows = []
     import gc

@@ -22,7 +22,7 @@ LINKED = [*PAGES, ROOT / "CHANGELOG.md", ROOT / "benchmarks" / "README.md"]
 # Placeholders the pages use for values a reader fills in, and a valid stand-in for each.
 PLACEHOLDERS = {"KEY": "0123456789ab", "KEY2": "0123456789ab", "D": "2001-06-15", "W": "greensboro",
                 "N": "5", "K": "2", "U": "0.05", "DIR": "out", "FILE": "{config}", "FILE.toml": "{config}",
-                "f.png": "f.png", "tcp://host:port": "tcp://127.0.0.1:8786", "tcp://h:p": "tcp://127.0.0.1:8786"}
+                "f.png": "f.png", "gl.toml": "{gl}", "tcp://host:port": "tcp://127.0.0.1:8786", "tcp://h:p": "tcp://127.0.0.1:8786"}
 
 
 
@@ -47,7 +47,9 @@ def check_command(line: str, config: Path) -> None:
     from stages.nmpc import parse_levels
     from stages.plan import parse_x0
 
-    words = [PLACEHOLDERS.get(w, w).replace("{config}", str(config)) for w in shlex.split(line)][1:]
+    gl = config.with_name("gl.toml")  # the GreenLight plant's configuration of docs/greenlight.md
+    words = [PLACEHOLDERS.get(w, w).replace("{config}", str(config)).replace("{gl}", str(gl))
+             for w in shlex.split(line)][1:]
     if words and words[0].startswith("-"):  # options of ghcli itself (--version) run and exit at once
         from typer.testing import CliRunner
 
@@ -83,6 +85,7 @@ def check_command(line: str, config: Path) -> None:
 def config(tmp_path_factory) -> Path:
     p = tmp_path_factory.mktemp("docs") / "override.toml"
     p.write_text("[replan]\nmin_error = 0\n")
+    p.with_name("gl.toml").write_text('[plant]\nmodel = "greenlight"\ngreenlight_python = "~/glenv/bin/python"\n')
     return p
 
 
