@@ -24,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from ghcli.config import Config
+from ghcli.layout import Layout
 from ghcli.model import ND, NU, NX, build_rk4
 
 _IN_USE: dict[str, int] = {}  # live instances per compiled library in this process
@@ -78,23 +79,26 @@ class TrackingNmpc:
         X = Xs * ca.repmat(scm, 1, N + 1)
         E = Xs - Xref / ca.repmat(scm, 1, N + 1)
         J = c.q * ca.sumsqr(E) + c.r * ca.sumsqr(U - Uref) + c.c_hard * ca.sum1(ca.sum2(S))
-        g = [Xs[:, 0] - x0 / scm]
-        for j in range(N):
-            g.append(F(X[:, j], U[:, j], D[:, j]) / scm - Xs[:, j + 1])
         band = ca.DM(np.array(b.x_soft_max) - np.array(b.x_soft_min))
         lo = ca.DM(b.x_hard_min[:3])
         hi = ca.DM(b.x_hard_max[:3])
-        for j in range(N):
-            g.append((X[:3, j + 1] - lo) / band + S[:, j])
-            g.append((hi - X[:3, j + 1]) / band + S[:, j])
-        w = ca.vertcat(ca.vec(Xs), ca.vec(U), ca.vec(S))
-        p = ca.vertcat(x0, ca.vec(Xref), ca.vec(Uref), ca.vec(D))
-        nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
+        # the named layouts of the decision vector, the parameters and the constraints (ghcli.layout)
+        self.w_layout = Layout(("X", NX, N + 1), ("U", NU, N), ("S", 3, N))
+        self.p_layout = Layout(("x0", NX, 1), ("Xref", NX, N + 1), ("Uref", NU, N), ("D", ND, N))
+        self.g_layout = Layout(("init", NX, 1), ("dyn", NX, N), ("hard", 6, N))  # hard: [above lo; below hi]
+        g = {"init": Xs[:, 0] - x0 / scm,
+             "dyn": ca.horzcat(*[F(X[:, j], U[:, j], D[:, j]) / scm - Xs[:, j + 1] for j in range(N)]),
+             "hard": ca.horzcat(*[ca.vertcat((X[:3, j + 1] - lo) / band + S[:, j], (hi - X[:3, j + 1]) / band + S[:, j])
+                                  for j in range(N)])}
+        w = self.w_layout.vertcat(X=Xs, U=U, S=S)
+        p = self.p_layout.vertcat(x0=x0, Xref=Xref, Uref=Uref, D=D)
+        nlp = {"x": w, "p": p, "f": J, "g": self.g_layout.vertcat(**g)}
+        self.nlp = nlp  # the symbolic problem (its vectors follow the layouts)
         if c.solver == "sqp":
             # Gauss-Newton Hessian of the tracking cost (constant, positive definite): the QPs stay
             # convex without regularisation and the SQP converges like a tracking problem should.
             nw = w.numel()
-            diag = np.concatenate([np.full(NX * (N + 1), 2 * c.q), np.full(NU * N, 2 * c.r), np.full(3 * N, 1e-6)])
+            diag = self.w_layout.pack(X=2 * c.q, U=2 * c.r, S=1e-6)
             lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", nlp["g"].numel())
             wsym, psym = ca.SX.sym("x", nw), ca.SX.sym("p", p.numel())
             hess = ca.Function("nlp_hess_l", [wsym, psym, lam_f, lam_g],
@@ -119,11 +123,10 @@ class TrackingNmpc:
             self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
             self._interpreted = self.solver
         self.compiled = library is not None and c.solver == "sqp"
-        n_eq, n_in = NX * (N + 1), 2 * 3 * N
-        self._lbg = np.zeros(n_eq + n_in)
-        self._ubg = np.concatenate([np.zeros(n_eq), np.full(n_in, np.inf)])
-        self._lbx = np.concatenate([np.full(NX * (N + 1), -np.inf), np.zeros(NU * N), np.zeros(3 * N)])
-        self._ubx = np.concatenate([np.full(NX * (N + 1), np.inf), np.ones(NU * N), np.full(3 * N, np.inf)])
+        self._lbg = np.zeros(self.g_layout.size)
+        self._ubg = self.g_layout.pack(init=0.0, dyn=0.0, hard=np.inf)
+        self._lbx = self.w_layout.pack(X=-np.inf, U=0.0, S=0.0)
+        self._ubx = self.w_layout.pack(X=np.inf, U=1.0, S=np.inf)
         self._sc = sc
         # one set of preallocated argument and result arrays, bound to the solver once: the dict call
         # (x0=..., p=...) and its result conversion cost about a quarter of a solve
@@ -162,29 +165,23 @@ class TrackingNmpc:
 
     def _shifted(self, x: np.ndarray, uref: np.ndarray) -> np.ndarray:
         """Initial guess: previous solution shifted one step, or x tiled and u_ref when cold."""
-        N = self.N
+        lw = self.w_layout
         if self._w is None:
-            xs = np.tile(x / self._sc, N + 1)
-            return np.concatenate([xs, uref.ravel(), np.zeros(3 * N)])
-        w = self._w
-        nx = NX * (N + 1)
-        xs = w[:nx].reshape(N + 1, NX)
-        us = w[nx:nx + NU * N].reshape(N, NU)
+            return lw.pack(X=x / self._sc, U=uref, S=0.0)
+        xs, us = lw.view(self._w, "X"), lw.view(self._w, "U")
         xs = np.vstack([xs[1:], xs[-1:]])
         xs[0] = x / self._sc
-        us = np.vstack([us[1:], us[-1:]])
-        return np.concatenate([xs.ravel(), us.ravel(), np.zeros(3 * N)])
+        return lw.pack(X=xs, U=np.vstack([us[1:], us[-1:]]), S=0.0)
 
     def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> NmpcStep:
         """Solve for state x (4,), references xref (N+1, 4), uref (N, 4), weather d (N, 4)."""
-        N = self.N
-        a = self._args
+        a, lp = self._args, self.p_layout
         a["x0"][:] = self._shifted(x, uref)
         p = a["p"]
-        p[:NX] = x
-        p[NX:NX * (N + 2)] = xref.ravel()
-        p[NX * (N + 2):NX * (N + 2) + NU * N] = uref.ravel()
-        p[NX * (N + 2) + NU * N:] = d.ravel()
+        lp.view(p, "x0")[:] = x
+        lp.view(p, "Xref")[:] = xref
+        lp.view(p, "Uref")[:] = uref
+        lp.view(p, "D")[:] = d
         if self._lam_x is not None:
             a["lam_x0"][:], a["lam_g0"][:] = self._lam_x, self._lam_g
         else:
@@ -199,10 +196,9 @@ class TrackingNmpc:
         else:
             st = self._buf.stats()
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(wopt)))
-        nx = NX * (N + 1)
         if ok:
             self._w, self._lam_x, self._lam_g = wopt, self._res["lam_x"].copy(), self._res["lam_g"].copy()
-            u = np.clip(wopt[nx:nx + NU], 0.0, 1.0)
+            u = np.clip(self.w_layout.view(wopt, "U")[0], 0.0, 1.0)
         else:
             u = np.clip(self._fallback(uref), 0.0, 1.0)
         if self.compiled:
@@ -219,7 +215,6 @@ class TrackingNmpc:
         """The previous solution's second input (shifted), or u_ref without one; warm start dropped."""
         if self._w is None:
             return uref[0]
-        nx = NX * (self.N + 1)
-        u = self._w[nx + NU:nx + 2 * NU].copy()
+        u = self.w_layout.view(self._w, "U")[1].copy()
         self.reset()
         return u

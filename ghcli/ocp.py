@@ -30,6 +30,7 @@ import numpy as np
 
 from ghcli.config import Config
 from ghcli.economics import cost_parts, terminal_value
+from ghcli.layout import Layout
 from ghcli.model import ND, NU, NX, build_collocation, build_rk4
 
 X_SCALE = np.array([10.0, 1000.0, 100.0, 1.0])
@@ -46,6 +47,11 @@ MUMPS_ORDERING = {"amd": 0, "amf": 2, "pord": 4, "qamd": 6, "auto": 7}
 # Barrier parameter when starting from the refined coarse solution (plan.start = "coarse"): low enough to keep
 # the coarse solution's progress, high enough not to stop at the acceptable level (docs/experiments.md, planner).
 COARSE_MU_INIT = 1e-5
+# how each block moves to a finer grid (DayPlanner.refine): at nodes, collocation points, interval ends,
+# held over an interval, or the single initial condition
+W_KIND = {"X": "node", "XC": "col", "U": "step", "S": "node", "E": "step"}
+G_KIND = {"init": "first", "coll": "col", "cont": "end", "hard_lo": "node", "hard_hi": "node", "soft_lo": "step",
+          "soft_hi": "step"}
 WARM_PUSH = ("warm_start_bound_push", "warm_start_bound_frac", "warm_start_slack_bound_push",
              "warm_start_slack_bound_frac", "warm_start_mult_bound_push")
 
@@ -126,20 +132,19 @@ class DayPlanner:
             return act * v if shrinking else v
         sc = ca.DM(X_SCALE)
         X = Xs * ca.repmat(sc, 1, N + 1)
-        g = [(X[:, 0] - x0) / sc]
+        g = {"init": (X[:, 0] - x0) / sc}  # the constraints by block of g_layout
         if pc.discretisation == "collocation":
             G, deg = build_collocation(cfg.model, dt, pc.collocation_degree)
             XCs = sym("XCs", NX * deg, N)
             sc_c = ca.repmat(sc, deg, 1)
             res, x_end = G.map(N, "serial")(X[:, :N], XCs * ca.repmat(sc_c, 1, N), U, D)
-            g.append(ca.vec(res * dt / ca.repmat(sc_c, 1, N)))
-            extra = [ca.vec(XCs)]
-            self._n_extra = NX * deg * N
+            g["coll"] = res * dt / ca.repmat(sc_c, 1, N)
+            blocks = {"XC": XCs}
         else:
             F = build_rk4(cfg.model, dt, pc.n_substeps)
             x_end = F.map(N, "serial")(X[:, :N], U, D)
-            extra, self._n_extra, deg = [], 0, 0
-        g.append(ca.vec((x_end - X[:, 1:]) / ca.repmat(sc, 1, N)))
+            blocks, deg = {}, 0
+        g["cont"] = (x_end - X[:, 1:]) / ca.repmat(sc, 1, N)
         self._deg = deg
         xk, uk, pk, gk = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("p", 3), ca.SX.sym("g")
         parts = cost_parts(xk, uk, dt, cfg, prices=pk, gamma=gk)
@@ -152,19 +157,24 @@ class DayPlanner:
         band = ca.repmat(ca.DM(w_band), 1, N + 1)
         lo_h = ca.repmat(ca.DM(b.x_hard_min[:3]), 1, N + 1)
         hi_h = ca.repmat(ca.DM(b.x_hard_max[:3]), 1, N + 1)
-        hard = [ca.vec(X[:3, :] - lo_h + S * band), ca.vec(hi_h - X[:3, :] + S * band)]  # both >= 0
-        soft_vars: list = []
+        g["hard_lo"], g["hard_hi"] = X[:3, :] - lo_h + S * band, hi_h - X[:3, :] + S * band  # both >= 0
         if self._slack_soft:
             # exact soft-band penalty c_j * dist(x_j, [lo_j, hi_j]) as an epigraph: E_j >= 0 with
             # lo_j - E_j w_j <= x_j <= hi_j + E_j w_j, priced c_j w_j E_j; the gamma -> 0 limit of eq. 8
             E = sym("E", 3, N)
             band_n = ca.repmat(ca.DM(w_band), 1, N)
             lo_s, hi_s = ca.repmat(ca.DM(b.x_soft_min), 1, N), ca.repmat(ca.DM(b.x_soft_max), 1, N)
-            hard += [ca.vec(X[:3, 1:] - lo_s + E * band_n), ca.vec(hi_s - X[:3, 1:] + E * band_n)]
+            g["soft_lo"], g["soft_hi"] = X[:3, 1:] - lo_s + E * band_n, hi_s - X[:3, 1:] + E * band_n
             c_w = ca.DM(np.array([e.c_T, e.c_C, e.c_RH]) * w_band).T
             J = J + cfg.model.k_A_gh * dt / 3600 * ca.sum2(masked(c_w @ E))
-            soft_vars = [ca.vec(E)]
-        self._n_soft = 3 * N if self._slack_soft else 0
+            blocks["E"] = E
+        n_soft = N if self._slack_soft else 0
+        # the named layouts of the decision vector, the parameters and the constraints (ghcli.layout)
+        self.w_layout = Layout(("X", NX, N + 1), ("XC", NX * deg, N), ("U", NU, N), ("S", 3, N + 1), ("E", 3, n_soft))
+        self.p_layout = Layout(("x0", NX, 1), ("D", ND, N), ("prices", 3, 1), ("gamma", 1, 1),
+                               ("active", 1, N if shrinking else 0))
+        self.g_layout = Layout(("init", NX, 1), ("coll", NX * deg, N), ("cont", NX, N), ("hard_lo", 3, N + 1),
+                               ("hard_hi", 3, N + 1), ("soft_lo", 3, n_soft), ("soft_hi", 3, n_soft))
         if shrinking:
             J = J + e.c_hard * cfg.model.k_A_gh * dt / 3600 * ca.sum2(ca.horzcat(1, act) * ca.sum1(S))
             # input-move regularisation (below) within the remaining day; V on the biomass it gains
@@ -177,15 +187,13 @@ class DayPlanner:
             J = J + pc.du_weight * ca.sumsqr(U[:, 1:] - U[:, :-1])
             B_end = X[3, N]
         J = J - terminal_value(B_end, X[3, 0], cfg, p_y=prices[2])
-        w = ca.vertcat(ca.vec(Xs), *extra, ca.vec(U), ca.vec(S), *soft_vars)
-        n_eq = sum(int(gi.numel()) for gi in g)
-        n_hard = 2 * 3 * (N + 1) + 2 * self._n_soft
+        w = self.w_layout.vertcat(X=Xs, U=U, S=S, **blocks)
         ipopt = {"print_level": 0, "max_iter": pc.max_iter, "tol": pc.tol, "sb": "yes", "linear_solver": "mumps",
                  "acceptable_tol": pc.acceptable_tol, "acceptable_iter": pc.acceptable_iter,
                  "mu_init": pc.mu_init, "max_soc": pc.max_soc, "mumps_mem_percent": MUMPS_MEM_PERCENT,
                  "mumps_pivot_order": MUMPS_ORDERING[pc.ordering]}
-        pvec = ca.vertcat(x0, ca.vec(D), prices, gam, *([ca.vec(act)] if shrinking else []))
-        self._nlp_mx = {"x": w, "p": pvec, "f": J / 100.0, "g": ca.vertcat(*g, *hard)}
+        pvec = self.p_layout.vertcat(x0=x0, D=D, prices=prices, gamma=gam, **({"active": act} if shrinking else {}))
+        self._nlp_mx = {"x": w, "p": pvec, "f": J / 100.0, "g": self.g_layout.vertcat(**g)}
         self._opts = {"print_time": False, "ipopt": ipopt}
         self.compiled = library is not None
         if not solver:
@@ -203,15 +211,19 @@ class DayPlanner:
         self._warm: ca.Function | None = None
         self._from_coarse: ca.Function | None = None
         self.last: dict[str, np.ndarray] | None = None  # primal and dual solution of the latest solve
-        lbx_x = np.full(NX * (N + 1), -np.inf)
-        ubx_x = np.full(NX * (N + 1), np.inf)
-        lbx_x[3::4] = b.x_hard_min[3] / X_SCALE[3]
-        ubx_x[3::4] = b.x_hard_max[3] / X_SCALE[3]
-        inf_c = np.full(self._n_extra, np.inf)
-        self._lbx = np.concatenate([lbx_x, -inf_c, np.zeros(NU * N), np.zeros(3 * (N + 1) + self._n_soft)])
-        self._ubx = np.concatenate([ubx_x, inf_c, np.ones(NU * N), np.full(3 * (N + 1) + self._n_soft, np.inf)])
-        self._lbg = np.zeros(n_eq + n_hard)
-        self._ubg = np.concatenate([np.zeros(n_eq), np.full(n_hard, np.inf)])
+        lw, lg = self.w_layout, self.g_layout
+        self._lbx = lw.pack(**self._by_block(X=-np.inf, XC=-np.inf, U=0.0, S=0.0, E=0.0))
+        self._ubx = lw.pack(**self._by_block(X=np.inf, XC=np.inf, U=1.0, S=np.inf, E=np.inf))
+        lw.view(self._lbx, "X")[:, 3] = b.x_hard_min[3] / X_SCALE[3]  # B's hard bounds on the nodes
+        lw.view(self._ubx, "X")[:, 3] = b.x_hard_max[3] / X_SCALE[3]
+        equalities = ("init", "coll", "cont")
+        self._lbg = np.zeros(lg.size)
+        self._ubg = lg.pack(**{n: 0.0 if n in equalities else np.inf for n in lg.names})
+
+    def _by_block(self, **values: float) -> dict[str, float]:
+        """``values`` restricted to the blocks this planner's decision vector has (XC with collocation,
+        E with exact soft penalties)."""
+        return {k: v for k, v in values.items() if k in self.w_layout}
 
     def generate_c(self, path: Path) -> None:
         """Write the NLP's functions (objective, constraints, their derivatives) as C source to ``path``."""
@@ -234,11 +246,9 @@ class DayPlanner:
         if prices is None:
             prices = (e.p_E, e.p_C, e.p_y)
         w0 = self._cold_guess(x0)
-        p = np.concatenate([x0, np.asarray(d, float).ravel(), prices])  # vec(D) stacks d_0, d_1, ...
+        p = self.p_layout.pack(x0=x0, D=np.asarray(d, float), prices=prices, gamma=self.cfg.model.gamma,
+                               **({"active": 1.0} if self.shrinking else {}))
         bounds = {"lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
-        p = np.append(p, self.cfg.model.gamma)
-        if self.shrinking:
-            p = np.concatenate([p, np.ones(N)])
         t0 = time.perf_counter()
         start, coarse_it, fine_it = "cold", 0, 0
         if warm is None and self.coarse is not None:
@@ -303,24 +313,22 @@ class DayPlanner:
                 i += rows * cols
             return np.concatenate(out)
 
-        soft = ["step"] if self._slack_soft else []
-        col = ["col"] if self._deg else []  # RK4 shooting has no collocation states
-        xb, gb = c.blocks()
-        xk = ["node", *col, "step", "node", *soft]
-        gk = ["first", *col, "end", "node", "node", *soft, *soft]
-        x = refine_vec(last["x"], xb, xk, [1.0] * len(xk))
+        lw, lg = c.w_layout, c.g_layout
+        xk = [W_KIND[n] for n in lw.names]
+        gk = [G_KIND[n] for n in lg.names]
+        x = refine_vec(last["x"], lw.shapes(), xk, [1.0] * len(xk))
         if self._deg:  # the states along the coarse collocation trajectory (node 0, then every collocation point)
-            n_x, n_c = NX * (c.N + 1), NX * self._deg * c.N
             traj_t = np.concatenate([[0.0], grid("col", c.N, "c").ravel()])
-            traj = np.vstack([last["x"][:NX], last["x"][n_x:n_x + n_c].reshape(-1, NX)])
-            fine_x = _interp(grid("node", self.N, "f"), traj_t, traj).ravel()
+            traj = np.vstack([lw.view(last["x"], "X")[:1], lw.view(last["x"], "XC").reshape(-1, NX)])
+            fine_x = _interp(grid("node", self.N, "f"), traj_t, traj)
             fine_c = np.stack([_interp(grid("col", self.N, "f")[:, j], traj_t, traj) for j in range(self._deg)],
-                              axis=1).ravel()
-            x[:fine_x.size] = fine_x
-            x[fine_x.size:fine_x.size + fine_c.size] = fine_c
-        lam_x = refine_vec(last["lam_x"], xb, xk, [1.0, *[1.0 for _ in col], 1 / r, 1 / r, *[1 / r for _ in soft]])
-        lam_g = refine_vec(last["lam_g"], gb, gk, [1.0, *[1.0 for _ in col], 1.0, 1 / r, 1 / r,
-                                                   *[1 / r for _ in soft], *[1 / r for _ in soft]])
+                              axis=1).reshape(self.N, -1)
+            self.w_layout.view(x, "X")[:] = fine_x
+            self.w_layout.view(x, "XC")[:] = fine_c
+        # bound and inequality multipliers price per-interval terms, which scale with the interval's length
+        lam_x = refine_vec(last["lam_x"], lw.shapes(), xk, [1.0 if n in ("X", "XC") else 1 / r for n in lw.names])
+        lam_g = refine_vec(last["lam_g"], lg.shapes(), gk,
+                           [1.0 if n in ("init", "coll", "cont") else 1 / r for n in lg.names])
         return {"x": x, "lam_x": lam_x, "lam_g": lam_g}
 
     def coarse_start_solver(self) -> ca.Function:
@@ -339,18 +347,13 @@ class DayPlanner:
     def _cold_guess(self, x0: np.ndarray) -> np.ndarray:
         """The cold starting point: x0 tiled over the nodes (measured better than a simulated guess),
         small inputs, zero slacks."""
-        N, xs = self.N, np.asarray(x0) / X_SCALE
-        return np.concatenate([np.tile(xs, N + 1), np.tile(xs, self._deg * N), np.full(NU * N, 0.05),
-                               np.zeros(3 * (N + 1) + self._n_soft)])
+        xs = np.asarray(x0) / X_SCALE
+        return self.w_layout.pack(**self._by_block(X=xs, XC=np.tile(xs, self._deg), U=0.05, S=0.0, E=0.0))
 
     def blocks(self) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
-        """(rows, columns) of the blocks of the decision vector and of the constraints, in order; each
-        block is a matrix vectorised column by column, one column per node or interval."""
-        N, deg, soft = self.N, self._deg, self._slack_soft
-        xb = [(NX, N + 1), *([(NX * deg, N)] if deg else []), (NU, N), (3, N + 1), *([(3, N)] if soft else [])]
-        gb = [(NX, 1), *([(NX * deg, N)] if deg else []), (NX, N), (3, N + 1), (3, N + 1),
-              *([(3, N), (3, N)] if soft else [])]
-        return xb, gb
+        """(rows, columns) of the blocks of the decision vector and of the constraints, in order
+        (``w_layout``, ``g_layout``)."""
+        return self.w_layout.shapes(), self.g_layout.shapes()
 
     def shifted(self, warm: dict[str, np.ndarray], steps: int) -> dict[str, np.ndarray]:
         """A primal-dual point ``warm`` (a ``last``) moved ``steps`` intervals earlier, its tail repeated:
@@ -383,15 +386,15 @@ class DayPlanner:
         if prices is None:
             prices = (e.p_E, e.p_C, e.p_y)
         D = np.vstack([d, np.repeat(d[-1:], N - m, axis=0)])
-        p = np.concatenate([x0, D.ravel(), prices, [self.cfg.model.gamma], np.r_[np.ones(m), np.zeros(N - m)]])
+        p = self.p_layout.pack(x0=x0, D=D, prices=prices, gamma=self.cfg.model.gamma,
+                               active=np.r_[np.ones(m), np.zeros(N - m)][:, None])
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
-        nu0 = NX * (N + 1) + self._n_extra
-        lbx[nu0 + NU * m:nu0 + NU * N] = ubx[nu0 + NU * m:nu0 + NU * N] = 0.0  # the tail's inputs: fixed
-        s0 = nu0 + NU * N
-        lbx[s0 + 3 * (m + 1):s0 + 3 * (N + 1)] = ubx[s0 + 3 * (m + 1):s0 + 3 * (N + 1)] = TAIL_SLACK
-        if self._slack_soft:
-            e0 = s0 + 3 * (N + 1)
-            lbx[e0 + 3 * m:e0 + 3 * N] = ubx[e0 + 3 * m:e0 + 3 * N] = TAIL_SLACK
+        lw = self.w_layout
+        for bound in (lbx, ubx):  # the tail: inputs fixed at 0, slacks at a value that never binds
+            lw.view(bound, "U")[m:] = 0.0
+            lw.view(bound, "S")[m + 1:] = TAIL_SLACK
+            if "E" in lw:
+                lw.view(bound, "E")[m:] = TAIL_SLACK
         bounds = {"lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
         t0 = time.perf_counter()
         if warm is None:
@@ -413,13 +416,11 @@ class DayPlanner:
         return self._warm
 
     def _solution(self, sol: dict, st: dict, solve_s: float) -> PlanSolution:
-        N = self.N
         wopt = np.asarray(sol["x"]).ravel()
-        nx = NX * (N + 1)
-        x = wopt[:nx].reshape(N + 1, NX) * X_SCALE
-        nu0 = nx + self._n_extra
-        u = np.clip(wopt[nu0:nu0 + NU * N].reshape(N, NU), 0.0, 1.0)
-        s = wopt[nu0 + NU * N:nu0 + NU * N + 3 * (N + 1)].reshape(N + 1, 3)
+        lw = self.w_layout
+        x = lw.view(wopt, "X") * X_SCALE
+        u = np.clip(lw.view(wopt, "U"), 0.0, 1.0)
+        s = lw.view(wopt, "S").copy()
         return PlanSolution(x=x, u=u, slack=s, status=st["return_status"], success=bool(st["success"]),
                             iterations=int(st.get("iter_count", -1)), solve_s=solve_s,
                             objective=float(sol["f"]) * 100.0)
