@@ -64,7 +64,7 @@ DAY_SETS = {
 SERIES = ["tAir", "tCan", "co2InPpm", "rhIn", "iGlob", "tOut"]  # kept per 300 s for the compared day
 DRIVER = Path(__file__).with_name("greenlight_driver.py")
 DM_CONTENT = 0.065  # dry-matter content of fresh biomass behind k_B_CO2 [-]
-SETTINGS = RuleSettings.from_config(Config(), cooling=False)
+SETTINGS = RuleSettings.greenlight(Config())
 T_SET, T_VENT, RH_VENT, CO2_SET = SETTINGS.T_heat, SETTINGS.T_vent, SETTINGS.RH_vent, SETTINGS.CO2_day
 CROP_INIT = {"cLeaf": 2.9 / 2.66e-5, "cStem": 2.5e5, "cFruit": 3.5e5, "cBuf": 1.0e3, "tCanSum": 2000.0}
 

@@ -211,7 +211,7 @@ class GreenLightPlant:
             x = self.set_state(y0)
             day_rad = self.day_rad_MJ
             self.day_rad_MJ = float(d[:, 3].sum() * self.dt / 1e6)
-            settings = RuleSettings.from_config(cfg)
+            settings = RuleSettings.inside_band(cfg)
             for k in range(n):
                 x = self.step(x, rules(x, d[k, 3], settings), d[k])
             self.day_rad_MJ = day_rad

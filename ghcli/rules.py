@@ -1,16 +1,23 @@
-"""The controller a grower has today: climate rules without a model (``--controller rules``, the ``rules`` row).
+"""The controller a grower has today: climate rules without a model (the ``rules`` row of every evaluation).
 
-GreenLight's own climate controller (Katzin 2021 / Vanthoor 2011), with its set-points on ghcli's soft band
-(``bounds.x_soft_min``/``x_soft_max``), as ``benchmarks/compare_greenlight.py`` runs it on both models:
+GreenLight's own climate controller (Katzin 2021 / Vanthoor 2011): every ramp is its
+``proportionalControl``, a logistic from 1 % to 99 % over a band, and
 
-  heating   proportional over 1 K below the soft minimum T (18 degC)
-  venting   from the soft maximum T (26 degC) over 4 K, or from the soft maximum RH (90 %) over GreenLight's
-            50 % band; shut 1 K below the heating set-point (GreenLight's ventCold)
-  CO2       dosed to 800 ppm in daylight over a 100 ppm band
-  cooling   (``cooling=True``) from the soft maximum + 2 K over 2 K, full at the hard maximum (30 degC);
-            GreenLight's comparison runs without it (mechAllowed = 0)
+  heating   off at the heating set-point, full 1 K below it
+  venting   from the venting set-point over its band, or from the humidity set-point over its band; shut
+            1 K below the heating set-point (GreenLight's ventCold)
+  CO2       dosed to 800 ppm in daylight, full 100 ppm below
+  cooling   (if used) from its set-point over its band
 
-Every ramp is GreenLight's ``proportionalControl``: a logistic from 1 % to 99 % over the band.
+Two sets of set-points (``RuleSettings``):
+
+* ``inside_band`` (evaluate, ``ghcli control --controller rules``): a grower's, every ramp inside ghcli's
+  soft band (``bounds``): heating full at the soft minimum T (18 degC) and off 1 K above it, venting from
+  4 K below the soft maximum T (22 degC) to full at it (26 degC), for humidity from 10 % below the soft
+  maximum RH (80 %) to full at it, cooling from 1 K below the soft maximum T to full 1 K above it.
+* ``greenlight`` (``benchmarks/compare_greenlight.py``): GreenLight's controller as the comparison runs it
+  in GreenLight, its set-points on the band's edges (heating off at 18 degC, venting from 26 degC over 4
+  K or from RH 90 % over GreenLight's 50 % band), without a cooler (GreenLight's mechAllowed = 0).
 """
 
 from __future__ import annotations
@@ -34,30 +41,41 @@ def prop(pv: float, sp: float, band: float, lo: float = 0.0, hi: float = 1.0) ->
 
 @dataclass(frozen=True)
 class RuleSettings:
-    """Set-points of the rules [degC, degC, %, ppm, degC] and whether the cooler is used."""
+    """Set-points [degC, degC, K, %, %, ppm, degC, K] of the rules and whether the cooler is used."""
 
-    T_heat: float = 18.0
-    T_vent: float = 26.0
-    RH_vent: float = 90.0
+    T_heat: float = 19.0  # heating off here, full 1 K below
+    T_vent: float = 22.0  # venting starts here ...
+    vent_band: float = 4.0  # ... and is full this much above
+    RH_vent: float = 80.0
+    rh_band: float = 10.0
     CO2_day: float = CO2_SETPOINT
-    T_cool: float = 28.0
+    T_cool: float = 25.0
+    cool_band: float = 2.0
     cooling: bool = True
 
     @classmethod
-    def from_config(cls, cfg: Config, cooling: bool = True) -> RuleSettings:
-        b = cfg.bounds
-        return cls(T_heat=b.x_soft_min[0], T_vent=b.x_soft_max[0], RH_vent=b.x_soft_max[2], CO2_day=CO2_SETPOINT,
-                   T_cool=min(b.x_soft_max[0] + 2.0, b.x_hard_max[0] - 2.0), cooling=cooling)
+    def inside_band(cls, cfg: Config, cooling: bool = True) -> RuleSettings:
+        """A grower's set-points, every ramp inside the soft band of ``cfg.bounds``."""
+        lo, hi = cfg.bounds.x_soft_min, cfg.bounds.x_soft_max
+        return cls(T_heat=lo[0] + 1.0, T_vent=hi[0] - 4.0, vent_band=4.0, RH_vent=hi[2] - 10.0, rh_band=10.0,
+                   CO2_day=CO2_SETPOINT, T_cool=hi[0] - 1.0, cool_band=2.0, cooling=cooling)
+
+    @classmethod
+    def greenlight(cls, cfg: Config) -> RuleSettings:
+        """GreenLight's controller as the comparison sets it: set-points on the band's edges, no cooler."""
+        lo, hi = cfg.bounds.x_soft_min, cfg.bounds.x_soft_max
+        return cls(T_heat=lo[0], T_vent=hi[0], vent_band=4.0, RH_vent=hi[2], rh_band=50.0, CO2_day=CO2_SETPOINT,
+                   T_cool=hi[0] + 2.0, cool_band=2.0, cooling=False)
 
 
 def rules(x: np.ndarray, q_rad: float, s: RuleSettings, heating: bool = True) -> np.ndarray:
     """u = [u_V, u_C, u_Qh, u_Qc] [-] from the measured x = [T, C, RH, B] and radiation q_rad [W m-2]."""
     T, C, RH = float(x[0]), float(x[1]), float(x[2])
     vent_cold = prop(T, s.T_heat - 1, -1, 1, 0)
-    vent = min(vent_cold, max(prop(T, s.T_vent, 4), prop(RH, s.RH_vent, 50)))
+    vent = min(vent_cold, max(prop(T, s.T_vent, s.vent_band), prop(RH, s.RH_vent, s.rh_band)))
     co2 = prop(C, s.CO2_day if q_rad > 0 else 0.0, -100)
     heat = prop(T, s.T_heat, -1) if heating else 0.0
-    cool = prop(T, s.T_cool, 2) if s.cooling else 0.0
+    cool = prop(T, s.T_cool, s.cool_band) if s.cooling else 0.0
     return np.array([vent, co2, heat, cool])
 
 
@@ -74,8 +92,8 @@ class RulesStep:
 class RulesController:
     """``rules`` as a session controller: it reads the measured state and weather, not the references."""
 
-    def __init__(self, cfg: Config, cooling: bool = True) -> None:
-        self.settings = RuleSettings.from_config(cfg, cooling)
+    def __init__(self, cfg: Config, settings: RuleSettings | None = None) -> None:
+        self.settings = RuleSettings.inside_band(cfg) if settings is None else settings
 
     def reset(self) -> None:
         pass

@@ -530,15 +530,15 @@ def evaluate_table(res: StageResult) -> Table:
     if about.get("trained_on") and about.get("trained_on") != about.get("weather"):
         where += f", network trained on {about.get('trained_on')}"
     n_days = len(about.get("dates") or [])
-    t = Table(title=Text(f"NMPC vs network {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
+    t = Table(title=Text(f"Rules, NMPC and network {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
                          f"evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}"), box=box.SIMPLE_HEAD, padding=(0, 1, 0, 0),
               caption=Text("S = V - L, L, V [EUR/day, mean ± 95 % CI]; soft, hard: minutes/day outside the bounds; "
                            "step: time per control step [ms]; fb: fallbacks/day; net-NMPC: paired difference "
-                           "of S and the speed-up of the step; re: re-planning every replan.every_s; re-st: paired "
+                           "of S and the speed-up of the step; NMPC-rules, net-rules: paired S against the rules'; re: re-planning every replan.every_s; re-st: paired "
                            "re-planned - static (step column: re-planning solve time per day [s])"), caption_justify="left")
     for col in ("unc.", "ctrl", "S ± CI", "L", "V", "soft", "hard", "step", "fb"):
         t.add_column(col, justify="right", no_wrap=True)
-    label = {"nmpc": "NMPC", "network": "net", "nmpc_replan": "NMPC re", "network_replan": "net re"}
+    label = {"rules": "rules", "nmpc": "NMPC", "network": "net", "nmpc_replan": "NMPC re", "network_replan": "net re"}
     for level, entry in res.metrics.items():
         if not isinstance(entry, dict):
             continue
@@ -550,6 +550,10 @@ def evaluate_table(res: StageResult) -> Table:
                       f"{s['S_eur']:.1f}±{s['S_eur_ci95']:.1f}", f"{s['L_eur']:.1f}", f"{s['V_eur']:.1f}",
                       f"{s['soft_violation_min']:.0f}", f"{s['hard_violation_min']:.1f}",
                       f"{s['step_ms_mean']:.3g}", f"{s['fallbacks']:.1f}")
+        for name in ("nmpc", "network"):
+            vs = entry.get("paired_vs_rules", {}).get(name)
+            if vs is not None:
+                t.add_row("", f"{label[name]}-rules", f"{vs['mean']:.1f}±{vs['ci95']:.1f}", "", "", "", "", "", "")
         t.add_row("", "net-NMPC", f"{entry['paired_S_diff_eur']:.1f}±{entry['paired_S_diff_ci95']:.1f}",
                   "", "", "", "", f"/{entry['speedup']:.0f}", "", end_section="replan_gain" not in entry)
         for name, gain in entry.get("replan_gain", {}).items():
