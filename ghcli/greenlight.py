@@ -41,6 +41,7 @@ import numpy as np
 from ghcli.errors import GhcliError
 
 EXPORTER = Path(__file__).with_name("data") / "greenlight_export.py"
+GREENLIGHT_VERSION = "2.0.5"  # the GreenLight the mapping below is written for
 CONTROLS = ("uRoof", "uExtCo2", "uBoil", "uMechCool")  # in the order of ghcli's u
 DM_CONTENT = 0.065  # dry-matter content of fresh tomato: B's unit (docs/model.md, Crop conversion)
 # GreenLight's crop started mature (LAI 2.9 = ghcli's k_LAI 3 less GreenLight's harvest margin, stems and
@@ -62,10 +63,14 @@ def plant_mods(p: Any, e: Any) -> list[dict]:
     return [{k: {"definition": v} for k, v in defs.items()}, {k: {"init": repr(v)} for k, v in CROP_INIT.items()}]
 
 
+def model_key(mods: list[dict]) -> str:
+    """The exported model's identity: GreenLight's version, the modifications and the exporter."""
+    return hashlib.sha256(json.dumps([GREENLIGHT_VERSION, mods, EXPORTER.read_bytes().hex()]).encode()).hexdigest()
+
+
 def export(python: str, mods: list[dict], cache_dir: Path) -> dict:
-    """GreenLight's model with ``mods``, exported by its own interpreter ``python``; cached by content."""
-    key = hashlib.sha256(json.dumps([mods, EXPORTER.read_bytes().hex()]).encode()).hexdigest()[:16]
-    path = cache_dir / f"katzin2021-{key}.json"
+    """GreenLight's model with ``mods``, exported by its own interpreter ``python``; cached by ``model_key``."""
+    path = cache_dir / f"katzin2021-{model_key(mods)[:16]}.json"
     if path.exists():
         return json.loads(path.read_text())
     if not python or not Path(python).exists():
@@ -80,6 +85,10 @@ def export(python: str, mods: list[dict], cache_dir: Path) -> dict:
         if run.returncode != 0:
             last = (run.stderr.strip().splitlines() or ["no output"])[-1]
             raise GhcliError(f"plant.greenlight_python: GreenLight's export failed: {last}")
+        found = json.loads(tmp.read_text()).get("greenlight_version")
+        if found != GREENLIGHT_VERSION:
+            raise GhcliError(f"plant.greenlight_python: {python} has GreenLight {found}; the plant is built for "
+                             f"GreenLight {GREENLIGHT_VERSION}")
         os.replace(tmp, path)
     finally:
         spec.unlink(missing_ok=True)

@@ -9,7 +9,6 @@ network's held-out test days.  Results: per-run rows, per (level, controller) me
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
 import json
 import math
 import os
@@ -21,6 +20,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
+from ghcli import greenlight
 from ghcli.closed_loop import MinimumInput, timing_stats, tracking_rmse
 from ghcli.config import Config
 from ghcli.context import RunContext, StageResult
@@ -86,9 +86,8 @@ def mean_ci(v: np.ndarray) -> tuple[float, float]:
 def key(ctx: RunContext, train_key: str, weather_key: str, levels: list[float], dates: list[dt.date],
         policy_override: Any = None) -> str:
     extra = {"levels": levels, "dates": [d.isoformat() for d in dates], "override": repr(policy_override)}
-    if ctx.config.plant.model == "greenlight":  # GreenLight's model as exported (its version and ghcli's actuators)
-        exp = greenlight_export(ctx.config, ctx.store)
-        extra["greenlight"] = hashlib.sha256(json.dumps([exp["greenlight_version"], exp["commands"]]).encode()).hexdigest()
+    if ctx.config.plant.model == "greenlight":  # GreenLight's version, ghcli's actuators on it, the exporter
+        extra["greenlight"] = greenlight.model_key(greenlight.plant_mods(ctx.config.model, ctx.config.economics))
     return stage_key(STAGE, VERSION, ctx.config, READS, extra, {"train": train_key, "weather": weather_key})
 
 
@@ -119,6 +118,8 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
     ev = cfg.evaluate
     jobs = (os.cpu_count() or 1) if jobs is None else jobs
     generate_stage.check_args(jobs)
+    if cfg.plant.model == "greenlight":  # GreenLight's interpreter and its export, before any work
+        greenlight_export(cfg, ctx.store)
     if model is not None:
         rec = weather_stage.record(ctx)
         train_art = ctx.store.get(train_stage.STAGE, ctx.store.resolve(train_stage.STAGE, model, "--model"))
