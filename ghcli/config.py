@@ -176,6 +176,11 @@ class NmpcConfig:
     solver: str = par("sqp", "-", "sqp (sqpmethod+qrqp) or ipopt", choices=("sqp", "ipopt"))
     max_iter: int = par(50, "-", "solver iterations", lo=1, hi=100000)
     c_hard: float = par(1e4, "-", "exact-penalty weight on scaled hard-bound slack", **NONNEG)
+    disturbance: str = par("none", "-", "none, or estimated: an additive disturbance on dT/dt, dC/dt, dRH/dt estimated from the "
+                           "one-step prediction error (offset-free NMPC, ghcli.disturbance)", choices=("none", "estimated"),
+                           legacy="none")
+    disturbance_tau_s: float = par(600.0, "s", "time constant of the disturbance estimator (docs/model.md, Offset-free NMPC)", "A",
+                                   **POS, hi=86400.0, legacy=600.0)
 
 
 @dataclass(frozen=True)
@@ -228,6 +233,8 @@ class EvalConfig:
     safety: bool = par(True, "-", "one-step model check before applying the network's u")
     min_input: float = par(0.0, "-", "actuator minimum for both controllers: a command below this fraction is applied as 0; "
                            "0 = raw commands (docs/results.md)", "A", lo=0.0, hi=0.5)
+    offset_free: bool = par(False, "-", "also run the offset-free NMPC (nmpc.disturbance = estimated) beside the plain one",
+                            legacy=False)
 
 
 @dataclass(frozen=True)
@@ -235,8 +242,12 @@ class PlantConfig:
     """The simulated greenhouse the controllers run on in ``evaluate`` and ``plant-sim``."""
 
     model: str = par("ghcli", "-", "ghcli: the controllers' own model, integrated by CVODES; greenlight: GreenLight 2.0.5's "
-                     "Katzin 2021 greenhouse (docs/greenlight.md)", choices=("ghcli", "greenlight"))
+                     "Katzin 2021 greenhouse (docs/greenlight.md)", choices=("ghcli", "greenlight"), legacy="ghcli")
     greenlight_python: str = par("", "-", "interpreter of GreenLight's own environment (it pins numpy < 2); not in any key")
+    error: float = par(0.0, "-", "random plants: each day and draw, the uncertain parameters deviate by about this fraction "
+                       "(docs/model.md, Plant uncertainty); 0 = the model itself", lo=0.0, hi=0.5, legacy=0.0)
+    overrides: tuple = par((), "-", "model parameters of the plant alone, as [plant] NAME = value entries (any [model] name)",
+                           legacy=())
 
 
 @dataclass(frozen=True)
@@ -397,6 +408,8 @@ def _validate(cfg: Config) -> None:
         (all(lo <= v <= hi for v, lo, hi in zip(pc.x0, b.x_hard_min, b.x_hard_max, strict=True)),
          f"plan.x0 {list(pc.x0)} must lie inside the hard box {list(b.x_hard_min)}..{list(b.x_hard_max)}"),
         (cfg.model.k_A_pipe * cfg.model.k_cool == 0 or cfg.model.P_c_max > 0, "model: a cooling exchanger needs P_c_max > 0"),
+        (cfg.plant.model == "ghcli" or (cfg.plant.error == 0 and not cfg.plant.overrides),
+         "plant.error and [plant] parameter overrides apply to plant.model = ghcli (GreenLight's greenhouse is its own)"),
     ]
     for ok, message in checks:
         if not ok:
@@ -418,6 +431,19 @@ def parse_start(text: str) -> tuple[int | None, int, int]:
         raise GhcliError(f"config: dataset.start {text!r} is not a date MM-DD or YYYY-MM-DD") from None
 
 
+_MODEL_FIELDS = {f.name: f for f in fields(GreenhouseParams)}
+
+
+def _plant_override(key: str, value: Any) -> Any:
+    """A [plant] entry naming a model parameter: the parameter's own type and range apply."""
+    f = _MODEL_FIELDS[key]
+    out = _coerce("plant", key, f.default, value)
+    problem = _range_problem(out, dict(f.metadata))
+    if problem:
+        raise GhcliError(f"config: plant.{key} {problem}")
+    return out
+
+
 def apply_overrides(cfg: Config, data: dict[str, Any]) -> Config:
     """Return ``cfg`` with the nested ``data`` (as read from TOML) applied; unknown keys are errors."""
     top: dict[str, Any] = {}
@@ -433,10 +459,24 @@ def apply_overrides(cfg: Config, data: dict[str, Any]) -> Config:
             raise GhcliError(f"config: [{name}] must be a table")
         known = {f.name for f in fields(current)}
         changes = {}
+        plant_params = dict(current.overrides) if name == "plant" else {}
         for key, item in value.items():
+            if name == "plant" and key not in known and key in _MODEL_FIELDS:  # a model parameter of the plant alone
+                plant_params[key] = _plant_override(key, item)
+                continue
+            if name == "plant" and key == "overrides":  # the same as a table: overrides = {k_U = 7.2}
+                if not isinstance(item, dict):
+                    raise GhcliError("config: plant.overrides must be a table of model parameters, e.g. {k_U = 7.2}")
+                for k, v in item.items():
+                    if k not in _MODEL_FIELDS:
+                        raise GhcliError(f"config: plant.overrides.{k} is not a model parameter")
+                    plant_params[k] = _plant_override(k, v)
+                continue
             if key not in known:
                 raise GhcliError(f"config: unknown key {name}.{key}")
             changes[key] = _coerce(name, key, getattr(current, key), item)
+        if name == "plant" and plant_params:
+            changes["overrides"] = tuple(sorted(plant_params.items()))
         top[name] = dataclasses.replace(current, **changes)
     out = dataclasses.replace(cfg, **top)
     _validate(out)

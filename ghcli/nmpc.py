@@ -55,6 +55,39 @@ class NmpcStep:
     solver_ms: float
     wall_ms: float
     fallback: bool
+    estimator_us: float = 0.0  # the disturbance estimator's update (offset-free NMPC) [us]
+
+
+class DisturbanceEstimator:
+    """The offset-free NMPC's estimate of an additive disturbance on dT/dt, dC/dt and dRH/dt.
+
+    Each step it compares the measured state with the model's one-step prediction from the previous
+    measurement, command and weather (including the current estimate) and moves the estimate towards the
+    error per second by the gain 1 - exp(-dt / tau): a first-order filter, the steady-state Kalman filter of
+    a random-walk disturbance, with time constant tau [s] (``nmpc.disturbance_tau_s``).  A constant
+    disturbance is matched to 5 % within 3 tau.  B's entry stays 0: the crop is not tracked.
+    """
+
+    def __init__(self, F: ca.Function, dt: float, tau_s: float) -> None:
+        self.F, self.dt = F, float(dt)
+        self.gain = 1.0 - float(np.exp(-dt / tau_s))
+        self.reset()
+
+    def reset(self) -> None:
+        self.value = np.zeros(NX)
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def update(self, x: np.ndarray) -> np.ndarray:
+        """The estimate [unit s-1] after measuring ``x``; zero before the first applied command."""
+        if self._prev is not None:
+            xp, up, dp = self._prev
+            pred = np.asarray(self.F(xp, up, dp)).ravel() + self.dt * self.value
+            self.value[:3] += self.gain * (np.asarray(x, float)[:3] - pred[:3]) / self.dt
+        return self.value
+
+    def applied(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> None:
+        """The measurement, command and current weather of the step just taken."""
+        self._prev = (np.asarray(x, float).copy(), np.asarray(u, float).copy(), np.asarray(d, float).copy())
 
 
 class TrackingNmpc:
@@ -75,6 +108,8 @@ class TrackingNmpc:
         Xref = ca.SX.sym("Xref", NX, N + 1)
         Uref = ca.SX.sym("Uref", NU, N)
         D = ca.SX.sym("D", ND, N)
+        self.offset_free = c.disturbance == "estimated"
+        dist = ca.SX.sym("dist", NX) if self.offset_free else ca.SX.zeros(NX)  # additive on dx/dt [unit s-1]
         scm = ca.DM(sc)
         X = Xs * ca.repmat(scm, 1, N + 1)
         E = Xs - Xref / ca.repmat(scm, 1, N + 1)
@@ -84,14 +119,16 @@ class TrackingNmpc:
         hi = ca.DM(b.x_hard_max[:3])
         # the named layouts of the decision vector, the parameters and the constraints (ghcli.layout)
         self.w_layout = Layout(("X", NX, N + 1), ("U", NU, N), ("S", 3, N))
-        self.p_layout = Layout(("x0", NX, 1), ("Xref", NX, N + 1), ("Uref", NU, N), ("D", ND, N))
+        self.p_layout = Layout(("x0", NX, 1), ("Xref", NX, N + 1), ("Uref", NU, N), ("D", ND, N),
+                               ("dist", NX, 1 if self.offset_free else 0))
         self.g_layout = Layout(("init", NX, 1), ("dyn", NX, N), ("hard", 6, N))  # hard: [above lo; below hi]
         g = {"init": Xs[:, 0] - x0 / scm,
-             "dyn": ca.horzcat(*[F(X[:, j], U[:, j], D[:, j]) / scm - Xs[:, j + 1] for j in range(N)]),
+             "dyn": ca.horzcat(*[(F(X[:, j], U[:, j], D[:, j]) + c.dt * dist) / scm - Xs[:, j + 1] if self.offset_free
+                                 else F(X[:, j], U[:, j], D[:, j]) / scm - Xs[:, j + 1] for j in range(N)]),
              "hard": ca.horzcat(*[ca.vertcat((X[:3, j + 1] - lo) / band + S[:, j], (hi - X[:3, j + 1]) / band + S[:, j])
                                   for j in range(N)])}
         w = self.w_layout.vertcat(X=Xs, U=U, S=S)
-        p = self.p_layout.vertcat(x0=x0, Xref=Xref, Uref=Uref, D=D)
+        p = self.p_layout.vertcat(x0=x0, Xref=Xref, Uref=Uref, D=D, **({"dist": dist} if self.offset_free else {}))
         nlp = {"x": w, "p": p, "f": J, "g": self.g_layout.vertcat(**g)}
         self.nlp = nlp  # the symbolic problem (its vectors follow the layouts)
         if c.solver == "sqp":
@@ -143,6 +180,7 @@ class TrackingNmpc:
         self._w: np.ndarray | None = None
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
+        self.estimator = DisturbanceEstimator(F, c.dt, c.disturbance_tau_s) if self.offset_free else None
 
     def generate_c(self, path: Path) -> None:
         """Write the sqpmethod solver as C to ``path``, its entry point ``nmpc`` returning 0 only on convergence."""
@@ -160,8 +198,10 @@ class TrackingNmpc:
         path.write_text(sqp_source_with_status(path.read_text(), "nmpc"))
 
     def reset(self) -> None:
-        """Forget the warm start (start of a new closed loop)."""
+        """Forget the warm start and the disturbance estimate (start of a new closed loop)."""
         self._w = self._lam_x = self._lam_g = None
+        if self.estimator is not None:
+            self.estimator.reset()
 
     def _shifted(self, x: np.ndarray, uref: np.ndarray) -> np.ndarray:
         """Initial guess: previous solution shifted one step, or x tiled and u_ref when cold."""
@@ -182,6 +222,11 @@ class TrackingNmpc:
         lp.view(p, "Xref")[:] = xref
         lp.view(p, "Uref")[:] = uref
         lp.view(p, "D")[:] = d
+        est_us = 0.0
+        if self.estimator is not None:  # the measured one-step prediction error updates the estimate
+            t_est = time.perf_counter()
+            lp.view(p, "dist")[:] = self.estimator.update(x)
+            est_us = (time.perf_counter() - t_est) * 1e6
         if self._lam_x is not None:
             a["lam_x0"][:], a["lam_g0"][:] = self._lam_x, self._lam_g
         else:
@@ -207,9 +252,11 @@ class TrackingNmpc:
             solver_ms = 1e3 * float(st["t_wall_total"])
         else:  # sqpmethod reports its parts
             solver_ms = 1e3 * sum(float(v) for k, v in st.items() if k.startswith("t_wall_"))
+        if self.estimator is not None:
+            self.estimator.applied(x, u, d[0])
         return NmpcStep(u=u, success=ok, status=str(st.get("return_status", "unknown")),
                         iterations=int(st.get("iter_count", -1)), solver_ms=solver_ms, wall_ms=wall_ms,
-                        fallback=not ok)
+                        fallback=not ok, estimator_us=est_us)
 
     def _fallback(self, uref: np.ndarray) -> np.ndarray:
         """The previous solution's second input (shifted), or u_ref without one; warm start dropped."""

@@ -23,7 +23,7 @@ from ghcli.closed_loop import Controller, LoopResult, References, day_inputs, ru
 from ghcli.config import Config
 from ghcli.nmpc import TrackingNmpc
 from ghcli.ocp import DayPlanner, coarse_config, mid_config, nlp_config
-from ghcli.plant import Plant
+from ghcli.plant import Plant, plant_params
 from ghcli.store import Store
 from ghcli.weather import WeatherRecord, load_weather
 
@@ -146,11 +146,13 @@ def _plant(model, dt_s: float) -> Plant:
     return Plant(model, dt_s)
 
 
-def evaluation_plant(cfg: Config, store: Store | None) -> Any:
-    """The plant ``evaluate`` runs the controllers on (``plant.model``): ghcli's own model on CVODES, or
-    GreenLight's greenhouse (``ghcli.greenlight``; its export is cached in the store, built once)."""
+def evaluation_plant(cfg: Config, store: Store | None, date: dt.date, draw: int) -> Any:
+    """The plant ``evaluate`` and ``plant-sim`` run the controllers on (``plant.model``) on ``date`` and noise
+    ``draw``: ghcli's own model on CVODES with the ``[plant]`` overrides and, with ``plant.error``, the day's
+    and draw's random plant (``ghcli.plant.plant_params``), or GreenLight's greenhouse (``ghcli.greenlight``;
+    its export is cached in the store, built once)."""
     if cfg.plant.model == "ghcli":
-        return plant(cfg)
+        return _plant(plant_params(cfg, date, draw), cfg.nmpc.dt)
     root = None if store is None else str(store.root.resolve())
     return _greenlight_plant(cfg.model, cfg.economics, cfg.nmpc.dt, cfg.plant.greenlight_python, root)
 
@@ -222,8 +224,9 @@ def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndar
     the plan's x0) and ``kicks`` {step: dx} perturb the plant state (clipped to the hard box).
     With ``replanner`` (``replanner(cfg, store)``) the rest of the day is re-planned every
     ``replan.every_s`` from the measured state (``ghcli.replan``); ``DayRun.replan`` has its facts.
-    ``plant_`` (default ghcli's CVODES plant) may be ``evaluation_plant``'s GreenLight plant, which starts
-    the day from its own spun-up state (``GreenLightPlant.start``) and takes no kicks.
+    ``plant_`` (default ghcli's CVODES plant of ``plant_params``: the model with the ``[plant]`` overrides and
+    the random plant of (date, draw)) may be ``evaluation_plant``'s GreenLight plant, which starts the day
+    from its own spun-up state (``GreenLightPlant.start``) and takes no kicks.
     """
     refs, d_fc, d_act = day_inputs(cfg, rec, date, plan_x, plan_u, level, draw, n)
     kick = None
@@ -234,7 +237,7 @@ def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndar
             return np.clip(x + kicks[k], lo, hi) if k in kicks else x
 
     x0 = plan_x[0] if x_start is None else x_start
-    sim = plant(cfg) if plant_ is None else plant_
+    sim = _plant(plant_params(cfg, date, draw), cfg.nmpc.dt) if plant_ is None else plant_
     if hasattr(sim, "start"):
         if kicks:
             raise ValueError("simulate_day: the GreenLight plant takes no kicks")

@@ -1,6 +1,8 @@
 """Print the README's result tables (markdown) from evaluate artifacts in a store.
 
     python scripts/tables.py --cache-dir cache KEY [--independent KEY2]
+    python scripts/tables.py --cache-dir cache --plant-error KEY0,KEY1,KEY2,KEY3   # one per plant error
+    python scripts/tables.py --cache-dir cache --greenlight GLKEY --own KEY       # GreenLight's plant and ghcli's
 
 KEY (a prefix of at least 6 hex digits) is an ``ghcli evaluate`` artifact; KEY2, if given, the same
 network evaluated with ``weather.error_model = "independent"``.  Prints the main table (S, L, V,
@@ -17,7 +19,9 @@ import argparse
 import numpy as np
 import pandas as pd
 
+from ghcli.config import Config
 from ghcli.economics import PART_NAMES
+from ghcli.plant import UNCERTAIN
 from ghcli.store import Store
 from stages.evaluate import mean_ci
 
@@ -38,12 +42,17 @@ def step(ms: float) -> str:
     return f"{ms:.2f} ms" if ms >= 0.1 else f"{ms * 1e3:.2f} us"
 
 
+LABEL = {"rules": "rules", "nmpc": "NMPC", "nmpc_of": "offset-free NMPC", "network": "network"}
+
+
 def main_table(df: pd.DataFrame) -> str:
     out = ["| uncertainty | controller | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft viol. [min] | hard viol. [min] "
            "| fallbacks | step mean (SD) |", "|---|---|---|---|---|---|---|---|---|"]
     for level, g in df.groupby("uncertainty"):
-        for name, label in (("nmpc", "NMPC"), ("network", "network")):
+        for name, label in LABEL.items():
             s = g[g["controller"] == name]
+            if s.empty:
+                continue
             out.append(f"| {level * 100:g} % | {label} | {s['S_eur'].mean():.2f} ± {ci95(s['S_eur'].to_numpy()):.2f} | "
                        f"{s['L_eur'].mean():.2f} | {s['V_eur'].mean():.2f} | {s['soft_violation_min'].mean():.1f} | "
                        f"{s['hard_violation_min'].mean():.1f} | {s['fallbacks'].mean():.1f} | "
@@ -130,17 +139,121 @@ def replan_models_table(cor: pd.DataFrame, ind: pd.DataFrame) -> str:
     return "\n".join(out)
 
 
+def vs_rules(df: pd.DataFrame) -> str:
+    """Each model-based controller's S less the rules', paired by day and draw."""
+    parts = []
+    for level, g in df.groupby("uncertainty"):
+        cells = [f"{LABEL[n]} {_pair(g, 'rules', n, 'S_eur').mean():+.2f} ± {ci95(_pair(g, 'rules', n, 'S_eur')):.2f}"
+                 for n in ("nmpc", "nmpc_of", "network") if (g["controller"] == n).any()]
+        parts.append(f"{level * 100:g} %: " + ", ".join(cells))
+    return "Paired S - rules' S [EUR]: " + "; ".join(parts) + "."
+
+
+def decomposition(df: pd.DataFrame, level: float = 0.01) -> str:
+    """S = V - L of the NMPC at ``level``: V as growth x price, each part of L as energy or mass x price."""
+    cfg = Config()
+    e, p = cfg.economics, cfg.model
+    A = p.k_A_gh
+    g = df[(df["uncertainty"] == level) & (df["controller"] == "nmpc")].mean(numeric_only=True)
+    eur_per_kg = e.p_y * e.k_B_fruit * p.k_A_s_frac
+    rows = [
+        ("V: crop", f"{g['biomass_kg_m2']:.3f} kg fresh m-2 ({g['biomass_kg_m2'] * 65:.1f} g DM m-2)",
+         f"{eur_per_kg:.3f} EUR per kg fresh (p_y {e.p_y} x fruit {e.k_B_fruit})", g["V_eur"]),
+        ("L: heating", f"{g['heat_kWh'] / A:.3f} kWh heat m-2", f"p_E / COP_h = {e.p_E / e.COP_h:.4f} EUR kWh-1", g["L_heat"]),
+        ("L: cooling", f"{g['cool_kWh'] / A:.3f} kWh heat m-2 ({g['cool_kWh'] / A / e.COP_c:.3f} kWh el.)",
+         f"p_E / COP_c = {e.p_E / e.COP_c:.4f} EUR kWh-1", g["L_cool"]),
+        ("L: CO2", f"{g['co2_kg'] / A * 1000:.0f} g CO2 m-2", f"p_C = {e.p_C} EUR kg-1", g["L_co2"]),
+        ("L: ventilation", f"{g['L_vent'] / (e.p_E * A) * 1000:.2f} Wh el. m-2", f"p_E = {e.p_E} EUR kWh-1", g["L_vent"]),
+        ("L: soft-band penalties", f"{g['soft_violation_min']:.0f} min outside the band", "c_T, c_C, c_RH per unit and hour",
+         g["L_penalty"]),
+    ]
+    out = [f"| part ({level * 100:g} %, NMPC) | per m2 and day | price | EUR per day ({A:.0f} m2) |", "|---|---|---|---|"]
+    out += [f"| {a} | {b} | {c} | {d:.2f} |" for a, b, c, d in rows]
+    out.append(f"| **S = V - L** | | | **{g['S_eur']:.2f}** (L {g['L_eur']:.2f}) |")
+    return "\n".join(out)
+
+
+def plant_error_table(frames: list[pd.DataFrame]) -> str:
+    """Per plant error and forecast-error level: each controller's S, tracking RMSE and violations; the
+    paired difference to the plain NMPC (offset-free NMPC, network) and to the rules (NMPC, network)."""
+    out = ["| plant error | forecast error | controller | S [EUR] | S - NMPC's S (paired) | S - rules' S (paired) | RMSE T [K] "
+           "| RMSE RH [%] | RMSE T, RH - NMPC's (paired) | soft [min] | hard [min] | fallbacks |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for df in frames:
+        err = f"{_plant_error(df):g}"
+        for level, g in df.groupby("uncertainty"):
+            for name in ("rules", "nmpc", "nmpc_of", "network"):
+                s = g[g["controller"] == name]
+                if s.empty:
+                    continue
+                vs_n = _pair(g, "nmpc", name, "S_eur") if name not in ("nmpc", "rules") else None
+                vs_r = _pair(g, "rules", name, "S_eur") if name != "rules" else None
+                rm = [_pair(g, "nmpc", name, c) for c in ("rmse_T", "rmse_RH")] if name not in ("nmpc", "rules") else None
+                out.append(
+                    f"| {err} | {level * 100:g} % | {LABEL[name]} | {s['S_eur'].mean():.1f} ± {ci95(s['S_eur'].to_numpy()):.1f} | "
+                    + (f"{vs_n.mean():+.1f} ± {ci95(vs_n):.1f}" if vs_n is not None else "") + " | "
+                    + (f"{vs_r.mean():+.1f} ± {ci95(vs_r):.1f}" if vs_r is not None else "") + " | "
+                    f"{s['rmse_T'].mean():.3f} | {s['rmse_RH'].mean():.2f} | "
+                    + (f"{rm[0].mean():+.3f} ± {ci95(rm[0]):.3f}, {rm[1].mean():+.2f} ± {ci95(rm[1]):.2f}" if rm else "")
+                    + f" | {s['soft_violation_min'].mean():.0f} | {s['hard_violation_min'].mean():.1f} | "
+                    f"{s['fallbacks'].mean():.1f} |")
+    return "\n".join(out)
+
+
+def _plant_error(df: pd.DataFrame) -> float:
+    """The evaluation's plant.error, recovered exactly from one drawn plant: k_U's factor is 1 + e z with
+    z the seeded draw of ``ghcli.plant.plant_params`` (seed 0)."""
+    if "plant_k_U" not in df or np.allclose(df["plant_k_U"], 1.0):
+        return 0.0
+    import datetime as dt
+
+    r = df.iloc[0]
+    rng = np.random.default_rng(np.random.SeedSequence([0, dt.date.fromisoformat(r["date"]).toordinal(), int(r["draw"]),
+                                                        0x706C616E]))
+    z = np.clip(rng.standard_normal(len(UNCERTAIN)), -2.0, 2.0)[list(UNCERTAIN).index("k_U")]
+    return float(np.round((r["plant_k_U"] - 1.0) / (UNCERTAIN["k_U"] * z), 6))
+
+
+def greenlight_table(gl: pd.DataFrame, own: pd.DataFrame) -> str:
+    """The same controllers, days and draws on GreenLight's greenhouse and on ghcli's own plant."""
+    out = ["| forecast error | controller | plant | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft [min] | hard [min] "
+           "| fallbacks | wall [s per day] |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for level in sorted(gl["uncertainty"].unique()):
+        for name in ("rules", "nmpc", "nmpc_of", "network"):
+            for plant, df in (("GreenLight", gl), ("ghcli", own)):
+                s = df[(df["uncertainty"] == level) & (df["controller"] == name)]
+                if s.empty:
+                    continue
+                out.append(f"| {level * 100:g} % | {LABEL[name]} | {plant} | {s['S_eur'].mean():.1f} ± "
+                           f"{ci95(s['S_eur'].to_numpy()):.1f} | {s['L_eur'].mean():.1f} | {s['V_eur'].mean():.1f} | "
+                           f"{s['soft_violation_min'].mean():.0f} | {s['hard_violation_min'].mean():.1f} | "
+                           f"{s['fallbacks'].mean():.1f} | {s['wall_s'].mean():.1f} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("key")
+    ap.add_argument("key", nargs="?")
     ap.add_argument("--independent")
+    ap.add_argument("--plant-error", help="evaluate keys, one per plant error, comma-separated")
+    ap.add_argument("--greenlight", help="an evaluation on GreenLight's plant (with --own: the same on ghcli's)")
+    ap.add_argument("--own")
     ap.add_argument("--cache-dir", default="cache")
     args = ap.parse_args()
     store = Store(args.cache_dir)
+    if args.plant_error:
+        print(plant_error_table([runs(store, k) for k in args.plant_error.split(",")]))
+        return
+    if args.greenlight:
+        print(greenlight_table(runs(store, args.greenlight), runs(store, args.own)))
+        return
     df = runs(store, args.key)
     print(main_table(df), "\n")
     print(paired(df), "\n")
+    if (df["controller"] == "rules").any():
+        print(vs_rules(df), "\n")
     print(l_over_v(df), "\n")
+    print(decomposition(df), "\n")
     replanned = (df["controller"] == "nmpc_replan").any()
     if replanned:
         print(replan_table(df), "\n")

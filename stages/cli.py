@@ -139,7 +139,8 @@ OVERRIDES: dict[str, tuple[str, str]] = {
     "months": ("dataset.months", "--months"), "start": ("dataset.start", "--start"), "x0": ("plan.x0", "--x0"),
     "days": ("evaluate.days", "--days"), "seeds": ("evaluate.seeds", "--seeds"),
     "safety": ("evaluate.safety", "--safety"), "min_input": ("evaluate.min_input", "--min-input"),
-    "replan_every": ("replan.every_s", "--replan-every"),
+    "replan_every": ("replan.every_s", "--replan-every"), "offset_free": ("evaluate.offset_free", "--offset-free"),
+    "plant_error_value": ("plant.error", "--plant-error"),  # one value of evaluate's --plant-error list
 }
 
 
@@ -483,11 +484,13 @@ def evaluate(
     plot: Annotated[str | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
     jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes for the closed loops (one day each) and, if it must be generated, the dataset [default: all cores].")] = None,
     replan_every: ReplanOpt = None,
+    plant_error: Annotated[str | None, typer.Option("--plant-error", help="Random plants: the plant's uncertain parameters deviate by about this fraction, e.g. 0.1 or a list 0,0.1,0.2,0.3 (one evaluation each) " + _from_config("plant.error"))] = None,
+    offset_free: Annotated[bool | None, typer.Option("--offset-free/--no-offset-free", help="Also run the offset-free NMPC (disturbance estimated) " + _from_config("evaluate.offset_free"))] = None,
     months: MonthsOpt = None, start: StartOpt = None,
     weather: WeatherOpt = None, seed: SeedOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
-    """Compare NMPC and the network in closed loop (the paper's Tables I and II).
+    """Compare the rules, the NMPC and the network in closed loop (the paper's Tables I and II).
 
     Finds or computes plan, dataset and network through the store (on --weather, the whole pipeline
     runs on that climate). Reports per level and controller S, L, V [EUR], minutes outside the
@@ -499,24 +502,38 @@ def evaluate(
 
     params = dict(locals())
 
-    def go() -> StageResult:
+    def plant_errors() -> list[float | None]:
+        if plant_error is None:
+            return [None]
+        try:
+            values = [float(v) for v in plant_error.split(",") if v.strip()]
+        except ValueError:
+            raise GhcliError(f"--plant-error {plant_error!r}: expected a fraction or a comma-separated list") from None
+        if not values:
+            raise GhcliError("--plant-error: expected at least one value")
+        for v in values:  # every value checked before any work
+            _context({**params, "plant_error_value": v})
+        return values
+
+    def go(error: float | None) -> StageResult:
         levels = parse_levels(uncertainty)
         if plot is not None and Path(plot).exists() and not Path(plot).is_dir():
             raise GhcliError(f"--plot {plot}: expected a folder for the figures, not a file")
-        ctx = _context(params)
+        ctx = _context({**params, "plant_error_value": error})
         window = start is not None or months is not None
         if plot is None:
             return stage.run(ctx, levels, date, None, jobs, model=model, window=window)
         with _out_dir(plot, "--plot") as figures:
             return stage.run(ctx, levels, date, figures, jobs, model=model, window=window)
 
-    res = _guard(go)
-    if as_json:
-        _emit(res, True, "evaluate")
-        return
-    Console().print(evaluate_table(res), markup=False)
-    for a in res.artifacts:
-        echo(f"artifact: {a}")
+    for error in _guard(plant_errors):
+        res = _guard(lambda e=error: go(e))
+        if as_json:
+            _emit(res, True, "evaluate")
+            continue
+        Console().print(evaluate_table(res), markup=False)
+        for a in res.artifacts:
+            echo(f"artifact: {a}")
 
 
 def evaluate_table(res: StageResult) -> Table:
@@ -538,7 +555,8 @@ def evaluate_table(res: StageResult) -> Table:
                            "re-planned - static (step column: re-planning solve time per day [s])"), caption_justify="left")
     for col in ("unc.", "ctrl", "S ± CI", "L", "V", "soft", "hard", "step", "fb"):
         t.add_column(col, justify="right", no_wrap=True)
-    label = {"rules": "rules", "nmpc": "NMPC", "network": "net", "nmpc_replan": "NMPC re", "network_replan": "net re"}
+    label = {"rules": "rules", "nmpc": "NMPC", "nmpc_of": "NMPC of", "network": "net", "nmpc_replan": "NMPC re",
+             "nmpc_of_replan": "NMPC of re", "network_replan": "net re"}
     for level, entry in res.metrics.items():
         if not isinstance(entry, dict):
             continue

@@ -8,6 +8,7 @@ network's held-out test days.  Results: per-run rows, per (level, controller) me
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 import math
@@ -32,6 +33,7 @@ from ghcli.keys import stage_key
 from ghcli.model import INPUT_NAMES, STATE_NAMES
 from ghcli.network_controller import NetworkController
 from ghcli.nmpc import TrackingNmpc
+from ghcli.plant import plant_factors
 from ghcli.policy import NumpyPolicy, PolicyWeights
 from ghcli.rules import RulesController
 from ghcli.simulate import (
@@ -55,9 +57,11 @@ from stages import weather as weather_stage
 STAGE = "evaluate"
 VERSION = STAGE_VERSIONS[STAGE]
 READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed",
-         "dataset.steps_per_day", "evaluate", "replan", "plant.model")
+         "dataset.steps_per_day", "evaluate", "replan", "plant.model", "plant.error", "plant.overrides")
 UPSTREAM = ("train", "weather")
-CONTROLLERS = ("rules", "nmpc", "network", "nmpc_replan", "network_replan")  # the last two with replan.every_s > 0
+# nmpc_of: the offset-free NMPC (evaluate.offset_free); *_replan with replan.every_s > 0
+CONTROLLERS = ("rules", "nmpc", "nmpc_of", "network", "nmpc_replan", "nmpc_of_replan", "network_replan")
+PAIRED_VS_NMPC = ("S_eur", "rmse_T", "rmse_C", "rmse_RH", "hard_violation_min")
 REPLAN_REPORT = ("replans", "replans_skipped", "replan_failures", "replan_iterations", "replan_s", "replan_s_max")
 GREENLIGHT_REPORT = ("gl_heat_kWh", "gl_co2_kg", "gl_cool_el_kWh", "gl_ch2o_g_m2", "gl_transpiration_kg_m2")
 REPORT = ("S_eur", "L_eur", "V_eur", *PART_NAMES, "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg", "soft_violation_min",
@@ -169,6 +173,8 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
     cfg = generate_stage.worker_config(ctx.config)
     compile_solvers(cfg, ctx.store, ("nmpc", "replan") if cfg.replan.every_s > 0 else ("nmpc",),
                     ctx.store.notice)  # once here, side by side, not in every worker
+    if cfg.evaluate.offset_free:
+        compile_solvers(offset_free_config(cfg), ctx.store, ("nmpc",), ctx.store.notice)
     if policy_override is not None:
         ext, path = None, "override"
     else:
@@ -255,14 +261,18 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
     rec = sim_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     nmpc, net = controllers(cfg, store, weights, safety, ext, policy_override)
     rules = RulesController(cfg) if cfg.evaluate.min_input <= 0 else MinimumInput(RulesController(cfg), cfg.evaluate.min_input)
-    sim = evaluation_plant(cfg, store)
     rp = replanner(cfg, store) if cfg.replan.every_s > 0 else None
-    variants = [(name, ctrl, None) for name, ctrl in (("rules", rules), ("nmpc", nmpc), ("network", net))]
+    tracking = [("nmpc", nmpc), ("network", net)]
+    if cfg.evaluate.offset_free:
+        of = controller(offset_free_config(cfg), store)
+        tracking.insert(1, ("nmpc_of", of if cfg.evaluate.min_input <= 0 else MinimumInput(of, cfg.evaluate.min_input)))
+    variants = [("rules", rules, None), *[(name, ctrl, None) for name, ctrl in tracking]]
     if rp is not None:
-        variants += [(f"{name}_replan", ctrl, rp) for name, ctrl in (("nmpc", nmpc), ("network", net))]
+        variants += [(f"{name}_replan", ctrl, rp) for name, ctrl in tracking]
     runs, trajs = [], []
     for level in levels:
         for draw in range(seeds):
+            sim = evaluation_plant(cfg, store, date, draw)  # the same plant for every controller and level
             for name, ctrl, planner_ in variants:
                 t_day = time.perf_counter()
                 day = simulate_day(cfg, rec, date, plan_x, plan_u, ctrl, level, draw, n, on_step=on_step,
@@ -270,6 +280,8 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
                 res, refs = day.result, day.refs
                 m = score(res.x, res.u, cfg.nmpc.dt, cfg)
                 m["wall_s"] = time.perf_counter() - t_day  # the simulated day, plant and controller [s]
+                if hasattr(sim, "params"):  # the drawn plant, relative to the controllers' model
+                    m.update(plant_factors(cfg, sim.params))
                 if hasattr(sim, "totals"):  # GreenLight's own figures of the day price L
                     m.update(greenlight_figures(sim.totals, cfg))
                     m.update(greenlight_costs(m, cfg))
@@ -293,6 +305,11 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
                 tr.insert(0, "uncertainty", level)
                 trajs.append(tr)
     return runs, trajs
+
+
+def offset_free_config(cfg: Config) -> Config:
+    """``cfg`` with the offset-free NMPC (``nmpc.disturbance = "estimated"``)."""
+    return dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, disturbance="estimated"))
 
 
 def controllers(cfg: Config, store: Store, weights: PolicyWeights | None, safety: bool, ext: str | None,
@@ -356,6 +373,9 @@ def summarise(runs: pd.DataFrame) -> dict[str, Any]:
             stats["runs"] = len(sub)
             entry[name] = stats
         entry["paired_S_diff_eur"], entry["paired_S_diff_ci95"] = _paired(g, "nmpc", "network", "S_eur")
+        entry["paired_vs_nmpc"] = {name: {col: dict(zip(("mean", "ci95"), _paired(g, "nmpc", name, col), strict=True))
+                                          for col in PAIRED_VS_NMPC}
+                                   for name in present if name not in ("nmpc", "rules")}
         if "rules" in present:  # what optimal control gains over the grower's rules, paired
             entry["paired_vs_rules"] = {name: dict(zip(("mean", "ci95"), _paired(g, "rules", name, "S_eur"), strict=True))
                                         for name in present if name != "rules"}

@@ -45,7 +45,7 @@ SHARD_VERSION = STAGE_VERSIONS[SHARD_STAGE]
 # the dataset's per-day settings (not months or start, which choose the days), and the forecast error
 SHARD_READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed",
                "dataset.uncertainty_levels", "dataset.x0_spread", "dataset.kick_every_s", "dataset.kick_spread",
-               "dataset.warmup_s", "dataset.steps_per_day")
+               "dataset.warmup_s", "dataset.steps_per_day", "plant.error", "plant.overrides")
 SHARD_UPSTREAM = ("weather",)
 READS = ("seed", "dataset.months", "dataset.start")
 UPSTREAM = ("shard",)

@@ -25,7 +25,7 @@ from stages import weather as weather_stage
 STAGE = "nmpc"
 VERSION = STAGE_VERSIONS[STAGE]
 READS = ("model", "bounds", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed", "dataset.steps_per_day",
-         "replan")  # the re-planner's NLP reads what the upstream plan's key covers
+         "replan", "plant.error", "plant.overrides")  # the re-planner's NLP reads what the upstream plan's key covers
 UPSTREAM = ("plan",)
 
 

@@ -142,7 +142,7 @@ def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, c
         raise GhcliError(f"--steps {steps}: expected 1 to {n} (dataset.steps_per_day)")
     p, _ = plan_stage.get(ctx, rec, date)
     _refs, _d_fc, d_act = day_inputs(cfg, rec, date, p.x, p.u, level, draw, n)
-    sim = evaluation_plant(cfg, ctx.store)  # plant.model: ghcli's own model or GreenLight's greenhouse
+    sim = evaluation_plant(cfg, ctx.store, date, draw)  # plant.model: ghcli's own model or GreenLight's greenhouse
     x = np.asarray(p.x[0], float).copy()
     if hasattr(sim, "start"):  # GreenLight: its state after a spin-up day, the same evaluate starts from
         x = sim.start(cfg, rec, date, x)
