@@ -69,25 +69,32 @@ class DisturbanceEstimator:
     """
 
     def __init__(self, F: ca.Function, dt: float, tau_s: float) -> None:
-        self.F, self.dt = F, float(dt)
+        self.dt = float(dt)
         self.gain = 1.0 - float(np.exp(-dt / tau_s))
+        # F called through preallocated buffers (the dict call costs ten times the evaluation)
+        self._x, self._u, self._d, self._xn = np.zeros(NX), np.zeros(NU), np.zeros(ND), np.zeros(NX)
+        self._buf, self._eval = F.buffer()
+        for i, a in enumerate((self._x, self._u, self._d)):
+            self._buf.set_arg(i, memoryview(a))
+        self._buf.set_res(0, memoryview(self._xn))
         self.reset()
 
     def reset(self) -> None:
         self.value = np.zeros(NX)
-        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._have_prev = False
 
     def update(self, x: np.ndarray) -> np.ndarray:
         """The estimate [unit s-1] after measuring ``x``; zero before the first applied command."""
-        if self._prev is not None:
-            xp, up, dp = self._prev
-            pred = np.asarray(self.F(xp, up, dp)).ravel() + self.dt * self.value
+        if self._have_prev:
+            self._eval()  # F(x_(k-1), u_(k-1), d_(k-1)) from the buffers filled by ``applied``
+            pred = self._xn + self.dt * self.value
             self.value[:3] += self.gain * (np.asarray(x, float)[:3] - pred[:3]) / self.dt
         return self.value
 
     def applied(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> None:
         """The measurement, command and current weather of the step just taken."""
-        self._prev = (np.asarray(x, float).copy(), np.asarray(u, float).copy(), np.asarray(d, float).copy())
+        self._x[:], self._u[:], self._d[:] = x, u, d
+        self._have_prev = True
 
 
 class TrackingNmpc:

@@ -141,7 +141,10 @@ def run(ctx: RunContext, levels: list[float], date: str | None = None, plot: Pat
         dates = [parse_date(date)]
         resolve_day(rec, dates[0])
     if train_art is None:
-        train_art, _ = train_stage.get(ctx, train_stage.default_dataset(ctx, jobs))
+        nominal = ctx  # random plants are an evaluation's: the network is trained on the configured plant without them
+        if cfg.plant.error > 0:
+            nominal = dataclasses.replace(ctx, config=dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, error=0.0)))
+        train_art, _ = train_stage.get(nominal, train_stage.default_dataset(nominal, jobs))
         if dates is None:
             dates = spread([dt.date.fromisoformat(d) for d in train_art.meta["metrics"]["test_days"]], ev.days)
     weights = train_stage.load_weights(train_art)

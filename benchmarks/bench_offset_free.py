@@ -1,0 +1,55 @@
+"""The offset-free NMPC's solve time next to the plain NMPC's, in one run, and its estimator's cost per step.
+
+Both compiled (sqpmethod + qrqp as C, from the store), over the same full day (1440 steps) at 10 %
+forecast error on a random plant (``plant.error``), one after the other in one process:
+
+    python benchmarks/bench_offset_free.py --cache-dir cache [--date 2001-07-15] [--plant-error 0.2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as dt
+import json
+
+import numpy as np
+
+from ghcli.bench import machine
+from ghcli.config import Config
+from ghcli.context import RunContext
+from ghcli.simulate import controller, record, simulate_day
+from ghcli.store import Store
+from stages import plan as plan_stage
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cache-dir", default="cache")
+    ap.add_argument("--date", default="2001-07-15")
+    ap.add_argument("--uncertainty", type=float, default=0.1)
+    ap.add_argument("--plant-error", type=float, default=0.2)
+    args = ap.parse_args()
+    base = Config()
+    cfg = dataclasses.replace(base, plant=dataclasses.replace(base.plant, error=args.plant_error))
+    store = Store(args.cache_dir)
+    ctx = RunContext(config=cfg, store=store, quiet=True)
+    rec = record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    date = dt.date.fromisoformat(args.date)
+    plan = plan_stage.get(ctx, rec, date)[0]
+    out = {"machine": machine(), "date": args.date, "uncertainty": args.uncertainty,
+           "plant_error": args.plant_error}
+    for name, c in (("plain", cfg), ("offset_free", dataclasses.replace(cfg, nmpc=dataclasses.replace(
+            cfg.nmpc, disturbance="estimated")))):
+        nmpc = controller(c, store)
+        day = simulate_day(c, rec, date, plan.x, plan.u, nmpc, args.uncertainty, 0, 1440)
+        ms = day.result.info["wall_ms"]
+        est = day.result.info["estimator_us"]
+        out[name] = {"compiled": nmpc.compiled, "solve_ms_median": float(np.median(ms)),
+                     "solve_ms_p95": float(np.percentile(ms, 95)), "estimator_us_mean": float(np.mean(est)),
+                     "estimator_us_p95": float(np.percentile(est, 95)), "failures": int(np.sum(~day.result.info["success"]))}
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
