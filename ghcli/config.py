@@ -177,7 +177,7 @@ class NmpcConfig:
     max_iter: int = par(50, "-", "solver iterations", lo=1, hi=100000)
     c_hard: float = par(1e4, "-", "exact-penalty weight on scaled hard-bound slack", **NONNEG)
     disturbance: str = par("none", "-", "none, or estimated: an additive disturbance on dT/dt, dC/dt, dRH/dt estimated from the "
-                           "one-step prediction error (offset-free NMPC, ghcli.disturbance)", choices=("none", "estimated"),
+                           "one-step prediction error (docs/model.md, Offset-free NMPC)", choices=("none", "estimated"),
                            legacy="none")
     disturbance_tau_s: float = par(600.0, "s", "time constant of the disturbance estimator (docs/model.md, Offset-free NMPC)", "A",
                                    **POS, hi=86400.0, legacy=600.0)
