@@ -20,7 +20,7 @@ def result(small_ctx, small_policy):
 
 def test_table_and_s_equals_v_minus_l(result):
     runs = pd.read_parquet(result.artifacts[0])
-    assert len(runs) == 2 * 2  # 2 levels x 1 day x 2 controllers
+    assert len(runs) == 2 * 3  # 2 levels x 1 day x 3 controllers (the rules, the NMPC, the network)
     # every run's S, L and V recomputed from its trajectory, independently of ghcli.economics
     from ghcli.config import Config
 
@@ -39,12 +39,13 @@ def test_table_and_s_equals_v_minus_l(result):
         assert row["L_eur"] == pytest.approx(L, rel=1e-9) and row["V_eur"] == pytest.approx(V, rel=1e-9, abs=1e-9)
         assert row["S_eur"] == pytest.approx(V - L, rel=1e-9, abs=1e-9)
     for level in ("0.01", "0.1"):
-        for name in ("nmpc", "network"):
+        for name in ("rules", "nmpc", "network"):
             s = result.metrics[level][name]
             assert {"S_eur", "L_eur", "V_eur", "step_ms_mean", "step_ms_sd", "hard_violation_min",
                     "soft_violation_min", "fallbacks"} <= set(s)
     md = open(result.artifacts[2]).read()
-    assert "| 1 % | nmpc |" in md and "| 10 % | network |" in md
+    assert "| 1 % | nmpc |" in md and "| 10 % | network |" in md and "| 1 % | rules |" in md
+    assert set(result.metrics["0.01"]["paired_vs_rules"]) == {"nmpc", "network"}
 
 
 def test_same_seed_same_table(small_ctx, small_policy, result):
@@ -67,7 +68,7 @@ def test_actuator_minimum_for_both_controllers(small_ctx, small_policy, result):
     on = evaluate.run(on_ctx, [0.01, 0.1])
     assert on.key != result.key
     tr = pd.read_parquet(on.artifacts[1])
-    for name in ("nmpc", "network"):
+    for name in ("rules", "nmpc", "network"):
         u = tr[tr["controller"] == name][cols].to_numpy()
         assert np.all((u == 0) | (u >= u_min)), name  # nothing below the actuator minimum is applied
     u0 = pd.read_parquet(result.artifacts[1])[cols].to_numpy()
