@@ -16,11 +16,10 @@ import pytest
 from ghcli.config import Config
 from ghcli.greenlight import GreenLightPlant, export, plant_mods
 
-pytestmark = pytest.mark.slow
 PYTHON = os.environ.get("GHCLI_GREENLIGHT_PYTHON", "")
-if not (PYTHON and Path(PYTHON).expanduser().exists()):
-    pytestmark = [pytest.mark.slow, pytest.mark.skip(
-        reason="GreenLight's interpreter is not configured: set GHCLI_GREENLIGHT_PYTHON to a python with greenlight 2.0.5")]
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(
+    not (PYTHON and Path(PYTHON).expanduser().exists()),
+    reason="GreenLight's interpreter is not configured: set GHCLI_GREENLIGHT_PYTHON to a python with greenlight 2.0.5")]
 BENCH = Path(__file__).parents[1] / "benchmarks"
 
 
