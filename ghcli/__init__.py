@@ -2,6 +2,10 @@
 
 from importlib.metadata import PackageNotFoundError, version
 
+from ghcli import kernels
+
+kernels.pin()  # before NumPy or PyTorch load: CPU-independent kernels (ghcli.kernels)
+
 try:
     __version__ = version("ghcli")
 except PackageNotFoundError:  # a source tree that was never installed

@@ -221,6 +221,9 @@ class TrainConfig:
                             "refit from scratch", "A", lo=0, hi=100000)
     refit_lr: float = par(2e-3, "-", "peak learning rate of the continued refit (refit_epochs > 0)", "A", **POS, hi=1.0)
     dagger_rounds: int = par(1, "-", "DAgger rounds: the network drives, the NMPC labels, retrain (0 = plain cloning)", lo=0, hi=20)
+    guard_quantile: float = par(0.999, "-", "guard threshold: this quantile of the validation rows' Mahalanobis d2 "
+                                "(docs/model.md, The guard)",
+                                "A", lo=0.5, hi=1.0)
     dagger_fraction: float = par(0.6, "-", "share of the training days (seeded, new each round) the network drives in a DAgger round", "A", lo=0.0, lo_open=True, hi=1.0)
 
 
@@ -233,6 +236,8 @@ class EvalConfig:
     safety: bool = par(True, "-", "one-step model check before applying the network's u")
     min_input: float = par(0.0, "-", "actuator minimum for both controllers: a command below this fraction is applied as 0; "
                            "0 = raw commands (docs/results.md)", "A", lo=0.0, hi=0.5)
+    guard: bool = par(True, "-", "a network step whose w is outside its trained region goes to the NMPC (guard fallback)",
+                      legacy=False)
     offset_free: bool = par(False, "-", "also run the offset-free NMPC (nmpc.disturbance = estimated) beside the plain one",
                             legacy=False)
 

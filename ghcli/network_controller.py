@@ -1,6 +1,8 @@
-"""The network as a closed-loop controller, with the safety layer of the evaluation.
+"""The network as a closed-loop controller, with its guard and the safety layer of the evaluation.
 
-Safety layer (on by default): before u is applied, one RK4 step of the model predicts the
+Guard (on by default, ``evaluate.guard``; ``ghcli.guard``): a step whose input w lies outside
+the region the network was trained on (Mahalanobis distance above the threshold chosen on the
+validation days) goes to the NMPC, counted as a guard fallback.  Safety layer (on by default): before u is applied, one RK4 step of the model predicts the
 next state; if that prediction leaves the hard box X while the current state is inside it,
 the step falls back to the NMPC (counted as a fallback).  The time per step reported for
 the network is the policy call alone (the compiled C policy as a CPython extension when a
@@ -16,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ghcli.config import Config
+from ghcli.guard import Guard
 from ghcli.model import build_rk4
 from ghcli.nmpc import TrackingNmpc
 from ghcli.policy import NumpyPolicy
@@ -31,15 +34,19 @@ class NetworkStep:
     clipped: bool
     fallback: bool
     success: bool = True
+    guarded: bool = False  # w outside the trained region: the NMPC's u (not counted in ``fallback``)
+    d2: float = 0.0  # the guard's squared Mahalanobis distance of w [-]
 
 
 class NetworkController:
     """pi_NN(w) with output clipping and an optional one-step safety check."""
 
     def __init__(self, cfg: Config, policy: Callable[[np.ndarray], np.ndarray], reference: NumpyPolicy,
-                 safety: bool, fallback: TrackingNmpc | None) -> None:
+                 safety: bool, fallback: TrackingNmpc | None, guard: Guard | None = None) -> None:
         self.policy, self.reference = policy, reference
-        self.safety, self.fallback = safety, fallback
+        self.safety, self.fallback, self.guard = safety, fallback, guard
+        self.d2_out = getattr(policy, "d2", None)  # the compiled policy computes d2 in the same call
+        self.d2_max = np.inf if guard is None else guard.d2_max
         self.F = build_rk4(cfg.model, cfg.nmpc.dt, 1)
         self.lo = np.array(cfg.bounds.x_hard_min[:3])
         self.hi = np.array(cfg.bounds.x_hard_max[:3])
@@ -58,14 +65,20 @@ class NetworkController:
             run()
             wall_ms = (time.perf_counter() - t0) * 1e3
             u = self.policy.output.copy()
+            d2 = float(self.d2_out[0]) if self.d2_out is not None and self.guard is not None else 0.0
         else:
             w = np.concatenate([x, xref[0], uref[0], d[0]])
             t0 = time.perf_counter()
             u = self.policy(w)
+            d2 = float(self.guard.d2(w)) if self.guard is not None else 0.0
             wall_ms = (time.perf_counter() - t0) * 1e3
         raw = self.reference.raw(w)
         clipped = bool(np.any((raw < 0) | (raw > 1)))
         safety_ms, fallback = 0.0, False
+        if not d2 <= self.d2_max and self.fallback is not None:  # not seen in training (or not finite)
+            fb = self.fallback.step(x, xref, uref, d)
+            return NetworkStep(u=np.asarray(fb.u, float), wall_ms=wall_ms + fb.wall_ms, safety_ms=0.0, clipped=clipped,
+                               fallback=False, success=fb.success, guarded=True, d2=d2)
         if self.safety:
             t1 = time.perf_counter()
             x_next = np.asarray(self.F(x, u, d[0])).ravel()[:3]
@@ -77,4 +90,4 @@ class NetworkController:
                 u, fallback = fb.u, True
                 wall_ms += fb.wall_ms  # the step then costs an NMPC solve, and is reported so
         return NetworkStep(u=np.asarray(u, float), wall_ms=wall_ms, safety_ms=safety_ms, clipped=clipped,
-                           fallback=fallback)
+                           fallback=fallback, d2=d2)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -69,12 +70,14 @@ def canonical_header(blob: bytes) -> bytes:
 
 @dataclass
 class PolicyWeights:
-    """Plain arrays: per layer (W (n_l, n_(l-1)), b (n_l,)), mean, std, activation."""
+    """Plain arrays: per layer (W (n_l, n_(l-1)), b (n_l,)), mean, std, activation; and the guard of the
+    trained region (``ghcli.guard.Guard``, stored in its own file) where the artifact has one."""
 
     layers: list[tuple[np.ndarray, np.ndarray]]
     mean: np.ndarray
     std: np.ndarray
     activation: str
+    guard: Any = None
 
     @property
     def hidden(self) -> tuple[int, ...]:
@@ -177,12 +180,17 @@ class NumpyPolicy:
                     "gelu": lambda h: 0.5 * h * (1 + np.tanh(0.7978845608 * (h + 0.044715 * h**3)))}[act]
 
     def raw(self, w: np.ndarray) -> np.ndarray:
-        """Unclipped output for w (16,) or (n, 16)."""
+        """Unclipped output for w (16,) or (n, 16).
+
+        One sample (the closed loop's case) is computed without BLAS, whose kernels NumPy's OpenBLAS
+        picks by CPU: products and NumPy's own sums, so a DAgger round gives the same trajectory on any
+        machine (``ghcli.kernels``); batches use the matrix product."""
         h = (np.asarray(w, float) - self.mean) * self.inv_std
-        for W, b in self.layers[:-1]:
-            h = self.act(h @ W.T + b)
-        W, b = self.layers[-1]
-        return h @ W.T + b
+        one = h.ndim == 1
+        for i, (W, b) in enumerate(self.layers):
+            z = (W * h).sum(axis=1) + b if one else h @ W.T + b
+            h = self.act(z) if i < len(self.layers) - 1 else z
+        return h
 
     def __call__(self, w: np.ndarray) -> np.ndarray:
         return np.clip(self.raw(w), 0.0, 1.0)

@@ -10,7 +10,7 @@ Request (one JSON object; units as everywhere in ghcli)::
 Answer::
 
     {"time": ..., "step": k, "u": {"u_V": ..., "u_C": ..., "u_Qh": ..., "u_Qc": ...},
-     "source": "network" | "nmpc" | "fallback" | "hold", "plan": "<plan key>",
+     "source": "network" | "nmpc" | "rules" | "fallback" | "guard" | "hold", "plan": "<plan key>",
      "estimated": [...], "warnings": [...], "error": "<one line>" (only for a refused request)}
 
 The schema is ``ghcli/data/control_protocol_v1.schema.json``; the first line a controller prints is

@@ -1,3 +1,5 @@
 """Pipeline stages, one module each; ``STAGE_VERSIONS`` lists every artifact kind the store may hold."""
 
-STAGE_VERSIONS = {"weather": 1, "plan": 1, "nmpc": 1, "shard": 2, "generate": 1, "train": 1, "evaluate": 2, "solver": 1}
+import ghcli  # noqa: F401  (first: it fixes the numerical kernels before NumPy and PyTorch load)
+
+STAGE_VERSIONS = {"weather": 1, "plan": 1, "nmpc": 1, "shard": 2, "generate": 1, "train": 2, "evaluate": 2, "solver": 1}

@@ -584,7 +584,7 @@ def evaluate_table(res: StageResult) -> Table:
 @app.command()
 def control(
     model: ModelOpt = None,
-    controller_kind: Annotated[str | None, typer.Option("--controller", help="network (needs --model) or nmpc [default: network with --model, else an error].")] = None,
+    controller_kind: Annotated[str | None, typer.Option("--controller", help="network (needs --model), nmpc, or rules (the grower's rule-based controller, as in evaluate: no model) [default: network with --model, else an error].")] = None,
     forecast: Annotated[str | None, typer.Option("--forecast", help="Weather forecast the plans use: a file in any format ghcli reads (read again at every planning time) or a bundled record " + _from_config("weather.source"))] = None,
     date: Annotated[str | None, typer.Option("--date", help="First day, YYYY-MM-DD (typical-year records use month and day) [default: today].")] = None,
     start_time: Annotated[str | None, typer.Option("--start-time", help="Time of the first request, HH:MM (local standard time); earlier requests are refused [default: 00:00].")] = None,
@@ -628,9 +628,9 @@ def _control(p: dict[str, Any]) -> int:
             _print_report(out)
         return 0
     kind = p["controller_kind"] or ("network" if p["model"] else None)
-    if kind not in ("network", "nmpc"):
-        raise GhcliError("--controller: give --model KEY (the network) or --controller nmpc"
-                         if kind is None else f"--controller {kind!r}: expected network or nmpc")
+    if kind not in ("network", "nmpc", "rules"):
+        raise GhcliError("--controller: give --model KEY (the network), --controller nmpc or --controller rules"
+                         if kind is None else f"--controller {kind!r}: expected network, nmpc or rules")
     if kind == "network" and not p["model"]:
         raise GhcliError("--controller network needs --model KEY (a trained network)")
     host, port, token = None, None, None
@@ -707,7 +707,7 @@ def plant_sim(
     pace: Annotated[float, typer.Option("--pace", help="Seconds of wall time between requests, at least (60 = real time; 0 = as fast as the controller answers).")] = 0.0,
     background_planning: Annotated[bool, typer.Option("--background-planning", help="With --connect stdio: let ghcli control plan in the background as on a greenhouse (default: answers wait for due plans, the evaluated controller).")] = False,
     model: ModelOpt = None,
-    controller_kind: Annotated[str | None, typer.Option("--controller", help="network (with --model) or nmpc, for --connect stdio.")] = None,
+    controller_kind: Annotated[str | None, typer.Option("--controller", help="network (with --model), nmpc or rules, for --connect stdio.")] = None,
     replan_every: ReplanOpt = None, safety: SafetyOpt = None, seed: SeedOpt = None, weather: WeatherOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:

@@ -118,7 +118,7 @@ class DayPlan:
 class Runtime:
     """One controller for one greenhouse: ``step`` turns a request into an answer, never raises on bad input.
 
-    ``kind`` is "network" (``weights``, with its safety layer and NMPC fallback) or "nmpc".
+    ``kind`` is "network" (``weights``, with its guard, safety layer and NMPC fallback), "nmpc" or "rules".
     """
 
     def __init__(self, ctx: RunContext, kind: str, weights: Any, train_key: str | None, first_date: dt.date,
@@ -142,7 +142,12 @@ class Runtime:
                         ctx.store.notice)
         nmpc, net = evaluate_stage.controllers(cfg, ctx.store, weights if kind == "network" else None,
                                                 cfg.evaluate.safety, ext)
-        self.controller = net if kind == "network" else nmpc
+        if kind == "rules":  # the grower's rules (ghcli.rules, as evaluate runs them): the plan is the reference shown
+            from ghcli.rules import RulesController
+
+            self.controller = RulesController(cfg)
+        else:
+            self.controller = net if kind == "network" else nmpc
         self.f = build_rhs(cfg.model)
         self.B = float(cfg.plan.x0[3] if b_start is None else b_start)
         self.last_u = np.zeros(4)  # the last safe command: everything off until the first answer
@@ -357,9 +362,10 @@ class Runtime:
             self.warnings.append("the controller's command was not finite: holding the last command")
             u, source = self.last_u, "hold"
         elif self.kind == "network":
-            source = "fallback" if getattr(res, "fallback", False) else "network"
+            source = ("guard" if getattr(res, "guarded", False)  # w outside the trained region: the NMPC's u
+                      else "fallback" if getattr(res, "fallback", False) else "network")
         else:
-            source = "nmpc"
+            source = self.kind  # "nmpc" or "rules"
         if not getattr(res, "success", True):
             self.warnings.append(f"NMPC solve failed ({getattr(res, 'status', '?')}): the shifted previous "
                                  "solution is applied")

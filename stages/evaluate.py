@@ -66,7 +66,7 @@ REPLAN_REPORT = ("replans", "replans_skipped", "replan_failures", "replan_iterat
 GREENLIGHT_REPORT = ("gl_heat_kWh", "gl_co2_kg", "gl_cool_el_kWh", "gl_ch2o_g_m2", "gl_transpiration_kg_m2")
 REPORT = ("S_eur", "L_eur", "V_eur", *PART_NAMES, "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg", "soft_violation_min",
           "hard_violation_min", "rmse_T", "rmse_C", "rmse_RH", "step_ms_mean", "step_ms_sd", "step_ms_median",
-          "step_ms_p95", "step_ms_max", "fallbacks", "clipped_steps", "failures", "wall_s", *REPLAN_REPORT, *GREENLIGHT_REPORT)
+          "step_ms_p95", "step_ms_max", "fallbacks", "guard_fallbacks", "clipped_steps", "failures", "wall_s", *REPLAN_REPORT, *GREENLIGHT_REPORT)
 T975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23, 15: 2.13,
         20: 2.09, 30: 2.04}
 
@@ -207,7 +207,7 @@ def _compute(ctx: RunContext, rec: Any, dates: list[dt.date], levels: list[float
     trajs = [t for d in dates for t in out[d][1]]
     trajs.sort(key=lambda t: (float(t["uncertainty"].iloc[0]), order[dt.date.fromisoformat(t["date"].iloc[0])]))
     runs_df = pd.DataFrame(runs)
-    summary = summarise(runs_df)
+    summary = summarise(runs_df, cfg.model.k_A_gh)
     summary["policy_path"] = path
     summary["min_input"] = cfg.evaluate.min_input
     md = markdown(summary, runs_df)
@@ -291,6 +291,7 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
                 m.update(tracking_rmse(res.x, refs.x_ref))
                 m.update({k.replace("wall_ms", "step_ms"): v for k, v in timing_stats(res.info["wall_ms"], "wall_ms").items()})
                 m["fallbacks"] = int(np.sum(res.info["fallback"]))
+                m["guard_fallbacks"] = int(np.sum(res.info.get("guarded", np.zeros(0))))  # network steps outside its region
                 m["clipped_steps"] = int(np.sum(res.info.get("clipped", np.zeros(0))))
                 m["failures"] = int(np.sum(~res.info["success"].astype(bool)))
                 if "safety_ms" in res.info:
@@ -323,13 +324,15 @@ def controllers(cfg: Config, store: Store, weights: PolicyWeights | None, safety
     nmpc = controller(cfg, store)
     net = None
     if weights is not None:
-        fallback = TrackingNmpc(cfg, library=controller_library(cfg, store)) if safety else None  # its own warm start
+        guard = weights.guard if cfg.evaluate.guard else None
+        fallback = (TrackingNmpc(cfg, library=controller_library(cfg, store))  # its own warm start
+                    if safety or guard is not None else None)
         ref = NumpyPolicy(weights)
         if policy_override is not None:
             policy = policy_override
         else:
             policy = ExtensionPolicy(Path(ext)) if ext is not None else NumpyPolicy(weights)
-        net = NetworkController(cfg, policy, ref, safety, fallback)
+        net = NetworkController(cfg, policy, ref, safety, fallback, guard)
     if cfg.evaluate.min_input > 0:  # the actuators' minimum part load, for both controllers alike
         nmpc = MinimumInput(nmpc, cfg.evaluate.min_input)
         net = None if net is None else MinimumInput(net, cfg.evaluate.min_input)
@@ -352,7 +355,22 @@ def _paired(g: pd.DataFrame, a: str, b: str, col: str) -> tuple[float, float]:
     return mean_ci(vb - va)
 
 
-def summarise(runs: pd.DataFrame) -> dict[str, Any]:
+def imitation_gap(g: pd.DataFrame, nmpc: str, network: str, area_m2: float) -> dict[str, float]:
+    """The network's shortfall in S against the NMPC, paired by (date, draw): EUR per day with its 95 % CI,
+    as a share of the NMPC's mean cost L [%], the worst single run's shortfall as a share of that run's
+    L [%], and EUR per m2 of floor and year (365 such days)."""
+    a = g[g["controller"] == nmpc].sort_values(["date", "draw"])
+    b = g[g["controller"] == network].sort_values(["date", "draw"])
+    short = a["S_eur"].to_numpy() - b["S_eur"].to_numpy()
+    L = a["L_eur"].to_numpy()
+    m, ci = mean_ci(short)
+    return {"eur_day": m, "eur_day_ci95": ci, "pct_L": 100 * m / float(np.mean(L)),
+            "pct_L_ci95": 100 * ci / float(np.mean(L)), "pct_L_worst_run": float(np.max(100 * short / L)),
+            "eur_m2_year": 365 * m / area_m2, "guard_fallbacks_day": float(b["guard_fallbacks"].mean())
+            if "guard_fallbacks" in b else 0.0}
+
+
+def summarise(runs: pd.DataFrame, area_m2: float = 1000.0) -> dict[str, Any]:
     """Per level and controller: mean and CI95 of the report columns; paired differences.
 
     ``paired_vs_rules``: each controller's S less the rules' S, paired by (date, draw).
@@ -382,6 +400,9 @@ def summarise(runs: pd.DataFrame) -> dict[str, Any]:
         if "rules" in present:  # what optimal control gains over the grower's rules, paired
             entry["paired_vs_rules"] = {name: dict(zip(("mean", "ci95"), _paired(g, "rules", name, "S_eur"), strict=True))
                                         for name in present if name != "rules"}
+        entry["gap"] = imitation_gap(g, "nmpc", "network", area_m2)
+        if "network_replan" in present:
+            entry["gap_replan"] = imitation_gap(g, "nmpc_replan", "network_replan", area_m2)
         a, b = entry["nmpc"]["S_eur"], entry["network"]["S_eur"]
         entry["S_ratio"] = float(b / a) if a != 0 else float("nan")
         entry["speedup"] = entry["nmpc"]["step_ms_mean"] / entry["network"]["step_ms_mean"]

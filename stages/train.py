@@ -22,6 +22,8 @@ from ghcli.closed_loop import W_NAMES
 from ghcli.config import Config, TrainConfig
 from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
+from ghcli.guard import GUARD_FILE, Guard
+from ghcli.kernels import kernel_settings
 from ghcli.keys import stage_key
 from ghcli.model import INPUT_NAMES
 from ghcli.policy import PolicyNet, PolicyWeights, param_count
@@ -254,20 +256,24 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
     per = evaluate_mse(net, Xt, Yt, per_output=True)
     weights = PolicyWeights.from_net(net)
     blob = weights.to_bytes()
+    guard = Guard.fit(xy["train"][0], xy["val"][0], tc.guard_quantile)  # the rows it trained on, incl. DAgger's
+    guard_share = {f"guard_outside_{n}": float(np.mean(~guard.known(xy[n][0]))) for n in ("train", "val", "test")}
     metrics = {"params": param_count(weights.hidden), "bytes": weights.nbytes(), "hidden": list(weights.hidden),
                "activation": weights.activation, "val_mse": val, "test_mse": float(np.mean(per)),
                **{f"test_mse_{n}": v for n, v in zip(INPUT_NAMES, per, strict=True)},
                "epochs": len(hist), "wall_s": time.perf_counter() - t0, **phase_s, "rows_dagger": dagger_rows, "rows_train": len(xy["train"][0]),
                "rows_val": len(xy["val"][0]), "rows_test": len(xy["test"][0]), "rows_excluded_failed": int((~ok).sum()),
                "days_train": len(train_d), "days_val": len(val_d), "days_test": len(test_d),
-               "test_days": sorted(test_d)}
+               "test_days": sorted(test_d), "guard_d2_max": guard.d2_max, "guard_quantile": guard.quantile,
+               "guard_bytes": guard.nbytes(), **guard_share, "kernels": {**kernel_settings(),
+                                                                   "torch": torch.backends.cpu.get_cpu_capability()}}
     tables = {"history.parquet": pa.Table.from_pandas(pd.DataFrame(hist), preserve_index=False),
               "search.parquet": pa.Table.from_pandas(pd.DataFrame(results), preserve_index=False)}
     ds = ctx.store.get(generate_stage.STAGE, dataset_key)
     ds_payload = ds.meta["payload"] if ds is not None else {}
     payload = {"version": VERSION, "dataset": dataset_key, "seed": cfg.seed, "weather": ds_payload.get("weather"),
                "weather_key": ds_payload.get("weather_key")}
-    return ctx.store.put(STAGE, k, payload, tables=tables, files={POLICY_FILE: blob}, metrics=metrics)
+    return ctx.store.put(STAGE, k, payload, tables=tables, files={POLICY_FILE: blob, GUARD_FILE: guard.to_bytes()}, metrics=metrics)
 
 
 def dagger_days(days: list[str], fraction: float, seed: int, round_: int) -> list[str]:
@@ -328,8 +334,12 @@ def load_weights(art: Artifact) -> PolicyWeights:
     if POLICY_FILE not in files:
         raise GhcliError(f"train/{art.key[:12]}: no {POLICY_FILE} recorded")
     m = art.meta.get("metrics", {})
-    return PolicyWeights.load(art.file(POLICY_FILE), sha256=files[POLICY_FILE]["sha256"],
-                              hidden=tuple(m.get("hidden", ())), activation=m.get("activation"))
+    weights = PolicyWeights.load(art.file(POLICY_FILE), sha256=files[POLICY_FILE]["sha256"],
+                                 hidden=tuple(m.get("hidden", ())), activation=m.get("activation"))
+    if GUARD_FILE not in files:
+        raise GhcliError(f"train/{art.key[:12]}: no {GUARD_FILE} recorded")
+    weights.guard = Guard.load(art.file(GUARD_FILE), sha256=files[GUARD_FILE]["sha256"])
+    return weights
 
 
 def default_dataset(ctx: RunContext, jobs: int = 1) -> str:

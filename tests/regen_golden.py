@@ -10,8 +10,8 @@ import pandas as pd
 
 from ghcli.config import Config
 from ghcli.nmpc import TrackingNmpc
-from ghcli.weather import load_weather
 from ghcli.simulate import planner, simulate_day
+from ghcli.weather import load_weather
 
 GOLDEN = Path(__file__).parent / "data" / "nmpc_golden.parquet"
 DATE = dt.date(2001, 7, 15)

@@ -52,6 +52,7 @@ def _evaluated(cfg_path: Path, store_root: Path, controller: str) -> pd.DataFram
 
 @pytest.mark.parametrize("controller,replan,connect", [  # each controller, each protocol, static and re-planning
     ("nmpc", False, "stdio"), ("network", True, "stdio"), ("network", False, "http"), ("nmpc", True, "http"),
+    ("rules", False, "stdio"),
 ])
 def test_runtime_is_the_evaluated_controller(controller, replan, connect, small_toml, replan_toml, shared_store,
                                              small_policy, tmp_path):
@@ -59,7 +60,7 @@ def test_runtime_is_the_evaluated_controller(controller, replan, connect, small_
     cfg = replan_toml if replan else small_toml
     root = shared_store.root
     want = _evaluated(cfg, root, f"{controller}_replan" if replan else controller)
-    who = ["--model", small_policy.key] if controller == "network" else ["--controller", "nmpc"]
+    who = ["--model", small_policy.key] if controller == "network" else ["--controller", controller]
     out = tmp_path / "traj.parquet"
     common = ["--config", str(cfg), "--cache-dir", str(root)]
     if connect == "stdio":

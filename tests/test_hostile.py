@@ -19,8 +19,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from stages.cli import app
 from ghcli.store import Store
+from stages.cli import app
 
 # ---------------------------------------------------------------- helpers
 
@@ -466,7 +466,7 @@ def test_concurrent_puts_of_one_key_first_wins(tmp_path):
     def writer(i: int) -> None:
         try:
             results.append(store.put("x", key, {"writer": i}, tables={"a.parquet": pa.table({"v": [i] * 1000})}))
-        except Exception as exc:  # noqa: BLE001 - the test records any failure
+        except Exception as exc:
             errors.append(exc)
 
     threads = [threading.Thread(target=writer, args=(i,)) for i in range(8)]

@@ -13,8 +13,15 @@ import pytest
 from numpy.testing import assert_allclose
 
 from ghcli.config import GreenhouseParams
-from ghcli.model import (build_rhs, canopy_photosynthesis, greenhouse_fluxes, greenhouse_rhs, h_sat,
-                         h_sat_exact, stomatal_resistance)
+from ghcli.model import (
+    build_rhs,
+    canopy_photosynthesis,
+    greenhouse_fluxes,
+    greenhouse_rhs,
+    h_sat,
+    h_sat_exact,
+    stomatal_resistance,
+)
 
 P = GreenhouseParams()
 X = [20.0, 800.0, 75.0, 1.0]

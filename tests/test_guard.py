@@ -1,0 +1,122 @@
+"""The guard of the network's trained region: what it flags, its exports, and the closed loop it hands over."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from ghcli.closed_loop import W_NAMES
+from ghcli.export import CPolicy, ExtensionPolicy, compile_c, compile_extension, to_c, to_onnx
+from ghcli.guard import Guard
+from stages import generate, train
+
+
+@pytest.fixture(scope="module")
+def weights(small_policy):
+    return train.load_weights(small_policy)
+
+
+@pytest.fixture(scope="module")
+def rows(small_ctx, small_dataset):
+    df = generate.load_rows(small_ctx.store, small_dataset)
+    return df[df["success"].astype(bool)][list(W_NAMES)].to_numpy()
+
+
+def far_rows(rows: np.ndarray) -> np.ndarray:
+    """Inputs the network never saw: outdoor air 25 K colder than in any row, and the greenhouse 10 K
+    warmer than in any row."""
+    a = rows[:50].copy()
+    a[:, W_NAMES.index("T_out")] = rows[:, W_NAMES.index("T_out")].min() - 25.0
+    b = rows[:50].copy()
+    b[:, W_NAMES.index("T")] = rows[:, W_NAMES.index("T")].max() + 10.0
+    return np.vstack([a, b])
+
+
+def test_guard_flags_far_inputs_and_passes_the_training_rows(rows):
+    """Fitted on half the rows (threshold on the other half), it passes the rows and flags what was never seen."""
+    g = Guard.fit(rows[::2], rows[1::2], 0.999)
+    n = len(rows[1::2])
+    assert g.known(rows[::2]).mean() >= 0.99 and g.known(rows[1::2]).mean() >= 0.999 - 1 / n  # one row may be the top
+    assert not np.any(g.known(far_rows(rows)))
+    assert not g.known(np.full(16, np.nan))  # a non-finite input is never "known"
+
+
+def test_trained_network_carries_its_guard(weights, small_policy):
+    g, m = weights.guard, small_policy.meta["metrics"]
+    assert g is not None and g.d2_max > 0 and g.quantile == m["guard_quantile"] == 0.999
+    assert m["guard_d2_max"] == g.d2_max and m["guard_bytes"] == 612
+    assert m["guard_outside_val"] <= 1 - g.quantile + 1 / m["rows_val"]  # the validation rows' quantile
+    for part in ("train", "test"):
+        assert 0.0 <= m[f"guard_outside_{part}"] <= 1.0
+
+
+def test_guard_fit_threshold_is_the_validation_quantile():
+    rng = np.random.default_rng(3)
+    cov = np.diag(np.r_[np.full(15, 1.0), 1e-12])  # one feature never varies: the ridge keeps P finite
+    x = rng.multivariate_normal(np.arange(16.0), cov, size=4000)
+    g = Guard.fit(x[:3000], x[3000:], 0.95)
+    assert np.all(np.isfinite(g.P)) and np.all(np.triu(g.P, 1) == 0)
+    assert np.mean(g.known(x[3000:])) == pytest.approx(0.95, abs=0.002)
+    # for Gaussian rows d2 follows chi2(15) (the constant feature adds nothing): its 95 % point is 25.0
+    assert g.d2_max == pytest.approx(25.0, rel=0.1)
+
+
+def test_guard_exports_agree_with_python(weights, rows, tmp_path):
+    weights = dataclasses.replace(weights, guard=Guard.fit(rows[::2], rows[1::2], 0.999))
+    g = weights.guard
+    w = np.vstack([rows[::7][:300], far_rows(rows)]).astype(np.float32)
+    ref = g.d2(w.astype(float))
+    close = np.abs(ref - g.d2_max) <= 1e-4 * g.d2_max  # float32 rounding may decide these either way
+
+    sess = ort.InferenceSession(str(to_onnx(weights, tmp_path / "p.onnx")), providers=["CPUExecutionProvider"])
+    u, d2, known = sess.run(None, {"w": w})
+    np.testing.assert_allclose(d2, ref, rtol=1e-4, atol=1e-4)
+    assert np.all((known == (ref <= g.d2_max)) | close)
+
+    c = CPolicy(compile_c(weights, tmp_path / "build"))
+    c_d2 = np.array([c.d2(r) for r in w])
+    np.testing.assert_allclose(c_d2, ref, rtol=1e-4, atol=1e-4)
+    ext = ExtensionPolicy(compile_extension(weights, tmp_path / "build"))
+    for r, want in zip(w[:40], ref[:40], strict=True):
+        ext.input[:] = r
+        ext.run()
+        assert ext.d2[0] == pytest.approx(want, rel=1e-4, abs=1e-4)
+    h, src = to_c(weights, tmp_path / "c")
+    assert "ghcli_policy_known(const float w[16])" in h.read_text() and "GHCLI_POLICY_D2_MAX" in h.read_text()
+    assert "malloc" not in src.read_text()
+
+
+def test_guard_file_is_checked(weights, tmp_path):
+    p = tmp_path / "guard.safetensors"
+    p.write_bytes(weights.guard.to_bytes())
+    back = Guard.load(p)
+    assert back.d2_max == weights.guard.d2_max and np.array_equal(back.P, weights.guard.P)
+    p.write_bytes(b"not a guard")
+    with pytest.raises(Exception, match="not a readable guard file"):
+        Guard.load(p)
+
+
+def test_guarded_steps_are_the_nmpc_and_counted(small_cfg, shared_store, weights, rows):
+    """With a threshold no input meets, every network step is the NMPC's and counted as a guard
+    fallback, not as a safety fallback; with the trained threshold the training-like steps stay the network's."""
+    from ghcli.network_controller import NetworkController
+    from ghcli.policy import NumpyPolicy
+    from ghcli.simulate import controller
+
+    nmpc, ref = controller(small_cfg, shared_store), NumpyPolicy(weights)
+    trained = Guard.fit(rows[::2], rows[1::2], 0.999)
+    nothing = dataclasses.replace(trained, d2_max=1e-30)
+    x, xref, uref, d = rows[5, :4], np.tile(rows[5, 4:8], (6, 1)), np.tile(rows[5, 8:12], (5, 1)), np.tile(rows[5, 12:], (5, 1))
+    net = NetworkController(small_cfg, ref, ref, safety=True, fallback=controller(small_cfg, shared_store), guard=nothing)
+    step = net.step(x, xref, uref, d)
+    want = nmpc.step(x, xref, uref, d)
+    assert step.guarded and not step.fallback and np.allclose(step.u, want.u, atol=1e-9)
+    net = NetworkController(small_cfg, ref, ref, safety=True, fallback=controller(small_cfg, shared_store),
+                            guard=trained)
+    step = net.step(x, xref, uref, d)
+    assert trained.known(rows[5]) == (not step.guarded)
+    if not step.guarded:
+        assert np.allclose(step.u, ref(rows[5]))
