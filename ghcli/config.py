@@ -221,9 +221,16 @@ class TrainConfig:
                             "refit from scratch", "A", lo=0, hi=100000)
     refit_lr: float = par(2e-3, "-", "peak learning rate of the continued refit (refit_epochs > 0)", "A", **POS, hi=1.0)
     dagger_rounds: int = par(1, "-", "DAgger rounds: the network drives, the NMPC labels, retrain (0 = plain cloning)", lo=0, hi=20)
+    init_seed: int = par(0, "-", "seed of the weights' initialisation and batch order, beside the root seed (the split, "
+                         "the dataset and DAgger's days stay): the spread between trainings", legacy=0, lo=0, hi=1 << 31)
     guard_quantile: float = par(0.999, "-", "guard threshold: this quantile of the validation rows' Mahalanobis d2 "
                                 "(docs/model.md, The guard)",
                                 "A", lo=0.5, hi=1.0)
+    guard_box_budget: float = par(0.03, "-", "guard box: the narrowest training-quantile box leaving at most this share of validation "
+                                  "rows outside", "A", lo=0.0, hi=0.5)
+    dagger_replan_share: float = par(0.0, "-", "share of a DAgger round's days (seeded) that re-plan every dagger_replan_every_s, so "
+                                     "the network meets re-planned references (docs/model.md, The network)", "A", legacy=0.0, **FRAC)
+    dagger_replan_every_s: float = par(3600.0, "s", "re-planning interval of those days (replan.every_s)", "A", lo=300.0, hi=86400.0)
     dagger_fraction: float = par(0.6, "-", "share of the training days (seeded, new each round) the network drives in a DAgger round", "A", lo=0.0, lo_open=True, hi=1.0)
 
 

@@ -40,13 +40,19 @@ double ghcli_policy_d2_f64(const double *w) {
     for (int i = 0; i < GHCLI_POLICY_N_IN; ++i) wf[i] = (float)w[i];
     return ghcli_policy_d2(wf);
 }
+double ghcli_policy_score_f64(const double *w) {
+    float wf[GHCLI_POLICY_N_IN];
+    for (int i = 0; i < GHCLI_POLICY_N_IN; ++i) wf[i] = (float)w[i];
+    return ghcli_policy_score(wf);
+}
 #endif
 """
 
 
 def to_onnx(weights: PolicyWeights, path: Path) -> Path:
     """Write an ONNX model: input ``w`` [batch, 16] float32 -> output ``u`` [batch, 4] in [0, 1]; with a
-    guard also ``d2`` [batch] (squared Mahalanobis distance) and ``known`` [batch] (d2 <= the threshold)."""
+    guard also ``d2`` [batch] (squared Mahalanobis distance) and ``known`` [batch] (every feature inside
+    the training box and d2 <= the threshold)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -72,17 +78,26 @@ def to_onnx(weights: PolicyWeights, path: Path) -> Path:
         inits += [numpy_helper.from_array(g.mean.astype(np.float32), "guard_mean"),
                   numpy_helper.from_array(np.ascontiguousarray(g.P.T.astype(np.float32)), "guard_PT"),
                   numpy_helper.from_array(np.array(np.float32(g.d2_max)), "guard_d2_max"),
-                  numpy_helper.from_array(np.array([1], np.int64), "guard_axis")]
+                  numpy_helper.from_array(np.array([1], np.int64), "guard_axis"),
+                  numpy_helper.from_array(g.lo.astype(np.float32), "guard_lo"),
+                  numpy_helper.from_array(g.hi.astype(np.float32), "guard_hi")]
         nodes += [helper.make_node("Sub", ["w", "guard_mean"], ["gz"]),
                   helper.make_node("MatMul", ["gz", "guard_PT"], ["gy"]),
                   helper.make_node("Mul", ["gy", "gy"], ["gy2"]),
                   helper.make_node("ReduceSum", ["gy2", "guard_axis"], ["d2"], keepdims=0),
-                  helper.make_node("LessOrEqual", ["d2", "guard_d2_max"], ["known"])]
+                  helper.make_node("LessOrEqual", ["d2", "guard_d2_max"], ["near"]),
+                  helper.make_node("GreaterOrEqual", ["w", "guard_lo"], ["above_lo"]),
+                  helper.make_node("LessOrEqual", ["w", "guard_hi"], ["below_hi"]),
+                  helper.make_node("And", ["above_lo", "below_hi"], ["inside"]),
+                  helper.make_node("Cast", ["inside"], ["inside_f"], to=TensorProto.FLOAT),
+                  helper.make_node("ReduceMin", ["inside_f", "guard_axis"], ["box_f"], keepdims=0),
+                  helper.make_node("Greater", ["box_f", "lo"], ["in_box"]),  # lo is 0.0: every feature inside
+                  helper.make_node("And", ["in_box", "near"], ["known"])]
         outputs += [helper.make_tensor_value_info("d2", TensorProto.FLOAT, ["batch"]),
                     helper.make_tensor_value_info("known", TensorProto.BOOL, ["batch"])]
     graph = helper.make_graph(nodes, "ghcli_policy",
                               [helper.make_tensor_value_info("w", TensorProto.FLOAT, ["batch", N_IN])], outputs, inits)
-    opset = 20 if weights.activation == "gelu" else 17
+    opset = 20 if weights.activation == "gelu" else 18  # 18: ReduceMin takes its axes as an input
     model = helper.make_model(graph, producer_name="ghcli", opset_imports=[helper.make_opsetid("", opset)])
     onnx.checker.check_model(model)
     path = Path(path)
@@ -108,9 +123,12 @@ def to_c(weights: PolicyWeights, out_dir: Path, name: str = "ghcli_policy") -> t
     prefix = guard[:-2]
     guard_decl = "" if g is None else (
         f"/* The guard: d2 = squared Mahalanobis distance of w from the training rows; above\n"
-        f"   {prefix}_D2_MAX, w lies outside the region the network was trained on (hand the step on). */\n"
+        f"   {prefix}_D2_MAX, w lies outside the region the network was trained on (hand the step on).\n"
+        f"   A feature outside the training box gives a score of +inf.  {name}_known: 1 inside the box with\n"
+        f"   d2 <= {prefix}_D2_MAX (0 for NaN). */\n"
         f"#define {prefix}_HAS_GUARD 1\n#define {prefix}_D2_MAX {np.float32(g.d2_max):.9e}f\n"
-        f"float {name}_d2(const float w[{N_IN}]);\nint {name}_known(const float w[{N_IN}]);\n")
+        f"float {name}_d2(const float w[{N_IN}]);\nfloat {name}_score(const float w[{N_IN}]);\n"
+        f"int {name}_known(const float w[{N_IN}]);\n")
     header = (f"/* ghcli policy network: u = pi_NN(w), w = [x, x_ref, u_ref, d] (16), u in [0,1]^4. */\n"
               f"#ifndef {guard}\n#define {guard}\n#define {prefix}_N_IN {N_IN}\n#define {prefix}_N_OUT {N_OUT}\n"
               f"void {name}(const float w[{N_IN}], float u[{N_OUT}]);\n{guard_decl}#endif\n")
@@ -135,13 +153,16 @@ def to_c(weights: PolicyWeights, out_dir: Path, name: str = "ghcli_policy") -> t
     body.append(f"    for (int j = 0; j < {N_OUT}; ++j) u[j] = in[j];\n}}\n")
     if g is not None:  # P's lower triangle, row by row: 136 multiply-adds
         tri = np.concatenate([g.P[i, :i + 1] for i in range(N_IN)])
-        body += ["\n", _arr("GUARD_MEAN", g.mean), _arr("GUARD_P", tri),
+        body += ["\n", _arr("GUARD_LO", g.lo), _arr("GUARD_HI", g.hi), _arr("GUARD_MEAN", g.mean), _arr("GUARD_P", tri),
                  f"\nfloat {name}_d2(const float w[{N_IN}]) {{\n    float z[{N_IN}], d2 = 0.0f;\n    int p = 0;\n"
                  f"    for (int i = 0; i < {N_IN}; ++i) z[i] = w[i] - GUARD_MEAN[i];\n"
                  f"    for (int i = 0; i < {N_IN}; ++i) {{\n        float a = 0.0f;\n"
                  f"        for (int j = 0; j <= i; ++j) a += GUARD_P[p++] * z[j];\n        d2 += a * a;\n    }}\n"
-                 f"    return d2;\n}}\n\nint {name}_known(const float w[{N_IN}]) {{\n"
-                 f"    return {name}_d2(w) <= {prefix}_D2_MAX;  /* false for NaN too */\n}}\n"]
+                 f"    return d2;\n}}\n\nfloat {name}_score(const float w[{N_IN}]) {{\n"
+                 f"    for (int i = 0; i < {N_IN}; ++i)\n"
+                 f"        if (!(w[i] >= GUARD_LO[i] && w[i] <= GUARD_HI[i])) return INFINITY;  /* NaN too */\n"
+                 f"    return {name}_d2(w);\n}}\n\nint {name}_known(const float w[{N_IN}]) {{\n"
+                 f"    return {name}_score(w) <= {prefix}_D2_MAX;\n}}\n"]
     h_path, c_path = out_dir / f"{name}.h", out_dir / f"{name}.c"
     h_path.write_text(header)
     c_path.write_text("".join(body))
@@ -189,7 +210,7 @@ static PyObject *run(PyObject *self, PyObject *unused) {
     ghcli_policy(wf, uf);
     for (int j = 0; j < GHCLI_POLICY_N_OUT; ++j) u_out[j] = uf[j];
 #ifdef GHCLI_POLICY_HAS_GUARD
-    d2_out[0] = ghcli_policy_d2(wf);
+    d2_out[0] = ghcli_policy_score(wf);
 #endif
     Py_RETURN_NONE;
 }
@@ -263,9 +284,10 @@ class CPolicy:
     def run(self) -> None:
         self._fn(self._wp, self._up)
 
-    def d2(self, w: np.ndarray) -> float:
-        """The guard's d2 of ``w`` from the C code (the library must have been built with a guard)."""
-        fn = self._lib.ghcli_policy_d2_f64
+    def d2(self, w: np.ndarray, score: bool = False) -> float:
+        """The guard's d2 of ``w`` from the C code (``score``: +inf outside the box); the library must
+        have been built with a guard."""
+        fn = self._lib.ghcli_policy_score_f64 if score else self._lib.ghcli_policy_d2_f64
         fn.restype, fn.argtypes = ctypes.c_double, [ctypes.c_void_p]
         buf = np.ascontiguousarray(w, np.float64)
         return float(fn(buf.ctypes.data))

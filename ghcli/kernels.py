@@ -8,8 +8,11 @@ where a DAgger trajectory goes.  ``pin()`` sets, before NumPy and PyTorch are im
 unless the user set them:
 
 * ``NPY_DISABLE_CPU_FEATURES``: NumPy's dispatched kernels off, its x86-64-v2 baseline on;
-* ``ATEN_CPU_CAPABILITY=default`` and ``MKL_CBWR=COMPATIBLE``: PyTorch's and MKL's
-  CPU-independent code paths (training is one thread already: ``stages.train``);
+* ``ATEN_CPU_CAPABILITY=avx2`` on a CPU with AVX2 (``default`` without), and ``MKL_CBWR=COMPATIBLE``:
+  PyTorch's AVX2 kernels on every AVX2 machine (an AVX-512 one would otherwise take its own), and
+  MKL's CPU-independent path (training is one thread already: ``stages.train``).  PyTorch's
+  ``default`` kernels would make a CPU without AVX2 agree too, at a third more training time
+  (``benchmarks/kernel_dependence.py``), so they are used only where AVX2 is missing;
 * ``OPENBLAS_NUM_THREADS=1``, ``OMP_NUM_THREADS=1``: no threaded reductions in BLAS or OpenMP,
   whose partition would follow the core count (processes are the parallelism: joblib).
 
@@ -37,8 +40,21 @@ def pin() -> None:
     env = dict(PINNED)
     if platform.machine().lower() in ("x86_64", "amd64"):
         env["NPY_DISABLE_CPU_FEATURES"] = NPY_DISPATCH
+        env["ATEN_CPU_CAPABILITY"] = "avx2" if _has_avx2() else "default"
     for name, value in env.items():
         os.environ.setdefault(name, value)
+
+
+def _has_avx2() -> bool:
+    """Whether the CPU reports AVX2 (Linux's /proc/cpuinfo; False where it cannot be read)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return " avx2" in line
+    except OSError:
+        pass
+    return False
 
 
 def kernel_settings() -> dict[str, str]:

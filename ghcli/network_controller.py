@@ -2,7 +2,8 @@
 
 Guard (on by default, ``evaluate.guard``; ``ghcli.guard``): a step whose input w lies outside
 the region the network was trained on (Mahalanobis distance above the threshold chosen on the
-validation days) goes to the NMPC, counted as a guard fallback.  Safety layer (on by default): before u is applied, one RK4 step of the model predicts the
+validation days, or a feature outside the training box) goes to the NMPC, counted as a guard
+fallback.  Safety layer (on by default): before u is applied, one RK4 step of the model predicts the
 next state; if that prediction leaves the hard box X while the current state is inside it,
 the step falls back to the NMPC (counted as a fallback).  The time per step reported for
 the network is the policy call alone (the compiled C policy as a CPython extension when a
@@ -35,7 +36,7 @@ class NetworkStep:
     fallback: bool
     success: bool = True
     guarded: bool = False  # w outside the trained region: the NMPC's u (not counted in ``fallback``)
-    d2: float = 0.0  # the guard's squared Mahalanobis distance of w [-]
+    d2: float = 0.0  # the guard's score of w: squared Mahalanobis distance, +inf outside the training box [-]
 
 
 class NetworkController:
@@ -70,7 +71,7 @@ class NetworkController:
             w = np.concatenate([x, xref[0], uref[0], d[0]])
             t0 = time.perf_counter()
             u = self.policy(w)
-            d2 = float(self.guard.d2(w)) if self.guard is not None else 0.0
+            d2 = float(self.guard.score(w)) if self.guard is not None else 0.0
             wall_ms = (time.perf_counter() - t0) * 1e3
         raw = self.reference.raw(w)
         clipped = bool(np.any((raw < 0) | (raw > 1)))

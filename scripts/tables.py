@@ -23,7 +23,7 @@ from ghcli.config import Config
 from ghcli.economics import PART_NAMES
 from ghcli.plant import UNCERTAIN
 from ghcli.store import Store
-from stages.evaluate import mean_ci
+from stages.evaluate import imitation_gap, mean_ci
 
 PAPER_S = {"nmpc": (113.33, 68.76, 76.44, 70.25), "network": (100.24, 103.08, 101.63, 99.21)}
 
@@ -47,17 +47,28 @@ LABEL = {"rules": "rules", "nmpc": "NMPC", "nmpc_of": "offset-free NMPC", "netwo
 
 def main_table(df: pd.DataFrame) -> str:
     out = ["| uncertainty | controller | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft viol. [min] | hard viol. [min] "
-           "| fallbacks | step mean (SD) |", "|---|---|---|---|---|---|---|---|---|"]
+           "| fallbacks (safety, guard) | step mean (SD) |", "|---|---|---|---|---|---|---|---|---|"]
     for level, g in df.groupby("uncertainty"):
         for name, label in LABEL.items():
             s = g[g["controller"] == name]
             if s.empty:
                 continue
+            fb = f"{s['fallbacks'].mean():.1f}"
+            if name == "network" and "guard_fallbacks" in s:
+                fb += f", {s['guard_fallbacks'].mean():.1f}"
             out.append(f"| {level * 100:g} % | {label} | {s['S_eur'].mean():.2f} ± {ci95(s['S_eur'].to_numpy()):.2f} | "
                        f"{s['L_eur'].mean():.2f} | {s['V_eur'].mean():.2f} | {s['soft_violation_min'].mean():.1f} | "
-                       f"{s['hard_violation_min'].mean():.1f} | {s['fallbacks'].mean():.1f} | "
+                       f"{s['hard_violation_min'].mean():.1f} | {fb} | "
                        f"{step(s['step_ms_mean'].mean())} ({step(s['step_ms_sd'].mean())}) |")
     return "\n".join(out)
+
+
+def gap_text(g: pd.DataFrame, nmpc: str = "nmpc", network: str = "network") -> str:
+    """The network's paired shortfall against the NMPC: EUR a day, % of the NMPC's L, worst run, EUR/m2/year."""
+    gp = imitation_gap(g, nmpc, network, Config().model.k_A_gh)
+    return (f"{gp['eur_day']:+.2f} ± {gp['eur_day_ci95']:.2f} EUR a day = {gp['pct_L']:+.2f} ± {gp['pct_L_ci95']:.2f} % "
+            f"of the NMPC's L (worst run {gp['pct_L_worst_run']:+.2f} %; {gp['eur_m2_year']:+.3f} EUR m-2 a-1; "
+            f"guard fallbacks {gp['guard_fallbacks_day']:.1f} a day)")
 
 
 def paired(df: pd.DataFrame) -> str:
@@ -65,12 +76,9 @@ def paired(df: pd.DataFrame) -> str:
     for level, g in df.groupby("uncertainty"):
         a = g[g["controller"] == "nmpc"].sort_values(["date", "draw"])
         b = g[g["controller"] == "network"].sort_values(["date", "draw"])
-        d = b["S_eur"].to_numpy() - a["S_eur"].to_numpy()
-        pct = 100 * d.mean() / abs(a["S_eur"].mean())
         speed = a["step_ms_mean"].mean() / b["step_ms_mean"].mean()
-        parts.append(f"{level * 100:g} %: {d.mean():+.2f} ± {ci95(d):.2f} EUR ({pct:+.1f} % of the NMPC's S; "
-                     f"speed-up per step {speed:,.0f}x)")
-    return "Paired difference network - NMPC in S: " + "; ".join(parts) + "."
+        parts.append(f"{level * 100:g} %: {gap_text(g)}, speed-up per step {speed:,.0f}x")
+    return "The network's shortfall in S against the NMPC (NMPC's S - network's S, paired): " + "; ".join(parts) + "."
 
 
 def l_over_v(df: pd.DataFrame) -> str:
@@ -122,7 +130,9 @@ def replan_table(df: pd.DataFrame) -> str:
         if (g["controller"] == "nmpc_replan").any():
             d = _pair(g, "nmpc_replan", "network_replan", "S_eur")
             out.append(f"| {level * 100:g} % | network - NMPC, re-planned | | | {d.mean():+.2f} ± {ci95(d):.2f} | | | | |")
-    return "\n".join(out)
+    gaps = [f"{level * 100:g} %: {gap_text(g, 'nmpc_replan', 'network_replan')}" for level, g in df.groupby("uncertainty")
+            if (g["controller"] == "nmpc_replan").any()]
+    return "\n".join(out) + "\n\nRe-planned network's shortfall against the re-planned NMPC: " + "; ".join(gaps) + "."
 
 
 def replan_models_table(cor: pd.DataFrame, ind: pd.DataFrame) -> str:

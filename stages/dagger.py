@@ -9,6 +9,7 @@ day (same plan, start state and level) under another noise draw (100 + round).
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 from dataclasses import dataclass
 
@@ -48,19 +49,28 @@ class _Labeller:
         return _LabelledStep(u=self.policy(w), label=res.u, success=res.success)
 
 
-def relabel_day(cfg: Config, store_root: str, date_iso: str, weights: PolicyWeights, round_: int) -> pd.DataFrame:
-    """Worker: one day under the network with NMPC labels, on the weather ``cfg.weather.source``."""
+def relabel_day(cfg: Config, store_root: str, date_iso: str, weights: PolicyWeights, round_: int,
+                replan_every_s: float = 0.0) -> pd.DataFrame:
+    """Worker: one day under the network with NMPC labels, on the weather ``cfg.weather.source``; with
+    ``replan_every_s`` > 0 the day re-plans that often (``replan.every_s``), so w holds re-planned references."""
+    from ghcli.simulate import replanner
+
+    rp = None
+    if replan_every_s > 0:
+        cfg = dataclasses.replace(cfg, replan=dataclasses.replace(cfg.replan, every_s=float(replan_every_s)))
     ctx = RunContext(config=cfg, store=Store(store_root), quiet=True)
+    if replan_every_s > 0:
+        rp = replanner(cfg, ctx.store)
     rec = record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     date = dt.date.fromisoformat(date_iso)
     n = cfg.dataset.steps_per_day
     plan, _ = plan_stage.get(ctx, rec, date)
     pert = perturbation(cfg, date, plan.x[0], n)
     day = simulate_day(cfg, rec, date, plan.x, plan.u, _Labeller(cfg, weights, ctx.store), pert.level, 100 + round_, n,
-                       x_start=pert.x_start)
+                       x_start=pert.x_start, replanner=rp)
     df = pd.DataFrame(day.result.w, columns=list(W_NAMES))
     df[list(INPUT_NAMES)] = day.result.info["label"]
     df["success"] = day.result.info["success"]
     df.insert(0, "day", date_iso)
-    df["origin"] = f"dagger{round_}"
+    df["origin"] = f"dagger{round_}" + ("_replan" if rp is not None else "")
     return df

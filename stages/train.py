@@ -210,15 +210,17 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
     xy = {n: (p[list(W_NAMES)].to_numpy(), p[list(INPUT_NAMES)].to_numpy()) for n, p in part.items()}
     candidates = [(tuple(tc.hidden), tc.activation)]
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EA]))
+    # the fit's seed: the root seed alone by default (as before train.init_seed existed), else both
+    fit_seed = cfg.seed if tc.init_seed == 0 else int(np.random.SeedSequence([cfg.seed, tc.init_seed]).generate_state(1)[0])
     candidates += [_search_space(tc, rng) for _ in range(search)]
     results = []
     best = None
-    dagger_rows = 0
+    dagger_rows = dagger_replan_rows = 0
     with stage_progress(ctx.console, "train", disable=ctx.quiet) as prog:
         for i, (hidden, act) in enumerate(candidates):
             name = f"fit {i + 1}/{len(candidates)} {list(hidden)} {act}"
             task = prog.add_task(name, total=tc.max_epochs, unit="epochs")
-            net, hist = fit(*xy["train"], *xy["val"], tc, cfg.seed, hidden, act,
+            net, hist = fit(*xy["train"], *xy["val"], tc, fit_seed, hidden, act,
                             lambda e, v, t=task, n=name: prog.update(t, completed=e, description=f"{n}, val {v:.2e}"))
             prog.update(task, completed=tc.max_epochs)
             val = best_val_mse(hist)
@@ -236,6 +238,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
             t2 = time.perf_counter()
             phase_s["dagger_s"] += t2 - t1
             dagger_rows += len(extra)
+            dagger_replan_rows += int(extra["origin"].str.endswith("_replan").sum())
             x_tr = np.vstack([xy["train"][0], extra[list(W_NAMES)].to_numpy()])
             y_tr = np.vstack([xy["train"][1], extra[list(INPUT_NAMES)].to_numpy()])
             xy["train"] = (x_tr, y_tr)
@@ -244,7 +247,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
             tc_r, init = tc, None
             if tc.refit_epochs > 0:  # continue from the network that drove, on a shorter, gentler cycle
                 tc_r, init = dataclasses.replace(tc, max_epochs=tc.refit_epochs, lr=tc.refit_lr), net
-            net, hist = fit(*xy["train"], *xy["val"], tc_r, cfg.seed, best_arch[0], best_arch[1],
+            net, hist = fit(*xy["train"], *xy["val"], tc_r, fit_seed, best_arch[0], best_arch[1],
                             lambda e, v, t=task, n=name: prog.update(t, completed=e, description=f"{n}, val {v:.2e}"),
                             init=init)
             val = best_val_mse(hist)
@@ -256,15 +259,15 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
     per = evaluate_mse(net, Xt, Yt, per_output=True)
     weights = PolicyWeights.from_net(net)
     blob = weights.to_bytes()
-    guard = Guard.fit(xy["train"][0], xy["val"][0], tc.guard_quantile)  # the rows it trained on, incl. DAgger's
+    guard = Guard.fit(xy["train"][0], xy["val"][0], tc.guard_quantile, tc.guard_box_budget)  # incl. DAgger's rows
     guard_share = {f"guard_outside_{n}": float(np.mean(~guard.known(xy[n][0]))) for n in ("train", "val", "test")}
     metrics = {"params": param_count(weights.hidden), "bytes": weights.nbytes(), "hidden": list(weights.hidden),
                "activation": weights.activation, "val_mse": val, "test_mse": float(np.mean(per)),
                **{f"test_mse_{n}": v for n, v in zip(INPUT_NAMES, per, strict=True)},
-               "epochs": len(hist), "wall_s": time.perf_counter() - t0, **phase_s, "rows_dagger": dagger_rows, "rows_train": len(xy["train"][0]),
+               "epochs": len(hist), "wall_s": time.perf_counter() - t0, **phase_s, "rows_dagger": dagger_rows, "rows_dagger_replan": dagger_replan_rows, "rows_train": len(xy["train"][0]),
                "rows_val": len(xy["val"][0]), "rows_test": len(xy["test"][0]), "rows_excluded_failed": int((~ok).sum()),
                "days_train": len(train_d), "days_val": len(val_d), "days_test": len(test_d),
-               "test_days": sorted(test_d), "guard_d2_max": guard.d2_max, "guard_quantile": guard.quantile,
+               "test_days": sorted(test_d), "guard_d2_max": guard.d2_max, "guard_quantile": guard.quantile, "guard_box_level": guard.box_level,
                "guard_bytes": guard.nbytes(), **guard_share, "kernels": {**kernel_settings(),
                                                                    "torch": torch.backends.cpu.get_cpu_capability()}}
     tables = {"history.parquet": pa.Table.from_pandas(pd.DataFrame(hist), preserve_index=False),
@@ -279,7 +282,7 @@ def _train(ctx: RunContext, dataset_key: str, search: int, k: str) -> Artifact:
 def dagger_days(days: list[str], fraction: float, seed: int, round_: int) -> list[str]:
     """The seeded share of training days the network drives in DAgger round ``round_``."""
     if fraction >= 1.0:
-        return days
+        return list(days)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xDA6, round_]))
     n = max(1, round(fraction * len(days)))
     return sorted(rng.choice(days, size=n, replace=False).tolist())
@@ -306,7 +309,9 @@ def dataset_weather(ctx: RunContext, dataset_key: str) -> Config:
 
 def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: int, prog: Any,
             dataset_key: str) -> pd.DataFrame:
-    """NMPC labels of the states the network visits on the training days (parallel over days)."""
+    """NMPC labels of the states the network visits on the training days (parallel over days); a seeded share
+    ``train.dagger_replan_share`` of them re-plans every ``train.dagger_replan_every_s``, as ``evaluate
+    --replan-every`` does, so the rows include the re-planned references the network will meet."""
     import os
 
     from joblib import Parallel, delayed
@@ -315,11 +320,16 @@ def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: in
     from stages.dagger import relabel_day
 
     cfg = dataset_weather(ctx, dataset_key)
-    compile_solvers(cfg, ctx.store, ("plan", "nmpc"), ctx.store.notice)  # once here, loaded by the workers
-    task = prog.add_task(f"DAgger round {round_ + 1}: network drives, NMPC labels", total=len(days), unit="days")
+    tc = cfg.train
+    replanned = set(dagger_days(days, tc.dagger_replan_share, cfg.seed, 0x7E + round_)) if tc.dagger_replan_share > 0 else set()
+    kinds = ("plan", "nmpc", "replan") if replanned else ("plan", "nmpc")
+    compile_solvers(cfg, ctx.store, kinds, ctx.store.notice)  # once here, loaded by the workers
+    task = prog.add_task(f"DAgger round {round_ + 1}: network drives, NMPC labels ({len(replanned)} of {len(days)} days "
+                         "re-planning)", total=len(days), unit="days")
     frames = []
     par = Parallel(n_jobs=min(len(days), os.cpu_count() or 1), return_as="generator")
-    for df in par(delayed(relabel_day)(cfg, str(ctx.store.root.resolve()), d, weights, round_)
+    for df in par(delayed(relabel_day)(cfg, str(ctx.store.root.resolve()), d, weights, round_,
+                                       tc.dagger_replan_every_s if d in replanned else 0.0)
                   for d in days):
         frames.append(df)
         prog.advance(task)

@@ -37,20 +37,27 @@ def far_rows(rows: np.ndarray) -> np.ndarray:
 
 def test_guard_flags_far_inputs_and_passes_the_training_rows(rows):
     """Fitted on half the rows (threshold on the other half), it passes the rows and flags what was never seen."""
-    g = Guard.fit(rows[::2], rows[1::2], 0.999)
+    g = Guard.fit(rows[::2], rows[1::2], 0.999, box_budget=0.03)
     n = len(rows[1::2])
-    assert g.known(rows[::2]).mean() >= 0.99 and g.known(rows[1::2]).mean() >= 0.999 - 1 / n  # one row may be the top
+    floor = 1 - (1 - 0.999) - 0.03 - 1 / n
+    assert g.known(rows[::2]).mean() >= floor
+    val = rows[1::2]  # each test leaves out of these its share: d2 1 - q, the box its budget (unless even min-max cannot)
+    assert np.mean(g.d2(val) > g.d2_max) <= 1 - 0.999 + 1 / n
+    assert np.mean(~g.in_box(val)) <= 0.03 or g.box_level == 1.0
     assert not np.any(g.known(far_rows(rows)))
     assert not g.known(np.full(16, np.nan))  # a non-finite input is never "known"
 
 
-def test_trained_network_carries_its_guard(weights, small_policy):
+def test_trained_network_carries_its_guard(weights, small_policy, small_ctx, small_dataset):
     g, m = weights.guard, small_policy.meta["metrics"]
     assert g is not None and g.d2_max > 0 and g.quantile == m["guard_quantile"] == 0.999
-    assert m["guard_d2_max"] == g.d2_max and m["guard_bytes"] == 612
-    assert m["guard_outside_val"] <= 1 - g.quantile + 1 / m["rows_val"]  # the validation rows' quantile
-    for part in ("train", "test"):
-        assert 0.0 <= m[f"guard_outside_{part}"] <= 1.0
+    assert m["guard_d2_max"] == g.d2_max and m["guard_bytes"] == 740 and m["guard_box_level"] == g.box_level
+    df = generate.load_rows(small_ctx.store, small_dataset)
+    df = df[df["success"].astype(bool)]
+    _, val, test = train.split_days(df["day"].to_numpy(), small_ctx.config.seed, small_ctx.config.train.val_fraction)
+    for name, days in (("val", val), ("test", test)):  # the reported shares are the guard's on those rows
+        x = df[df["day"].isin(days)][list(W_NAMES)].to_numpy()
+        assert m[f"guard_outside_{name}"] == pytest.approx(float(np.mean(~g.known(x))))
 
 
 def test_guard_fit_threshold_is_the_validation_quantile():
@@ -59,9 +66,26 @@ def test_guard_fit_threshold_is_the_validation_quantile():
     x = rng.multivariate_normal(np.arange(16.0), cov, size=4000)
     g = Guard.fit(x[:3000], x[3000:], 0.95)
     assert np.all(np.isfinite(g.P)) and np.all(np.triu(g.P, 1) == 0)
-    assert np.mean(g.known(x[3000:])) == pytest.approx(0.95, abs=0.002)
+    assert np.mean(g.d2(x[3000:]) <= g.d2_max) == pytest.approx(0.95, abs=0.002)
     # for Gaussian rows d2 follows chi2(15) (the constant feature adds nothing): its 95 % point is 25.0
     assert g.d2_max == pytest.approx(25.0, rel=0.1)
+
+
+def test_guard_box_is_the_narrowest_within_the_budget():
+    from ghcli.guard import BOX_LEVELS
+
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(40000, 16))
+    g = Guard.fit(x[:30000], x[30000:], 0.999, box_budget=0.03)
+    out = np.mean(~g.in_box(x[30000:]))
+    assert out <= 0.03 and g.box_level in BOX_LEVELS
+    i = BOX_LEVELS.index(g.box_level)
+    if i > 0:  # the next narrower box leaves more than the budget out
+        lo, hi = np.quantile(x[:30000], 1 - BOX_LEVELS[i - 1], axis=0), np.quantile(x[:30000], BOX_LEVELS[i - 1], axis=0)
+        assert np.mean(np.any((x[30000:] < lo) | (x[30000:] > hi), axis=1)) > 0.03
+    w = x[30000].copy()
+    w[3] = g.hi[3] + 0.01  # one feature just past the box, d2 still small
+    assert g.d2(w) <= g.d2_max and not g.known(w) and g.score(w) == np.inf
 
 
 def test_guard_exports_agree_with_python(weights, rows, tmp_path):
@@ -74,18 +98,27 @@ def test_guard_exports_agree_with_python(weights, rows, tmp_path):
     sess = ort.InferenceSession(str(to_onnx(weights, tmp_path / "p.onnx")), providers=["CPUExecutionProvider"])
     u, d2, known = sess.run(None, {"w": w})
     np.testing.assert_allclose(d2, ref, rtol=1e-4, atol=1e-4)
-    assert np.all((known == (ref <= g.d2_max)) | close)
 
+    box = g.in_box(w.astype(float))
+    assert not box.all() and box.any()  # both cases are exercised
+    assert np.all((known == (box & (ref <= g.d2_max))) | close)
     c = CPolicy(compile_c(weights, tmp_path / "build"))
     c_d2 = np.array([c.d2(r) for r in w])
     np.testing.assert_allclose(c_d2, ref, rtol=1e-4, atol=1e-4)
+    c_score = np.array([c.d2(r, score=True) for r in w])
+    edge = np.any(np.isclose(w, g.lo, rtol=1e-6, atol=0) | np.isclose(w, g.hi, rtol=1e-6, atol=0), axis=1)
+    assert np.all((np.isinf(c_score) == ~box) | edge)  # float32 rounding may decide a value on the edge
     ext = ExtensionPolicy(compile_extension(weights, tmp_path / "build"))
-    for r, want in zip(w[:40], ref[:40], strict=True):
+    for r, want, inside in zip(w, ref, box, strict=True):
         ext.input[:] = r
         ext.run()
-        assert ext.d2[0] == pytest.approx(want, rel=1e-4, abs=1e-4)
+        if inside:
+            assert ext.d2[0] == pytest.approx(want, rel=1e-4, abs=1e-4) or ext.d2[0] == np.inf
+        else:
+            assert ext.d2[0] == np.inf
     h, src = to_c(weights, tmp_path / "c")
     assert "ghcli_policy_known(const float w[16])" in h.read_text() and "GHCLI_POLICY_D2_MAX" in h.read_text()
+    assert "ghcli_policy_score(const float w[16])" in h.read_text()
     assert "malloc" not in src.read_text()
 
 

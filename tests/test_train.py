@@ -224,3 +224,29 @@ def test_dagger_drives_the_climate_the_dataset_was_labelled_on(runner, small_tom
     assert {m["payload"]["weather"] for m in plans.values()} == {"bleiswijk"}
     meta = json.loads((tmp_path / "c" / "train" / out["key"] / "meta.json").read_text())
     assert meta["payload"]["weather"] == "bleiswijk" and meta["payload"]["dataset"] == ds["key"]
+
+
+@pytest.mark.slow
+def test_replanned_dagger_round_labels_replanned_references(small_ctx, small_policy):
+    """A DAgger day that re-plans records, after its first re-plan, the re-planned references in w (the
+    static day's before it), each labelled by the NMPC at the visited state."""
+    import dataclasses
+
+    from ghcli.closed_loop import W_NAMES
+    from ghcli.model import INPUT_NAMES
+    from stages.dagger import relabel_day
+
+    cfg = small_ctx.config
+    cfg = dataclasses.replace(cfg, replan=dataclasses.replace(cfg.replan, min_error=0.0))  # re-plan at every due time
+    weights = train.load_weights(small_policy)
+    day = "2001-07-10"  # the small dataset's first day
+    root = str(small_ctx.store.root)
+    static = relabel_day(cfg, root, day, weights, 0)
+    replanned = relabel_day(cfg, root, day, weights, 0, replan_every_s=1800.0)
+    refs = [f"{n}_ref" for n in ("T", "C", "RH")]
+    k = int(1800 // cfg.nmpc.dt)
+    assert len(static) == len(replanned) == cfg.dataset.steps_per_day
+    assert set(replanned["origin"]) == {"dagger0_replan"} and set(static["origin"]) == {"dagger0"}
+    np.testing.assert_array_equal(static[refs].to_numpy()[:k], replanned[refs].to_numpy()[:k])
+    assert np.abs(static[refs].to_numpy()[k:] - replanned[refs].to_numpy()[k:]).max() > 1e-6
+    assert replanned[list(INPUT_NAMES)].notna().all().all() and list(replanned.columns[1:17]) == list(W_NAMES)
