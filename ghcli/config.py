@@ -226,7 +226,7 @@ class TrainConfig:
     guard_quantile: float = par(0.999, "-", "guard threshold: this quantile of the validation rows' Mahalanobis d2 "
                                 "(docs/model.md, The guard)",
                                 "A", lo=0.5, hi=1.0)
-    guard_box_budget: float = par(0.03, "-", "guard box: the narrowest training-quantile box leaving at most this share of validation "
+    guard_box_budget: float = par(0.01, "-", "guard box: the narrowest training-quantile box leaving at most this share of validation "
                                   "rows outside", "A", lo=0.0, hi=0.5)
     dagger_replan_share: float = par(0.0, "-", "share of a DAgger round's days (seeded) that re-plan every dagger_replan_every_s, so "
                                      "the network meets re-planned references (docs/model.md, The network)", "A", legacy=0.0, **FRAC)

@@ -4,7 +4,7 @@ The network imitates the NMPC only where its training data went.  The guard asks
 of every input, and hands the step to the NMPC if either fails:
 
 * **Is every feature inside the range the training rows covered?**  The box [lo, hi] holds the
-  training rows' per-feature quantiles q_box and 1 - q_box.  A climate the network never saw
+  training rows' per-feature quantiles 1 - q_box and q_box, each moved out by 2 % of their distance.  A climate the network never saw
   (a Dutch December for a network trained on a North Carolina season: outdoor air colder, humidity
   references higher than in 99.9 % of its rows) leaves it while each relation between features
   may look ordinary.
@@ -18,7 +18,7 @@ of every input, and hands the step to the NMPC if either fails:
 
 Both thresholds are chosen on the **validation days' rows**, which the statistics were not fitted
 on: ``d2_max`` is their ``quantile`` (0.999), and the box is the narrowest of ``BOX_LEVELS`` that
-leaves at most ``box_budget`` (3 %) of them outside; a step like the training data's goes to the
+leaves at most ``box_budget`` (1 %) of them outside; a step like the training data's goes to the
 NMPC with about that probability.  A density estimate (nearest neighbours, a mixture) would see
 more but costs microseconds and kilobytes per step; box and d2 together cost 32 comparisons and 136
 multiply-adds, less than the policy's own 3,358.
@@ -41,6 +41,8 @@ from ghcli.store import file_sha256
 
 GUARD_FILE = "guard.safetensors"
 BOX_LEVELS = (0.99, 0.995, 0.999, 0.9995, 0.9999, 1.0)  # candidate q_box, narrowest box first
+BOX_MARGIN = 0.02  # each edge moved out by 2 % of the feature's quantile range: values at a bound (a plan's
+# u_ref at 0, a reference on the soft band's edge) sit just beyond the rows' 0.1 % quantile on ordinary days
 RIDGE = 1e-6  # on the standardised covariance: features that move together stay invertible
 SD_FLOOR = 1e-3  # s >= 0.1 % of (1 + |mu|): a feature that never varied in training (outdoor CO2, night-time
 # radiation) flags a change beyond that, not every rounding difference
@@ -67,7 +69,7 @@ class Guard:
     box_level: float = 1.0
 
     @classmethod
-    def fit(cls, x_train: np.ndarray, x_val: np.ndarray, quantile: float, box_budget: float = 0.03) -> Guard:
+    def fit(cls, x_train: np.ndarray, x_val: np.ndarray, quantile: float, box_budget: float = 0.01) -> Guard:
         """Statistics from the training rows ``x_train`` (n, 16); d2_max at ``quantile`` of the validation
         rows' d2, and the narrowest box of ``BOX_LEVELS`` that leaves at most ``box_budget`` of them out."""
         x_train = np.asarray(x_train, float)
@@ -81,7 +83,9 @@ class Guard:
         g = cls(mu.astype(np.float32), P.astype(np.float32), np.inf, float(quantile))
         g.d2_max = float(np.float32(np.quantile(g.d2(x_val), quantile)))  # as stored: Python and C compare alike
         for level in BOX_LEVELS:
-            lo, hi = _f32_outward(np.quantile(x_train, 1.0 - level, axis=0), np.quantile(x_train, level, axis=0))
+            q_lo, q_hi = np.quantile(x_train, 1.0 - level, axis=0), np.quantile(x_train, level, axis=0)
+            pad = BOX_MARGIN * (q_hi - q_lo)
+            lo, hi = _f32_outward(q_lo - pad, q_hi + pad)
             if np.mean(np.any((x_val < lo) | (x_val > hi), axis=1)) <= box_budget or level == BOX_LEVELS[-1]:
                 g.lo, g.hi, g.box_level = lo, hi, float(level)
                 break

@@ -48,13 +48,24 @@ class NetworkController:
         self.safety, self.fallback, self.guard = safety, fallback, guard
         self.d2_out = getattr(policy, "d2", None)  # the compiled policy computes d2 in the same call
         self.d2_max = np.inf if guard is None else guard.d2_max
+        self._fb_prev = False  # whether the fallback NMPC ran the previous step (its warm start is current)
         self.F = build_rk4(cfg.model, cfg.nmpc.dt, 1)
         self.lo = np.array(cfg.bounds.x_hard_min[:3])
         self.hi = np.array(cfg.bounds.x_hard_max[:3])
 
     def reset(self) -> None:
+        self._fb_prev = False
         if self.fallback is not None:
             self.fallback.reset()
+
+    def _handover(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> object:
+        """One step of the fallback NMPC.  Its warm start is its own last solution, which is stale unless it
+        also ran the step before: then it starts cold from the plan's u_ref instead (a stale start that
+        fails would apply that old solution's next input, from minutes or hours ago)."""
+        if not self._fb_prev:
+            self.fallback.reset()
+        self._fb_prev = True
+        return self.fallback.step(x, xref, uref, d)
 
     def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> NetworkStep:
         buf = getattr(self.policy, "input", None)
@@ -77,7 +88,7 @@ class NetworkController:
         clipped = bool(np.any((raw < 0) | (raw > 1)))
         safety_ms, fallback = 0.0, False
         if not d2 <= self.d2_max and self.fallback is not None:  # not seen in training (or not finite)
-            fb = self.fallback.step(x, xref, uref, d)
+            fb = self._handover(x, xref, uref, d)
             return NetworkStep(u=np.asarray(fb.u, float), wall_ms=wall_ms + fb.wall_ms, safety_ms=0.0, clipped=clipped,
                                fallback=False, success=fb.success, guarded=True, d2=d2)
         if self.safety:
@@ -87,8 +98,9 @@ class NetworkController:
             leaves = bool(np.any((x_next < self.lo) | (x_next > self.hi)) or not np.all(np.isfinite(x_next)))
             safety_ms = (time.perf_counter() - t1) * 1e3
             if leaves and inside_now and self.fallback is not None:
-                fb = self.fallback.step(x, xref, uref, d)
+                fb = self._handover(x, xref, uref, d)
                 u, fallback = fb.u, True
                 wall_ms += fb.wall_ms  # the step then costs an NMPC solve, and is reported so
+        self._fb_prev = fallback
         return NetworkStep(u=np.asarray(u, float), wall_ms=wall_ms, safety_ms=safety_ms, clipped=clipped,
                            fallback=fallback, d2=d2)

@@ -45,6 +45,12 @@ def step(ms: float) -> str:
 LABEL = {"rules": "rules", "nmpc": "NMPC", "nmpc_of": "offset-free NMPC", "network": "network"}
 
 
+def fallbacks(s: pd.DataFrame, name: str) -> str:
+    """Fallbacks a day: the safety layer's and, for the network, the guard's after a comma."""
+    fb = f"{s['fallbacks'].mean():.1f}"
+    return fb + (f", {s['guard_fallbacks'].mean():.1f}" if name.startswith("network") and "guard_fallbacks" in s else "")
+
+
 def main_table(df: pd.DataFrame) -> str:
     out = ["| uncertainty | controller | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft viol. [min] | hard viol. [min] "
            "| fallbacks (safety, guard) | step mean (SD) |", "|---|---|---|---|---|---|---|---|---|"]
@@ -53,9 +59,7 @@ def main_table(df: pd.DataFrame) -> str:
             s = g[g["controller"] == name]
             if s.empty:
                 continue
-            fb = f"{s['fallbacks'].mean():.1f}"
-            if name == "network" and "guard_fallbacks" in s:
-                fb += f", {s['guard_fallbacks'].mean():.1f}"
+            fb = fallbacks(s, name)
             out.append(f"| {level * 100:g} % | {label} | {s['S_eur'].mean():.2f} ± {ci95(s['S_eur'].to_numpy()):.2f} | "
                        f"{s['L_eur'].mean():.2f} | {s['V_eur'].mean():.2f} | {s['soft_violation_min'].mean():.1f} | "
                        f"{s['hard_violation_min'].mean():.1f} | {fb} | "
@@ -187,7 +191,7 @@ def plant_error_table(frames: list[pd.DataFrame]) -> str:
     """Per plant error and forecast-error level: each controller's S, tracking RMSE and violations; the
     paired difference to the plain NMPC (offset-free NMPC, network) and to the rules (NMPC, network)."""
     out = ["| plant error | forecast error | controller | S [EUR] | S - NMPC's S (paired) | S - rules' S (paired) | RMSE T [K] "
-           "| RMSE RH [%] | RMSE T, RH - NMPC's (paired) | soft [min] | hard [min] | fallbacks |",
+           "| RMSE RH [%] | RMSE T, RH - NMPC's (paired) | soft [min] | hard [min] | fallbacks (network: safety, guard) |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for df in frames:
         err = f"{_plant_error(df):g}"
@@ -206,7 +210,7 @@ def plant_error_table(frames: list[pd.DataFrame]) -> str:
                     f"{s['rmse_T'].mean():.3f} | {s['rmse_RH'].mean():.2f} | "
                     + (f"{rm[0].mean():+.3f} ± {ci95(rm[0]):.3f}, {rm[1].mean():+.2f} ± {ci95(rm[1]):.2f}" if rm else "")
                     + f" | {s['soft_violation_min'].mean():.0f} | {s['hard_violation_min'].mean():.1f} | "
-                    f"{s['fallbacks'].mean():.1f} |")
+                    f"{fallbacks(s, name)} |")
     return "\n".join(out)
 
 
@@ -227,7 +231,7 @@ def _plant_error(df: pd.DataFrame) -> float:
 def greenlight_table(gl: pd.DataFrame, own: pd.DataFrame) -> str:
     """The same controllers, days and draws on GreenLight's greenhouse and on ghcli's own plant."""
     out = ["| forecast error | controller | plant | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft [min] | hard [min] "
-           "| fallbacks | wall [s per day] |", "|---|---|---|---|---|---|---|---|---|---|"]
+           "| fallbacks (network: safety, guard) | wall [s per day] |", "|---|---|---|---|---|---|---|---|---|---|"]
     for level in sorted(gl["uncertainty"].unique()):
         for name in ("rules", "nmpc", "nmpc_of", "network"):
             for plant, df in (("GreenLight", gl), ("ghcli", own)):
@@ -237,7 +241,7 @@ def greenlight_table(gl: pd.DataFrame, own: pd.DataFrame) -> str:
                 out.append(f"| {level * 100:g} % | {LABEL[name]} | {plant} | {s['S_eur'].mean():.1f} ± "
                            f"{ci95(s['S_eur'].to_numpy()):.1f} | {s['L_eur'].mean():.1f} | {s['V_eur'].mean():.1f} | "
                            f"{s['soft_violation_min'].mean():.0f} | {s['hard_violation_min'].mean():.1f} | "
-                           f"{s['fallbacks'].mean():.1f} | {s['wall_s'].mean():.1f} |")
+                           f"{fallbacks(s, name)} | {s['wall_s'].mean():.1f} |")
     return "\n".join(out)
 
 

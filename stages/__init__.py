@@ -2,4 +2,4 @@
 
 import ghcli  # noqa: F401  (first: it fixes the numerical kernels before NumPy and PyTorch load)
 
-STAGE_VERSIONS = {"weather": 1, "plan": 1, "nmpc": 1, "shard": 2, "generate": 1, "train": 3, "evaluate": 2, "solver": 1}
+STAGE_VERSIONS = {"weather": 1, "plan": 1, "nmpc": 1, "shard": 2, "generate": 1, "train": 4, "evaluate": 3, "solver": 1}

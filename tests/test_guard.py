@@ -37,13 +37,13 @@ def far_rows(rows: np.ndarray) -> np.ndarray:
 
 def test_guard_flags_far_inputs_and_passes_the_training_rows(rows):
     """Fitted on half the rows (threshold on the other half), it passes the rows and flags what was never seen."""
-    g = Guard.fit(rows[::2], rows[1::2], 0.999, box_budget=0.03)
+    g = Guard.fit(rows[::2], rows[1::2], 0.999, box_budget=0.01)
     n = len(rows[1::2])
-    floor = 1 - (1 - 0.999) - 0.03 - 1 / n
+    floor = 1 - (1 - 0.999) - 0.01 - 1 / n
     assert g.known(rows[::2]).mean() >= floor
     val = rows[1::2]  # each test leaves out of these its share: d2 1 - q, the box its budget (unless even min-max cannot)
     assert np.mean(g.d2(val) > g.d2_max) <= 1 - 0.999 + 1 / n
-    assert np.mean(~g.in_box(val)) <= 0.03 or g.box_level == 1.0
+    assert np.mean(~g.in_box(val)) <= 0.01 or g.box_level == 1.0
     assert not np.any(g.known(far_rows(rows)))
     assert not g.known(np.full(16, np.nan))  # a non-finite input is never "known"
 
@@ -72,17 +72,18 @@ def test_guard_fit_threshold_is_the_validation_quantile():
 
 
 def test_guard_box_is_the_narrowest_within_the_budget():
-    from ghcli.guard import BOX_LEVELS
+    from ghcli.guard import BOX_LEVELS, BOX_MARGIN
 
     rng = np.random.default_rng(4)
     x = rng.normal(size=(40000, 16))
-    g = Guard.fit(x[:30000], x[30000:], 0.999, box_budget=0.03)
+    g = Guard.fit(x[:30000], x[30000:], 0.999, box_budget=0.01)
     out = np.mean(~g.in_box(x[30000:]))
-    assert out <= 0.03 and g.box_level in BOX_LEVELS
+    assert out <= 0.01 and g.box_level in BOX_LEVELS
     i = BOX_LEVELS.index(g.box_level)
     if i > 0:  # the next narrower box leaves more than the budget out
         lo, hi = np.quantile(x[:30000], 1 - BOX_LEVELS[i - 1], axis=0), np.quantile(x[:30000], BOX_LEVELS[i - 1], axis=0)
-        assert np.mean(np.any((x[30000:] < lo) | (x[30000:] > hi), axis=1)) > 0.03
+        lo, hi = lo - BOX_MARGIN * (hi - lo), hi + BOX_MARGIN * (hi - lo)
+        assert np.mean(np.any((x[30000:] < lo) | (x[30000:] > hi), axis=1)) > 0.01
     w = x[30000].copy()
     w[3] = g.hi[3] + 0.01  # one feature just past the box, d2 still small
     assert g.d2(w) <= g.d2_max and not g.known(w) and g.score(w) == np.inf
