@@ -77,7 +77,8 @@ CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activati
            "model.heater": "gas", "plan.soft_penalty": "slack", "replan.forecast": "none", "replan.every_s": 3600.0,
            "evaluate.min_input": 0.05, "plan.start": "cold", "plan.n_steps": 282, "plan.coarse_factor": 4,
            "plan.ordering": "amd", "plant.model": "greenlight", "plant.greenlight_python": "/usr/bin/python3",
-           "plant.overrides": {"k_U": 7.0}, "nmpc.disturbance": "estimated", "plant.error": 0.1}
+           "plant.overrides": {"k_U": 7.0}, "nmpc.disturbance": "estimated", "plant.error": 0.1,
+           "train.dagger_replan_share": 0.5}
 
 
 def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:
