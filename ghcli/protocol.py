@@ -143,10 +143,18 @@ def parse_request(raw: str | bytes | dict[str, Any], co2_out_ppm: float,
                        estimated)
 
 
+# who gave the command: the network, the NMPC, the rules, the NMPC for the network (safety layer: "fallback";
+# input outside the trained region: "guard"), or nobody (the last command held)
+SOURCES = ("network", "nmpc", "rules", "fallback", "guard", "hold")
+
+
 def answer(time: dt.datetime | str | None, step: int | None, u: np.ndarray, source: str, plan: str | None,
            estimated: list[str] | None = None, warnings: list[str] | None = None, error: str | None = None,
            **facts: Any) -> dict[str, Any]:
-    """The answer object; ``u`` is clipped to [0, 1] and any non-finite entry replaced by 0."""
+    """The answer object; ``u`` is clipped to [0, 1] and any non-finite entry replaced by 0; ``source`` is
+    one of ``SOURCES``."""
+    if source not in SOURCES:
+        raise ValueError(f"answer: unknown source {source!r}")
     u = np.asarray(u, float)
     u = np.where(np.isfinite(u), np.clip(u, 0.0, 1.0), 0.0)
     out: dict[str, Any] = {"time": time.isoformat() if isinstance(time, dt.datetime) else time, "step": step,

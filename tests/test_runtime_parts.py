@@ -58,7 +58,9 @@ def test_schema_names_the_fields_the_parser_requires():
     req = schema["$defs"]["request"]
     assert req["required"] == ["time", "x", "d"]
     assert set(req["properties"]["x"]["properties"]) == {"T", "C", "RH", "B"}
-    assert set(schema["$defs"]["answer"]["properties"]["source"]["enum"]) == {"network", "nmpc", "fallback", "hold"}
+    from ghcli.protocol import SOURCES
+
+    assert schema["$defs"]["answer"]["properties"]["source"]["enum"] == list(SOURCES)  # answer() refuses others
 
 
 class _Echo:
