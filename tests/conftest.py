@@ -85,6 +85,14 @@ def small_policy(small_ctx: RunContext, small_dataset: str):
     return art
 
 
+@pytest.fixture(scope="session")
+def weights(small_policy):
+    """The small network's checked weights, with its guard."""
+    from stages import train
+
+    return train.load_weights(small_policy)
+
+
 @pytest.fixture
 def runner() -> CliRunner:
     return CliRunner()

@@ -15,11 +15,6 @@ from stages import generate, train
 
 
 @pytest.fixture(scope="module")
-def weights(small_policy):
-    return train.load_weights(small_policy)
-
-
-@pytest.fixture(scope="module")
 def rows(small_ctx, small_dataset):
     df = generate.load_rows(small_ctx.store, small_dataset)
     return df[df["success"].astype(bool)][list(W_NAMES)].to_numpy()

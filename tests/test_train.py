@@ -19,11 +19,6 @@ def test_memory_budget():
 
 
 @pytest.fixture(scope="module")
-def weights(small_policy):
-    return train.load_weights(small_policy)
-
-
-@pytest.fixture(scope="module")
 def inputs(small_ctx, small_dataset):
     df = generate.load_rows(small_ctx.store, small_dataset)
     from ghcli.closed_loop import W_NAMES
