@@ -30,6 +30,7 @@ from ghcli.store import Store
 
 STAGE = "solver"
 VERSION = 1
+REVISION = {"replan": 2}  # a kind's generated problem changed (replan 2: the disturbance parameter)
 READS = ("model", "economics", "bounds", "plan")  # what the planner's NLP is built from
 NMPC_READS = ("model", "bounds", "nmpc")  # what the tracking NMPC is built from
 MAX_INSTANCES = 64  # solver memories in one library: CasADi's generated code holds 1 unless told otherwise
@@ -59,7 +60,8 @@ def compiler() -> tuple[str, str] | None:
 def key(cfg: Config, cc_version: str, kind: str = "plan") -> str:
     reads = NMPC_READS if kind == "nmpc" else READS
     return stage_key(STAGE, VERSION, cfg, reads, {"casadi": ca.__version__, "compiler": cc_version,
-                                                 "cflags": list(CFLAGS[kind]), "kind": kind})
+                                                 "cflags": list(CFLAGS[kind]), "kind": kind,
+                                                 **({"revision": REVISION[kind]} if kind in REVISION else {})})
 
 
 _FALLBACK = {"plan": "the planner is built in-process (~7 s per process)",

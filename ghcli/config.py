@@ -181,6 +181,10 @@ class NmpcConfig:
                            legacy="none")
     disturbance_tau_s: float = par(600.0, "s", "time constant of the disturbance estimator (docs/model.md, Offset-free NMPC)", "A",
                                    **POS, hi=86400.0, legacy=600.0)
+    disturbance_target: str = par("none", "-", "with the estimated disturbance, the reference input moved to the "
+                                  "input that cancels it at the reference (input, a target calculation; none: u_ref "
+                                  "as planned) (docs/model.md, Offset-free NMPC)", "A",
+                                  choices=("none", "input"), legacy="none")
 
 
 @dataclass(frozen=True)

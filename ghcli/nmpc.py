@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import time
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,7 +26,7 @@ import numpy as np
 
 from ghcli.config import Config
 from ghcli.layout import Layout
-from ghcli.model import ND, NU, NX, build_rk4
+from ghcli.model import ND, NU, NX, build_rhs, build_rk4
 
 _IN_USE: dict[str, int] = {}  # live instances per compiled library in this process
 
@@ -95,6 +96,52 @@ class DisturbanceEstimator:
         """The measurement, command and current weather of the step just taken."""
         self._x[:], self._u[:], self._d[:] = x, u, d
         self._have_prev = True
+
+
+class InputTarget:
+    """The offset-free NMPC's target calculation: the reference input moved so that, at the reference
+    state, the model with the estimated disturbance has the nominal model's derivative.
+
+    With B = df/du (3 x 4, rows T, C, RH) at (x_ref, u_ref, d), the correction du solves
+    min ||(B du + delta) / s||^2 + lam ||du||^2 (s: ``nmpc.x_scale`` per hour, lam = ``LAMBDA``: damped
+    least squares, as B is rank-deficient where an input does nothing, e.g. venting at T = T_out), and
+    u_ref + du is clipped to [0, 1].  Without it the tracking cost's R term holds the input at the plan's
+    and leaves the part of the offset that needs another input (Pannocchia and Rawlings 2003, target
+    calculation of offset-free MPC).
+    """
+
+    LAMBDA = 1e-2  # [scaled derivative^2 per unit input^2]: du of full scale costs as an error of 0.1 x_scale/h
+
+    def __init__(self, cfg: Config) -> None:
+        x, u, d = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("d", ND)
+        f = build_rhs(cfg.model)(x, u, d)
+        self._B = ca.Function("B", [x, u, d], [ca.densify(ca.jacobian(f[:3], u))])
+        self._args = [np.zeros(NX), np.zeros(NU), np.zeros(ND)]
+        self._out = np.zeros((NU, 3))  # column-major (3, NU) as casadi returns it
+        self._buf, self._eval = self._B.buffer()
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        self._buf.set_res(0, memoryview(self._out))
+        self._w = 3600.0 / np.asarray(cfg.nmpc.x_scale[:3], float)  # per hour, in band widths
+
+    def du(self, xref: np.ndarray, uref: np.ndarray, d: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        """The input correction (4,) for the disturbance ``dist`` (4,) [unit s-1] at the reference."""
+        self._args[0][:], self._args[1][:], self._args[2][:] = xref, uref, d
+        self._eval()
+        B = self._out.T * self._w[:, None]  # (3, NU), scaled
+        r = -np.asarray(dist[:3], float) * self._w
+        return np.linalg.solve(B.T @ B + self.LAMBDA * np.eye(NU), B.T @ r)
+
+
+def disturbance_source(controller: object) -> Callable[[], np.ndarray] | None:
+    """The current disturbance estimate [unit s-1] of ``controller`` (an offset-free ``TrackingNmpc``, or a
+    wrapper of one with ``inner``, such as ``MinimumInput``) as a callable, or None if it estimates none."""
+    while controller is not None and not isinstance(controller, TrackingNmpc):
+        controller = getattr(controller, "inner", None)
+    if controller is None or controller.estimator is None:
+        return None
+    est = controller.estimator
+    return lambda: est.value.copy()
 
 
 class TrackingNmpc:
@@ -188,6 +235,7 @@ class TrackingNmpc:
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
         self.estimator = DisturbanceEstimator(F, c.dt, c.disturbance_tau_s) if self.offset_free else None
+        self.target = InputTarget(cfg) if self.offset_free and c.disturbance_target == "input" else None
 
     def generate_c(self, path: Path) -> None:
         """Write the sqpmethod solver as C to ``path``, its entry point ``nmpc`` returning 0 only on convergence."""
@@ -223,17 +271,20 @@ class TrackingNmpc:
     def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> NmpcStep:
         """Solve for state x (4,), references xref (N+1, 4), uref (N, 4), weather d (N, 4)."""
         a, lp = self._args, self.p_layout
-        a["x0"][:] = self._shifted(x, uref)
         p = a["p"]
+        est_us = 0.0
+        if self.estimator is not None:  # the measured one-step prediction error updates the estimate
+            t_est = time.perf_counter()
+            dist = self.estimator.update(x)
+            lp.view(p, "dist")[:] = dist
+            if self.target is not None:  # the reference input that cancels it (target calculation)
+                uref = np.clip(uref + self.target.du(xref[0], uref[0], d[0], dist), 0.0, 1.0)
+            est_us = (time.perf_counter() - t_est) * 1e6
+        a["x0"][:] = self._shifted(x, uref)
         lp.view(p, "x0")[:] = x
         lp.view(p, "Xref")[:] = xref
         lp.view(p, "Uref")[:] = uref
         lp.view(p, "D")[:] = d
-        est_us = 0.0
-        if self.estimator is not None:  # the measured one-step prediction error updates the estimate
-            t_est = time.perf_counter()
-            lp.view(p, "dist")[:] = self.estimator.update(x)
-            est_us = (time.perf_counter() - t_est) * 1e6
         if self._lam_x is not None:
             a["lam_x0"][:], a["lam_g0"][:] = self._lam_x, self._lam_g
         else:

@@ -127,6 +127,8 @@ class DayPlanner:
         gam = sym("gamma")  # penalty smoothing (a parameter, so tests can probe it)
         self.shrinking = shrinking
         act = sym("active", 1, N) if shrinking else None  # 1: interval in the remaining day, 0: the tail
+        # re-planning: an additive disturbance on dx/dt [unit s-1], the offset-free NMPC's estimate (0 otherwise)
+        dist = sym("dist", NX) if shrinking else None
 
         def masked(v: ca.MX) -> ca.MX:  # (1, N) per-interval terms, the tail's dropped when re-planning
             return act * v if shrinking else v
@@ -138,11 +140,15 @@ class DayPlanner:
             XCs = sym("XCs", NX * deg, N)
             sc_c = ca.repmat(sc, deg, 1)
             res, x_end = G.map(N, "serial")(X[:, :N], XCs * ca.repmat(sc_c, 1, N), U, D)
+            if shrinking:  # the disturbance estimate on dx/dt (offset-free NMPC) is part of the model
+                res = res - ca.repmat(dist, deg, N)
             g["coll"] = res * dt / ca.repmat(sc_c, 1, N)
             blocks = {"XC": XCs}
         else:
             F = build_rk4(cfg.model, dt, pc.n_substeps)
             x_end = F.map(N, "serial")(X[:, :N], U, D)
+            if shrinking:
+                x_end = x_end + dt * ca.repmat(dist, 1, N)
             blocks, deg = {}, 0
         g["cont"] = (x_end - X[:, 1:]) / ca.repmat(sc, 1, N)
         self._deg = deg
@@ -172,7 +178,7 @@ class DayPlanner:
         # the named layouts of the decision vector, the parameters and the constraints (ghcli.layout)
         self.w_layout = Layout(("X", NX, N + 1), ("XC", NX * deg, N), ("U", NU, N), ("S", 3, N + 1), ("E", 3, n_soft))
         self.p_layout = Layout(("x0", NX, 1), ("D", ND, N), ("prices", 3, 1), ("gamma", 1, 1),
-                               ("active", 1, N if shrinking else 0))
+                               ("active", 1, N if shrinking else 0), ("dist", NX, 1 if shrinking else 0))
         self.g_layout = Layout(("init", NX, 1), ("coll", NX * deg, N), ("cont", NX, N), ("hard_lo", 3, N + 1),
                                ("hard_hi", 3, N + 1), ("soft_lo", 3, n_soft), ("soft_hi", 3, n_soft))
         if shrinking:
@@ -192,7 +198,8 @@ class DayPlanner:
                  "acceptable_tol": pc.acceptable_tol, "acceptable_iter": pc.acceptable_iter,
                  "mu_init": pc.mu_init, "max_soc": pc.max_soc, "mumps_mem_percent": MUMPS_MEM_PERCENT,
                  "mumps_pivot_order": MUMPS_ORDERING[pc.ordering]}
-        pvec = self.p_layout.vertcat(x0=x0, D=D, prices=prices, gamma=gam, **({"active": act} if shrinking else {}))
+        pvec = self.p_layout.vertcat(x0=x0, D=D, prices=prices, gamma=gam,
+                                     **({"active": act, "dist": dist} if shrinking else {}))
         self._nlp_mx = {"x": w, "p": pvec, "f": J / 100.0, "g": self.g_layout.vertcat(**g)}
         self._opts = {"print_time": False, "ipopt": ipopt}
         self.compiled = library is not None
@@ -247,7 +254,7 @@ class DayPlanner:
             prices = (e.p_E, e.p_C, e.p_y)
         w0 = self._cold_guess(x0)
         p = self.p_layout.pack(x0=x0, D=np.asarray(d, float), prices=prices, gamma=self.cfg.model.gamma,
-                               **({"active": 1.0} if self.shrinking else {}))
+                               **({"active": 1.0, "dist": 0.0} if self.shrinking else {}))
         bounds = {"lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
         t0 = time.perf_counter()
         start, coarse_it, fine_it = "cold", 0, 0
@@ -372,10 +379,12 @@ class DayPlanner:
         return {"x": move(warm["x"], xb), "lam_x": move(warm["lam_x"], xb), "lam_g": move(warm["lam_g"], gb)}
 
     def solve_rest(self, x0: np.ndarray, d: np.ndarray, warm: dict[str, np.ndarray] | None = None,
-                   prices: tuple[float, float, float] | None = None) -> PlanSolution:
+                   prices: tuple[float, float, float] | None = None, dist: np.ndarray | None = None) -> PlanSolution:
         """Re-plan the rest of the day: ``len(d)`` = m <= N intervals from the measured state ``x0``
         under the forecast ``d`` (m, 4), warm-started from ``warm`` (``shifted`` of the previous plan's
-        ``last``) or cold.  Needs ``shrinking=True``.  Returns x (m+1, 4), u (m, 4)."""
+        ``last``) or cold.  ``dist`` (4,) [unit s-1] is an additive disturbance on dx/dt held over the rest
+        of the day (the offset-free NMPC's estimate; default 0).  Needs ``shrinking=True``.  Returns x (m+1,
+        4), u (m, 4)."""
         if not self.shrinking:
             raise ValueError("solve_rest needs the planner built with shrinking=True")
         N, e = self.N, self.cfg.economics
@@ -387,7 +396,8 @@ class DayPlanner:
             prices = (e.p_E, e.p_C, e.p_y)
         D = np.vstack([d, np.repeat(d[-1:], N - m, axis=0)])
         p = self.p_layout.pack(x0=x0, D=D, prices=prices, gamma=self.cfg.model.gamma,
-                               active=np.r_[np.ones(m), np.zeros(N - m)][:, None])
+                               active=np.r_[np.ones(m), np.zeros(N - m)][:, None],
+                               dist=np.zeros(NX) if dist is None else np.asarray(dist, float))
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lw = self.w_layout
         for bound in (lbx, ubx):  # the tail: inputs fixed at 0, slacks at a value that never binds

@@ -22,7 +22,10 @@ original forecast (only the state is new).
 Each re-plan is warm-started (primal and dual) from the previous plan, shifted by the plan steps
 elapsed.  The first one starts from the static plan's own solution, computed once per day and
 process by the same shrinking-horizon NLP over the whole day (it reproduces the stored plan).
-A re-plan that fails keeps the current plan (recorded in ``records``, never fatal).  With
+A re-plan that fails keeps the current plan (recorded in ``records``, never fatal).  Tracked by the
+offset-free NMPC (``nmpc.disturbance = "estimated"``), the re-plan's model carries the NMPC's current
+estimate of the additive disturbance on dx/dt, held constant over the rest of the day: the plan is made
+for the greenhouse the controller measures, not the nominal one.  With
 ``replan.min_error`` > 0 a due re-plan is skipped while the forecast error measured now is below
 that (largest channel of |d - f| / s): the plan is kept where the forecast holds.
 """
@@ -30,6 +33,7 @@ that (largest channel of |d - f| / s): the plan is kept where the forecast holds
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,7 +98,9 @@ class Replanner:
     """Re-plans one closed-loop day; call it at every control step (``run_loop``'s ``replan``).
 
     ``plan_x`` (N+1, 4), ``plan_u`` (N, 4): the static plan; ``d_plan`` (N, 4): the day's forecast
-    at the plan step; ``n``: control steps in the day.
+    at the plan step; ``n``: control steps in the day.  ``disturbance``, if given, returns the tracking
+    controller's current disturbance estimate (4,) [unit s-1] (``ghcli.nmpc.disturbance_source``), which
+    each re-plan's model adds to dx/dt.
     """
 
     cfg: Config
@@ -105,6 +111,7 @@ class Replanner:
     d_plan: np.ndarray
     n: int
     records: list[ReplanRecord] = field(default_factory=list)
+    disturbance: Callable[[], np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         c, p = self.cfg, self.cfg.plan
@@ -124,9 +131,12 @@ class Replanner:
             _BASE[k] = self.planner.last
         return _BASE[k]
 
-    def __call__(self, k: int, x: np.ndarray, d_now: np.ndarray, f_now: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def __call__(self, k: int, x: np.ndarray, d_now: np.ndarray, f_now: np.ndarray,
+                 dist: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
         """At control step ``k`` with measured state ``x`` (4,), weather ``d_now`` and its forecast
-        ``f_now``: the new references (x_ref (n-k+1, 4), u_ref (n-k, 4)) from step k on, or None."""
+        ``f_now``: the new references (x_ref (n-k+1, 4), u_ref (n-k, 4)) from step k on, or None.
+        ``dist`` (4,) [unit s-1]: the disturbance the re-plan's model adds to dx/dt (default: the
+        ``disturbance`` source's, else none)."""
         if k == 0 or self.every <= 0 or k % self.every:
             return None
         j = k // self.ratio  # plan steps elapsed
@@ -140,7 +150,10 @@ class Replanner:
             self.warm, self.warm_at = self.base(), 0
         lead = (np.arange(j, N) - j) * self.cfg.plan.dt
         d = corrected_forecast(self.cfg, self.d_plan[j:], d_now, f_now, lead, self.cfg.replan.forecast)
-        sol = self.planner.solve_rest(np.asarray(x, float), d, warm=self.planner.shifted(self.warm, j - self.warm_at))
+        if dist is None and self.disturbance is not None:
+            dist = self.disturbance()
+        sol = self.planner.solve_rest(np.asarray(x, float), d, warm=self.planner.shifted(self.warm, j - self.warm_at),
+                                      dist=dist)
         self.records.append(ReplanRecord(k, N - j, sol.status, sol.success, sol.iterations, sol.solve_s))
         if not sol.success:
             return None

@@ -21,7 +21,7 @@ import numpy as np
 from ghcli import compiled
 from ghcli.closed_loop import Controller, LoopResult, References, day_inputs, run_loop
 from ghcli.config import Config
-from ghcli.nmpc import TrackingNmpc
+from ghcli.nmpc import TrackingNmpc, disturbance_source
 from ghcli.ocp import DayPlanner, coarse_config, mid_config, nlp_config
 from ghcli.plant import Plant, plant_params
 from ghcli.store import Store
@@ -248,7 +248,8 @@ def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndar
         from ghcli.weather import day_weather
 
         _, d_plan = day_weather(rec, date, cfg.plan.dt, cfg.plan.n_steps)
-        rp = Replanner(cfg, replanner, date, np.asarray(plan_x), np.asarray(plan_u), d_plan, n)
+        rp = Replanner(cfg, replanner, date, np.asarray(plan_x), np.asarray(plan_u), d_plan, n,
+                       disturbance=disturbance_source(ctrl))
     res = run_loop(cfg, sim, ctrl, refs, d_fc, d_act, x0, n, kick=kick, on_step=on_step, replan=rp)
     if rp is not None:  # the references the loop tracked
         refs = References(x_ref=res.x_ref, u_ref=res.u_ref, d_forecast=refs.d_forecast)

@@ -30,6 +30,7 @@ from ghcli.config import Config
 from ghcli.context import RunContext
 from ghcli.errors import GhcliError
 from ghcli.model import INPUT_NAMES, STATE_NAMES, build_rhs
+from ghcli.nmpc import disturbance_source
 from ghcli.protocol import Measurement, ProtocolError, answer, parse_request
 from ghcli.runlog import RunLog
 from ghcli.session import ControlSession
@@ -69,9 +70,10 @@ def _worker_plan(cfg: Config, root: str, date: str, x0: tuple[float, ...] | None
 
 
 def _worker_replan(cfg: Config, root: str, plan: dict[str, Any], k: int, x: np.ndarray, d_now: np.ndarray,
-                   f_now: np.ndarray) -> dict[str, Any]:
+                   f_now: np.ndarray, dist: np.ndarray | None = None) -> dict[str, Any]:
     """Re-plan the rest of ``plan``'s day at control step ``k`` (``ghcli.replan.Replanner``, one per plan and
-    worker, so that re-plans warm-start from the previous one)."""
+    worker, so that re-plans warm-start from the previous one); ``dist``: the offset-free NMPC's
+    disturbance estimate for the re-plan's model, or None."""
     from ghcli.replan import Replanner
     from ghcli.simulate import replanner
 
@@ -82,7 +84,7 @@ def _worker_replan(cfg: Config, root: str, plan: dict[str, Any], k: int, x: np.n
                        plan["d_plan"], cfg.dataset.steps_per_day)
         _WORKER["replanner"], _WORKER["replan_key"] = rp, key
     before = len(rp.records)
-    new = rp(k, x, d_now, f_now)
+    new = rp(k, x, d_now, f_now, dist=dist)
     rec = rp.records[-1] if len(rp.records) > before else None
     return {"step": k, "refs": new, "skipped": rec is None and new is None,
             "status": None if rec is None else rec.status, "success": None if rec is None else rec.success,
@@ -252,6 +254,11 @@ class Runtime:
             return np.repeat(last[None, :], self.n + self.cfg.nmpc.n_horizon, axis=0)
 
     # ---- re-planning
+    def _disturbance(self) -> np.ndarray | None:
+        """The offset-free NMPC's current disturbance estimate (for the re-plan's model), or None."""
+        source = disturbance_source(self.controller)
+        return None if source is None else source()
+
     def _due(self, k: int) -> bool:
         every = round(self.cfg.replan.every_s / self.dt_c)
         ratio = round(self.cfg.plan.dt / self.dt_c)
@@ -262,7 +269,7 @@ class Runtime:
         if not self._due(k) or self.day not in self.plans:
             return None
         out = self.pool.submit(_worker_replan, self.cfg, self.root, self.plans[self.day].raw, k, x, d_now,
-                               f_now).result()
+                               f_now, self._disturbance()).result()
         self._replan_done(out)
         return out["refs"]
 
@@ -293,7 +300,7 @@ class Runtime:
         if self.pending_replan is None and self._due(k) and self.day in self.plans and self.holding is None:
             f_now = self.session.d_forecast[k]
             self.pending_replan = self.pool.submit(_worker_replan, self.cfg, self.root, self.plans[self.day].raw,
-                                                   k, x, d_now, f_now)
+                                                   k, x, d_now, f_now, self._disturbance())
 
     # ---- one step
     def step(self, raw: str | bytes | dict[str, Any]) -> dict[str, Any]:

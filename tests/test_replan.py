@@ -12,6 +12,7 @@ from ghcli import replan as rp_mod
 from ghcli.config import Config, apply_overrides
 from ghcli.context import RunContext
 from ghcli.errors import GhcliError
+from ghcli.model import INPUT_NAMES
 from ghcli.replan import corrected_forecast
 from ghcli.simulate import controller, planner, record, replanner, simulate_day
 from ghcli.weather import day_weather
@@ -53,6 +54,30 @@ def test_replan_from_the_plans_own_state_returns_its_tail(setup):
         # re-plan lies 1.1 ppm from the tail with MUMPS's automatic order and 2.9 ppm with QAMD (plan.ordering)
         assert np.all(err[:3] < [0.05, 5.0, 0.2]), err
         assert np.abs(rest.u - sol.u[j:]).max() < 0.01
+
+
+def test_a_disturbance_in_the_replans_model_changes_the_plan_it_makes(setup):
+    """A re-plan whose model gains heat (the offset-free NMPC's estimate of dT/dt > 0, a summer afternoon)
+    vents and cools more than the nominal one from the same state; the plan it returns is the model's with that disturbance, and a zero
+    disturbance is the nominal re-plan exactly."""
+    cfg, _, d, sol, R, _ = setup
+    j = 150
+    R.solve(np.array(cfg.plan.x0), d)
+    base = R.last
+    nominal = R.solve_rest(sol.x[j], d[j:], warm=R.shifted(base, j))
+    zero = R.solve_rest(sol.x[j], d[j:], warm=R.shifted(base, j), dist=np.zeros(4))
+    assert np.array_equal(nominal.x, zero.x) and np.array_equal(nominal.u, zero.u)
+    warm = np.array([3e-4, 0.0, 0.0, 0.0])  # [K s-1]: the plant gains 1.1 K an hour more than the model says
+    lossy = R.solve_rest(sol.x[j], d[j:], warm=R.shifted(base, j), dist=warm)
+    assert nominal.success and lossy.success
+    cool = [INPUT_NAMES.index("u_V"), INPUT_NAMES.index("u_Qc")]
+    assert lossy.u[:, cool].sum() > nominal.u[:, cool].sum() + 1.0
+    from ghcli.model import build_collocation_step
+
+    Phi = build_collocation_step(cfg.model, cfg.plan.dt, cfg.plan.collocation_degree)
+    k = 10  # over one interval the disturbed model drifts from the nominal by about dt * dist (less by the
+    drift = lossy.x[k + 1] - np.asarray(Phi(lossy.x[k], lossy.u[k], d[j + k])).ravel()  # air's own relaxation)
+    assert 0.6 < drift[0] / (cfg.plan.dt * warm[0]) < 1.1, drift
 
 
 def test_solve_rest_needs_the_shrinking_planner(setup, shared_store):
