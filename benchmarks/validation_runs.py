@@ -9,7 +9,7 @@ hard-violation minutes and the tracking RMSE of T and RH:
         [--draws 3] [--jobs 2] [--replan-every 0] [--controllers of:none:600,of:input:600,net:KEY] [--out FILE]
 
 A controller is ``of:TARGET:TAU_S`` (the offset-free NMPC with ``nmpc.disturbance_target`` and
-``nmpc.disturbance_tau_s``) or ``net:KEY`` (the network of train artifact KEY as ``evaluate`` runs it:
+``nmpc.disturbance_tau_s``; ``of:input:TAU_S:LAMBDA`` also sets the target's damping) or ``net:KEY`` (the network of train artifact KEY as ``evaluate`` runs it:
 compiled, its safety layer and guard).  The plain NMPC (``nmpc``) is always run.  With
 ``--replan-every S`` every controller re-plans the rest of the day every S seconds.
 """
@@ -43,16 +43,27 @@ def nmpc_config(cfg: Config, spec: str) -> Config:
     """``nmpc``, or ``of:target:tau_s`` for the offset-free NMPC with those settings."""
     if spec == "nmpc" or spec.startswith("net:"):
         return cfg
-    _, target, tau = spec.split(":")
+    _, target, tau = spec.split(":")[:3]
     return dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, disturbance="estimated", disturbance_target=target,
                                                              disturbance_tau_s=float(tau)))
+
+
+def _with_lambda(ctrl: object, spec: str) -> object:
+    """``of:input:TAU:LAMBDA`` sets the target calculation's damping (``InputTarget.LAMBDA``) of this controller."""
+    parts = spec.split(":")
+    if len(parts) == 4:
+        inner = ctrl
+        while not hasattr(inner, "target"):
+            inner = inner.inner
+        inner.target.LAMBDA = float(parts[3])
+    return ctrl
 
 
 def build(cfg: Config, store: Store, spec: str, nets: dict[str, tuple]) -> object:
     if spec.startswith("net:"):
         weights, ext = nets[spec]
         return evaluate_stage.controllers(cfg, store, weights, cfg.evaluate.safety, ext)[1]
-    return controller(nmpc_config(cfg, spec), store)
+    return _with_lambda(controller(nmpc_config(cfg, spec), store), spec)
 
 
 def one_day(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray, level: float, draws: int,
@@ -112,7 +123,7 @@ def main() -> None:
     pairs = sorted({(r["date"], r["draw"]) for r in rows})
     report = {"machine": machine(), "plant_error": args.plant_error, "uncertainty": args.uncertainty,
               "replan_every_s": args.replan_every, "days": [d.isoformat() for d in dates], "draws": args.draws,
-              "controllers": {}}
+              "controllers": {}, "runs": rows}
     plain = [runs[(d, k, "nmpc")] for d, k in pairs]
     L_nmpc = float(np.mean([r["L"] for r in plain]))
     for spec in specs:

@@ -235,6 +235,9 @@ class TrainConfig:
     dagger_replan_share: float = par(0.0, "-", "share of a DAgger round's days (seeded) that re-plan every dagger_replan_every_s, so "
                                      "the network meets re-planned references (docs/model.md, The network)", "A", legacy=0.0, **FRAC)
     dagger_replan_every_s: float = par(3600.0, "s", "re-planning interval of those days (replan.every_s)", "A", lo=300.0, hi=86400.0)
+    dagger_plant_error: float = par(0.0, "-", "plant.error of the plants DAgger's days run on (drawn per day and round, as evaluate "
+                                    "draws them): the network meets the states a wrong model leads to; 0 = the nominal plant",
+                                    "A", legacy=0.0, lo=0.0, hi=0.5)
     dagger_fraction: float = par(0.6, "-", "share of the training days (seeded, new each round) the network drives in a DAgger round", "A", lo=0.0, lo_open=True, hi=1.0)
 
 
@@ -304,7 +307,8 @@ class Config:
         return self.to_dict()[name]
 
     def key_dict(self) -> dict[str, Any]:
-        """``to_dict`` without the fields that sit at their ``legacy`` value: what cache keys hash."""
+        """``to_dict`` without the fields that sit at their ``legacy`` value or do nothing (the disturbance
+        estimator's settings of an NMPC that estimates none): what cache keys hash."""
         data = self.to_dict()
         for f in fields(self):
             value = getattr(self, f.name)
@@ -312,6 +316,9 @@ class Config:
                 for g in fields(value):
                     if g.metadata.get("legacy", _NO_LEGACY) is not _NO_LEGACY and getattr(value, g.name) == g.metadata["legacy"]:
                         del data[f.name][g.name]
+        if self.nmpc.disturbance == "none":  # the estimator's settings act only on the offset-free NMPC
+            for name in ("disturbance_tau_s", "disturbance_target"):
+                data["nmpc"].pop(name, None)
         return data
 
 

@@ -50,10 +50,12 @@ class _Labeller:
 
 
 def relabel_day(cfg: Config, store_root: str, date_iso: str, weights: PolicyWeights, round_: int,
-                replan_every_s: float = 0.0) -> pd.DataFrame:
+                replan_every_s: float = 0.0, plant_error: float = 0.0) -> pd.DataFrame:
     """Worker: one day under the network with NMPC labels, on the weather ``cfg.weather.source``; with
-    ``replan_every_s`` > 0 the day re-plans that often (``replan.every_s``), so w holds re-planned references."""
-    from ghcli.simulate import replanner
+    ``replan_every_s`` > 0 the day re-plans that often (``replan.every_s``), so w holds re-planned references;
+    with ``plant_error`` > 0 the plant is the random plant of (seed, day, draw 100 + round) at that
+    ``plant.error`` (the NMPC that labels keeps the nominal model)."""
+    from ghcli.simulate import evaluation_plant, replanner
 
     rp = None
     if replan_every_s > 0:
@@ -66,11 +68,15 @@ def relabel_day(cfg: Config, store_root: str, date_iso: str, weights: PolicyWeig
     n = cfg.dataset.steps_per_day
     plan, _ = plan_stage.get(ctx, rec, date)
     pert = perturbation(cfg, date, plan.x[0], n)
+    plant = None
+    if plant_error > 0:
+        mismatched = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, error=float(plant_error)))
+        plant = evaluation_plant(mismatched, ctx.store, date, 100 + round_)
     day = simulate_day(cfg, rec, date, plan.x, plan.u, _Labeller(cfg, weights, ctx.store), pert.level, 100 + round_, n,
-                       x_start=pert.x_start, replanner=rp)
+                       x_start=pert.x_start, replanner=rp, plant_=plant)
     df = pd.DataFrame(day.result.w, columns=list(W_NAMES))
     df[list(INPUT_NAMES)] = day.result.info["label"]
     df["success"] = day.result.info["success"]
     df.insert(0, "day", date_iso)
-    df["origin"] = f"dagger{round_}" + ("_replan" if rp is not None else "")
+    df["origin"] = f"dagger{round_}" + ("_mismatch" if plant is not None else "") + ("_replan" if rp is not None else "")
     return df

@@ -311,7 +311,8 @@ def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: in
             dataset_key: str) -> pd.DataFrame:
     """NMPC labels of the states the network visits on the training days (parallel over days); a seeded share
     ``train.dagger_replan_share`` of them re-plans every ``train.dagger_replan_every_s``, as ``evaluate
-    --replan-every`` does, so the rows include the re-planned references the network will meet."""
+    --replan-every`` does, so the rows include the re-planned references the network will meet; with
+    ``train.dagger_plant_error`` every day runs on a random plant of that error."""
     import os
 
     from joblib import Parallel, delayed
@@ -329,7 +330,7 @@ def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: in
     frames = []
     par = Parallel(n_jobs=min(len(days), os.cpu_count() or 1), return_as="generator")
     for df in par(delayed(relabel_day)(cfg, str(ctx.store.root.resolve()), d, weights, round_,
-                                       tc.dagger_replan_every_s if d in replanned else 0.0)
+                                       tc.dagger_replan_every_s if d in replanned else 0.0, tc.dagger_plant_error)
                   for d in days):
         frames.append(df)
         prog.advance(task)

@@ -78,7 +78,10 @@ CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activati
            "evaluate.min_input": 0.05, "plan.start": "cold", "plan.n_steps": 282, "plan.coarse_factor": 4,
            "plan.ordering": "amd", "plant.model": "greenlight", "plant.greenlight_python": "/usr/bin/python3",
            "plant.overrides": {"k_U": 7.0}, "nmpc.disturbance": "estimated", "plant.error": 0.1,
-           "train.dagger_replan_share": 0.5}
+           "train.dagger_replan_share": 0.5, "train.dagger_plant_error": 0.1, "nmpc.disturbance_target": "input"}
+# fields that act only together with another setting: varied, and compared, with it in place
+ACTIVE_WITH = {"nmpc.disturbance_tau_s": {"nmpc": {"disturbance": "estimated"}},
+               "nmpc.disturbance_target": {"nmpc": {"disturbance": "estimated"}}}
 
 
 def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:
@@ -127,10 +130,12 @@ def test_every_field_changes_exactly_the_keys_of_the_stages_that_read_it(other_w
     fields = leaf_fields(base_cfg)
     assert len(fields) > 80
     for field in fields:
-        got = all_keys(changed(base_cfg, field, other_weather))
+        ref_cfg = apply_overrides(base_cfg, ACTIVE_WITH[field]) if field in ACTIVE_WITH else base_cfg
+        ref = all_keys(ref_cfg) if field in ACTIVE_WITH else base
+        got = all_keys(changed(ref_cfg, field, other_weather))
         for stage, k in got.items():
             expect = reads_field(stage, field)
-            if (k != base[stage]) != expect:
+            if (k != ref[stage]) != expect:
                 problems.append(f"{field}: {stage} key {'unchanged' if expect else 'changed'}")
     assert not problems, "\n".join(problems)
 
@@ -161,6 +166,17 @@ def test_a_field_at_its_legacy_value_stays_out_of_keys():
     assert all_keys(apply_overrides(cfg, {"plan": {"coarse_factor": 4}}))["plan"] != all_keys(cfg)["plan"]
     assert all_keys(apply_overrides(cfg, {"plan": {"mid_factor": 1}}))["plan"] != all_keys(cfg)["plan"]
     assert all_keys(apply_overrides(cfg, {"plan": {"ordering": "amd"}}))["plan"] != all_keys(cfg)["plan"]
+
+
+def test_the_estimators_settings_stay_out_of_keys_without_the_estimator():
+    """``nmpc.disturbance_tau_s`` and ``disturbance_target`` do nothing while ``nmpc.disturbance = "none"``:
+    they are left out of the keys then (the dataset's shards keep theirs) and enter them with the estimator."""
+    cfg = Config()
+    moved = apply_overrides(cfg, {"nmpc": {"disturbance_tau_s": 120.0, "disturbance_target": "input"}})
+    assert moved.key_dict() == cfg.key_dict()
+    est = apply_overrides(cfg, {"nmpc": {"disturbance": "estimated"}})
+    est_moved = apply_overrides(est, {"nmpc": {"disturbance_tau_s": 120.0, "disturbance_target": "input"}})
+    assert est_moved.key_dict()["nmpc"]["disturbance_tau_s"] == 120.0 and est_moved.key_dict() != est.key_dict()
 
 
 def test_the_coarser_planners_share_compiled_nlps():

@@ -245,3 +245,23 @@ def test_replanned_dagger_round_labels_replanned_references(small_ctx, small_pol
     np.testing.assert_array_equal(static[refs].to_numpy()[:k], replanned[refs].to_numpy()[:k])
     assert np.abs(static[refs].to_numpy()[k:] - replanned[refs].to_numpy()[k:]).max() > 1e-6
     assert replanned[list(INPUT_NAMES)].notna().all().all() and list(replanned.columns[1:17]) == list(W_NAMES)
+
+
+@pytest.mark.slow
+def test_mismatched_dagger_round_runs_on_a_drawn_plant(small_ctx, small_policy):
+    """With ``train.dagger_plant_error`` a DAgger day runs on the random plant of its (day, round): the same
+    start and plan as the nominal day, other visited states from the first step on, NMPC labels at each."""
+    from ghcli.model import INPUT_NAMES, STATE_NAMES
+    from stages.dagger import relabel_day
+
+    cfg, weights = small_ctx.config, train.load_weights(small_policy)
+    day, root = "2001-07-10", str(small_ctx.store.root)
+    nominal = relabel_day(cfg, root, day, weights, 0)
+    mismatched = relabel_day(cfg, root, day, weights, 0, plant_error=0.3)
+    refs = [f"{n}_ref" for n in ("T", "C", "RH")]
+    x = list(STATE_NAMES)
+    assert set(mismatched["origin"]) == {"dagger0_mismatch"}
+    np.testing.assert_array_equal(nominal[x].to_numpy()[0], mismatched[x].to_numpy()[0])
+    np.testing.assert_array_equal(nominal[refs].to_numpy(), mismatched[refs].to_numpy())
+    assert np.abs(nominal["T"].to_numpy()[1:] - mismatched["T"].to_numpy()[1:]).max() > 0.05
+    assert mismatched[list(INPUT_NAMES)].notna().all().all()
