@@ -179,9 +179,9 @@ class NmpcConfig:
     disturbance: str = par("none", "-", "none, or estimated: an additive disturbance on dT/dt, dC/dt, dRH/dt estimated from the "
                            "one-step prediction error (docs/model.md, Offset-free NMPC)", choices=("none", "estimated"),
                            legacy="none")
-    disturbance_tau_s: float = par(600.0, "s", "time constant of the disturbance estimator (docs/model.md, Offset-free NMPC)", "A",
+    disturbance_tau_s: float = par(300.0, "s", "time constant of the disturbance estimator (docs/model.md, Offset-free NMPC)", "A",
                                    **POS, hi=86400.0, legacy=600.0)
-    disturbance_target: str = par("none", "-", "with the estimated disturbance, the reference input moved to the "
+    disturbance_target: str = par("input", "-", "with the estimated disturbance, the reference input moved to the "
                                   "input that cancels it at the reference (input, a target calculation; none: u_ref "
                                   "as planned) (docs/model.md, Offset-free NMPC)", "A",
                                   choices=("none", "input"), legacy="none")
@@ -316,7 +316,7 @@ class Config:
                 for g in fields(value):
                     if g.metadata.get("legacy", _NO_LEGACY) is not _NO_LEGACY and getattr(value, g.name) == g.metadata["legacy"]:
                         del data[f.name][g.name]
-        if self.nmpc.disturbance == "none":  # the estimator's settings act only on the offset-free NMPC
+        if self.nmpc.disturbance == "none":  # they act on the offset-free NMPC alone (evaluate's key adds them)
             for name in ("disturbance_tau_s", "disturbance_target"):
                 data["nmpc"].pop(name, None)
         return data

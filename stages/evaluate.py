@@ -90,6 +90,8 @@ def mean_ci(v: np.ndarray) -> tuple[float, float]:
 def key(ctx: RunContext, train_key: str, weather_key: str, levels: list[float], dates: list[dt.date],
         policy_override: Any = None) -> str:
     extra = {"levels": levels, "dates": [d.isoformat() for d in dates], "override": repr(policy_override)}
+    if ctx.config.evaluate.offset_free:  # the offset-free NMPC beside the plain one: its estimator's settings
+        extra["offset_free"] = offset_free_config(ctx.config).key_dict()["nmpc"]
     if ctx.config.plant.model == "greenlight":  # GreenLight's version, ghcli's actuators on it, the exporter
         extra["greenlight"] = greenlight.model_key(greenlight.plant_mods(ctx.config.model, ctx.config.economics))
     return stage_key(STAGE, VERSION, ctx.config, READS, extra, {"train": train_key, "weather": weather_key})

@@ -78,7 +78,7 @@ CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activati
            "evaluate.min_input": 0.05, "plan.start": "cold", "plan.n_steps": 282, "plan.coarse_factor": 4,
            "plan.ordering": "amd", "plant.model": "greenlight", "plant.greenlight_python": "/usr/bin/python3",
            "plant.overrides": {"k_U": 7.0}, "nmpc.disturbance": "estimated", "plant.error": 0.1,
-           "train.dagger_replan_share": 0.5, "train.dagger_plant_error": 0.1, "nmpc.disturbance_target": "input"}
+           "train.dagger_replan_share": 0.5, "train.dagger_plant_error": 0.1, "nmpc.disturbance_target": "none"}
 # fields that act only together with another setting: varied, and compared, with it in place
 ACTIVE_WITH = {"nmpc.disturbance_tau_s": {"nmpc": {"disturbance": "estimated"}},
                "nmpc.disturbance_target": {"nmpc": {"disturbance": "estimated"}}}
@@ -169,14 +169,18 @@ def test_a_field_at_its_legacy_value_stays_out_of_keys():
 
 
 def test_the_estimators_settings_stay_out_of_keys_without_the_estimator():
-    """``nmpc.disturbance_tau_s`` and ``disturbance_target`` do nothing while ``nmpc.disturbance = "none"``:
-    they are left out of the keys then (the dataset's shards keep theirs) and enter them with the estimator."""
+    """``nmpc.disturbance_tau_s`` and ``disturbance_target`` do nothing while ``nmpc.disturbance = "none"`` and
+    no evaluation runs the offset-free NMPC beside: they are left out of the keys then (the dataset's shards
+    keep theirs) and enter them with the estimator."""
     cfg = Config()
     moved = apply_overrides(cfg, {"nmpc": {"disturbance_tau_s": 120.0, "disturbance_target": "input"}})
     assert moved.key_dict() == cfg.key_dict()
     est = apply_overrides(cfg, {"nmpc": {"disturbance": "estimated"}})
     est_moved = apply_overrides(est, {"nmpc": {"disturbance_tau_s": 120.0, "disturbance_target": "input"}})
     assert est_moved.key_dict()["nmpc"]["disturbance_tau_s"] == 120.0 and est_moved.key_dict() != est.key_dict()
+    beside = apply_overrides(cfg, {"evaluate": {"offset_free": True}})  # evaluate --offset-free runs it beside the plain one
+    beside_moved = apply_overrides(beside, {"nmpc": {"disturbance_tau_s": 120.0}})
+    assert all_keys(beside_moved)["evaluate"] != all_keys(beside)["evaluate"]
 
 
 def test_the_coarser_planners_share_compiled_nlps():

@@ -53,13 +53,18 @@ def _steady_offset(cfg: Config, plant: Plant, steps: int = 360) -> np.ndarray:
 def test_offset_free_nmpc_removes_the_steady_offset_the_plain_nmpc_keeps():
     """A plant whose cover loses 40 % more heat and whose vents move 30 % more air than the model's: the
     plain NMPC settles away from its reference (its model says the planned inputs hold it); the offset-free
-    one removes the part its prediction error causes, more than half in each of T, C and RH.  What stays is
-    the tracking cost's trade of the reference input against the state (R against Q): the plant needs more
-    heat than the reference input."""
+    one removes the part its prediction error causes, more than half in each of T, C and RH.  Without the
+    target calculation (``disturbance_target = "none"``) what stays is the tracking cost's trade of the
+    reference input against the state (R against Q), as the plant needs more heat than the reference input;
+    the target calculation moves the reference input and removes more than half of that rest too."""
     p = CFG.model
     biased = Plant(dataclasses.replace(p, k_U=p.k_U * 1.4, k_u_vent=p.k_u_vent * 1.3), CFG.nmpc.dt)
     plain = _steady_offset(CFG, biased)
     of_cfg = dataclasses.replace(CFG, nmpc=dataclasses.replace(CFG.nmpc, disturbance="estimated"))
+    assert of_cfg.nmpc.disturbance_target == "input"  # the default
     offset_free = _steady_offset(of_cfg, biased)
+    no_target = _steady_offset(dataclasses.replace(of_cfg, nmpc=dataclasses.replace(of_cfg.nmpc, disturbance_target="none")),
+                               biased)
     assert plain[0] > 0.1 and plain[1] > 1.0 and plain[2] > 0.05, plain
-    assert np.all(offset_free < 0.5 * plain), (plain, offset_free)
+    assert np.all(no_target < 0.5 * plain), (plain, no_target)
+    assert np.all(offset_free < 0.5 * no_target), (no_target, offset_free)
