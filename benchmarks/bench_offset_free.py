@@ -1,7 +1,9 @@
 """The offset-free NMPC's solve time next to the plain NMPC's, in one run, and its estimator's cost per step.
 
 Both compiled (sqpmethod + qrqp as C, from the store), over the same full day (1440 steps) at 10 %
-forecast error on a random plant (``plant.error``), one after the other in one process:
+forecast error on a random plant (``plant.error``), one after the other in one process; the offset-free
+NMPC with its target calculation (the default) and without it, whose step cost is the estimator alone
+(``estimator_us`` is the estimator's update plus, with the target, its input correction):
 
     python benchmarks/bench_offset_free.py --cache-dir cache [--date 2001-07-15] [--plant-error 0.2]
 """
@@ -39,8 +41,9 @@ def main() -> None:
     plan = plan_stage.get(ctx, rec, date)[0]
     out = {"machine": machine(), "date": args.date, "uncertainty": args.uncertainty,
            "plant_error": args.plant_error}
-    for name, c in (("plain", cfg), ("offset_free", dataclasses.replace(cfg, nmpc=dataclasses.replace(
-            cfg.nmpc, disturbance="estimated")))):
+    of = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, disturbance="estimated"))
+    no_target = dataclasses.replace(of, nmpc=dataclasses.replace(of.nmpc, disturbance_target="none"))
+    for name, c in (("plain", cfg), ("offset_free", of), ("offset_free_no_target", no_target)):
         nmpc = controller(c, store)
         day = simulate_day(c, rec, date, plan.x, plan.u, nmpc, args.uncertainty, 0, 1440)
         ms = day.result.info["wall_ms"]

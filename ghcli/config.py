@@ -181,9 +181,8 @@ class NmpcConfig:
                            legacy="none")
     disturbance_tau_s: float = par(300.0, "s", "time constant of the disturbance estimator (docs/model.md, Offset-free NMPC)", "A",
                                    **POS, hi=86400.0, legacy=600.0)
-    disturbance_target: str = par("input", "-", "with the estimated disturbance, the reference input moved to the "
-                                  "input that cancels it at the reference (input, a target calculation; none: u_ref "
-                                  "as planned) (docs/model.md, Offset-free NMPC)", "A",
+    disturbance_target: str = par("input", "-", "input: u_ref moved to the input that cancels the estimated disturbance "
+                                  "(target calculation); none: u_ref as planned (docs/model.md, Offset-free NMPC)", "A",
                                   choices=("none", "input"), legacy="none")
 
 
@@ -235,8 +234,8 @@ class TrainConfig:
     dagger_replan_share: float = par(0.0, "-", "share of a DAgger round's days (seeded) that re-plan every dagger_replan_every_s, so "
                                      "the network meets re-planned references (docs/model.md, The network)", "A", legacy=0.0, **FRAC)
     dagger_replan_every_s: float = par(3600.0, "s", "re-planning interval of those days (replan.every_s)", "A", lo=300.0, hi=86400.0)
-    dagger_plant_error: float = par(0.0, "-", "plant.error of the plants DAgger's days run on (drawn per day and round, as evaluate "
-                                    "draws them): the network meets the states a wrong model leads to; 0 = the nominal plant",
+    dagger_plant_error: float = par(0.0, "-", "plant.error of the random plants DAgger's days run on (per day and round; docs/experiments.md, "
+                                    "Training); 0 = the nominal plant",
                                     "A", legacy=0.0, lo=0.0, hi=0.5)
     dagger_fraction: float = par(0.6, "-", "share of the training days (seeded, new each round) the network drives in a DAgger round", "A", lo=0.0, lo_open=True, hi=1.0)
 

@@ -56,7 +56,7 @@ class NmpcStep:
     solver_ms: float
     wall_ms: float
     fallback: bool
-    estimator_us: float = 0.0  # the disturbance estimator's update (offset-free NMPC) [us]
+    estimator_us: float = 0.0  # the disturbance estimator's update and target calculation (offset-free NMPC) [us]
 
 
 class DisturbanceEstimator:
