@@ -114,23 +114,26 @@ class InputTarget:
 
     def __init__(self, cfg: Config) -> None:
         x, u, d = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("d", ND)
-        f = build_rhs(cfg.model)(x, u, d)
-        self._B = ca.Function("B", [x, u, d], [ca.densify(ca.jacobian(f[:3], u))])
-        self._args = [np.zeros(NX), np.zeros(NU), np.zeros(ND)]
-        self._out = np.zeros((NU, 3))  # column-major (3, NU) as casadi returns it
-        self._buf, self._eval = self._B.buffer()
+        dist, lam = ca.SX.sym("dist", NX), ca.SX.sym("lam")
+        w = ca.DM(3600.0 / np.asarray(cfg.nmpc.x_scale[:3], float))  # per hour, in band widths
+        B = ca.diag(w) @ ca.jacobian(build_rhs(cfg.model)(x, u, d)[:3], u)  # (3, NU), scaled
+        r = -w * dist[:3]
+        # one SX function (Jacobian, normal equations and the 4 x 4 solve): a single buffer call a step
+        du = ca.solve(B.T @ B + lam * ca.DM.eye(NU), B.T @ r)
+        self._f = ca.Function("input_target", [x, u, d, dist, lam], [ca.densify(du)])
+        self._args = [np.zeros(NX), np.zeros(NU), np.zeros(ND), np.zeros(NX), np.zeros(1)]
+        self._out = np.zeros(NU)
+        self._buf, self._eval = self._f.buffer()
         for i, a in enumerate(self._args):
             self._buf.set_arg(i, memoryview(a))
         self._buf.set_res(0, memoryview(self._out))
-        self._w = 3600.0 / np.asarray(cfg.nmpc.x_scale[:3], float)  # per hour, in band widths
 
     def du(self, xref: np.ndarray, uref: np.ndarray, d: np.ndarray, dist: np.ndarray) -> np.ndarray:
         """The input correction (4,) for the disturbance ``dist`` (4,) [unit s-1] at the reference."""
-        self._args[0][:], self._args[1][:], self._args[2][:] = xref, uref, d
+        a = self._args
+        a[0][:], a[1][:], a[2][:], a[3][:], a[4][0] = xref, uref, d, dist, self.LAMBDA
         self._eval()
-        B = self._out.T * self._w[:, None]  # (3, NU), scaled
-        r = -np.asarray(dist[:3], float) * self._w
-        return np.linalg.solve(B.T @ B + self.LAMBDA * np.eye(NU), B.T @ r)
+        return self._out.copy()
 
 
 def disturbance_source(controller: object) -> Callable[[], np.ndarray] | None:

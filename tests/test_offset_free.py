@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from ghcli.config import Config
-from ghcli.model import build_rk4
-from ghcli.nmpc import DisturbanceEstimator, TrackingNmpc
+from ghcli.model import NU, build_rhs, build_rk4
+from ghcli.nmpc import DisturbanceEstimator, InputTarget, TrackingNmpc
 from ghcli.plant import Plant
 
 CFG = Config()
@@ -68,3 +68,21 @@ def test_offset_free_nmpc_removes_the_steady_offset_the_plain_nmpc_keeps():
     assert plain[0] > 0.1 and plain[1] > 1.0 and plain[2] > 0.05, plain
     assert np.all(no_target < 0.5 * plain), (plain, no_target)
     assert np.all(offset_free < 0.5 * no_target), (no_target, offset_free)
+
+
+def test_the_target_calculation_solves_the_damped_least_squares_problem():
+    """du minimises ||(B du + delta) / s||^2 + lambda ||du||^2 with B = df/du at the reference, here with B
+    from central differences of the model and the normal equations solved by NumPy; and at delta = 0 it is 0."""
+    target = InputTarget(CFG)
+    f = build_rhs(CFG.model)
+    x, u, d = np.array([22.0, 700.0, 75.0, 0.3]), np.array([0.3, 0.4, 0.2, 0.1]), np.array([28.0, 410.0, 12.0, 500.0])
+    dist = np.array([3e-4, 0.02, 2e-3, 0.0])
+    h = 1e-6
+    B = np.column_stack([(np.asarray(f(x, u + h * e, d)).ravel() - np.asarray(f(x, u - h * e, d)).ravel())[:3] / (2 * h)
+                         for e in np.eye(NU)])
+    w = 3600.0 / np.asarray(CFG.nmpc.x_scale[:3])
+    Bs, r = B * w[:, None], -dist[:3] * w
+    expect = np.linalg.solve(Bs.T @ Bs + InputTarget.LAMBDA * np.eye(NU), Bs.T @ r)
+    np.testing.assert_allclose(target.du(x, u, d, dist), expect, rtol=1e-5, atol=1e-8)
+    assert np.abs(expect).max() > 1e-3  # a correction that matters
+    np.testing.assert_array_equal(target.du(x, u, d, np.zeros(4)), np.zeros(NU))
