@@ -42,7 +42,8 @@ def step(ms: float) -> str:
     return f"{ms:.2f} ms" if ms >= 0.1 else f"{ms * 1e3:.2f} us"
 
 
-LABEL = {"rules": "rules", "nmpc": "NMPC", "nmpc_of": "offset-free NMPC", "network": "network"}
+LABEL = {"rules": "rules", "nmpc": "NMPC", "nmpc_of": "offset-free NMPC", "network": "network",
+         "nmpc_replan": "re-planned NMPC", "nmpc_of_replan": "re-planned offset-free NMPC", "network_replan": "re-planned network"}
 
 
 def fallbacks(s: pd.DataFrame, name: str) -> str:
@@ -189,20 +190,22 @@ def decomposition(df: pd.DataFrame, level: float = 0.01) -> str:
 
 def plant_error_table(frames: list[pd.DataFrame]) -> str:
     """Per plant error and forecast-error level: each controller's S, tracking RMSE and violations; the
-    paired difference to the plain NMPC (offset-free NMPC, network) and to the rules (NMPC, network)."""
+    paired difference to the plain NMPC (offset-free NMPC, network) and to the rules (NMPC, network); with
+    ``--replan-every`` also the re-planned controllers, paired against the re-planned plain NMPC."""
     out = ["| plant error | forecast error | controller | S [EUR] | S - NMPC's S (paired) | S - rules' S (paired) | RMSE T [K] "
            "| RMSE RH [%] | RMSE T, RH - NMPC's (paired) | soft [min] | hard [min] | fallbacks (network: safety, guard) |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for df in frames:
         err = f"{_plant_error(df):g}"
         for level, g in df.groupby("uncertainty"):
-            for name in ("rules", "nmpc", "nmpc_of", "network"):
+            for name in ("rules", "nmpc", "nmpc_of", "network", "nmpc_replan", "nmpc_of_replan", "network_replan"):
                 s = g[g["controller"] == name]
                 if s.empty:
                     continue
-                vs_n = _pair(g, "nmpc", name, "S_eur") if name not in ("nmpc", "rules") else None
+                ref = "nmpc_replan" if name.endswith("_replan") else "nmpc"  # the plain NMPC of the same kind
+                vs_n = _pair(g, ref, name, "S_eur") if name not in (ref, "rules") else None
                 vs_r = _pair(g, "rules", name, "S_eur") if name != "rules" else None
-                rm = [_pair(g, "nmpc", name, c) for c in ("rmse_T", "rmse_RH")] if name not in ("nmpc", "rules") else None
+                rm = [_pair(g, ref, name, c) for c in ("rmse_T", "rmse_RH")] if name not in (ref, "rules") else None
                 out.append(
                     f"| {err} | {level * 100:g} % | {LABEL[name]} | {s['S_eur'].mean():.1f} ± {ci95(s['S_eur'].to_numpy()):.1f} | "
                     + (f"{vs_n.mean():+.1f} ± {ci95(vs_n):.1f}" if vs_n is not None else "") + " | "
