@@ -29,6 +29,7 @@ from ghcli.closed_loop import tracking_rmse
 from ghcli.config import Config
 from ghcli.context import RunContext
 from ghcli.economics import score
+from ghcli.nmpc import tracking_nmpc
 from ghcli.simulate import compile_solvers, controller, evaluation_plant, record, replanner, simulate_day
 from ghcli.store import Store
 from stages import evaluate as evaluate_stage
@@ -52,10 +53,7 @@ def _with_lambda(ctrl: object, spec: str) -> object:
     """``of:input:TAU:LAMBDA`` sets the target calculation's damping (``InputTarget.LAMBDA``) of this controller."""
     parts = spec.split(":")
     if len(parts) == 4:
-        inner = ctrl
-        while not hasattr(inner, "target"):
-            inner = inner.inner
-        inner.target.LAMBDA = float(parts[3])
+        tracking_nmpc(ctrl).target.LAMBDA = float(parts[3])
     return ctrl
 
 

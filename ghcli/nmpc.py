@@ -136,14 +136,20 @@ class InputTarget:
         return self._out.copy()
 
 
-def disturbance_source(controller: object) -> Callable[[], np.ndarray] | None:
-    """The current disturbance estimate [unit s-1] of ``controller`` (an offset-free ``TrackingNmpc``, or a
-    wrapper of one with ``inner``, such as ``MinimumInput``) as a callable, or None if it estimates none."""
+def tracking_nmpc(controller: object) -> TrackingNmpc | None:
+    """The ``TrackingNmpc`` that ``controller`` is or wraps (through ``inner``, as ``MinimumInput`` does), or None."""
     while controller is not None and not isinstance(controller, TrackingNmpc):
         controller = getattr(controller, "inner", None)
-    if controller is None or controller.estimator is None:
+    return controller
+
+
+def disturbance_source(controller: object) -> Callable[[], np.ndarray] | None:
+    """The current disturbance estimate [unit s-1] of ``controller``'s offset-free NMPC (``tracking_nmpc``) as a
+    callable, or None if it estimates none."""
+    nmpc = tracking_nmpc(controller)
+    if nmpc is None or nmpc.estimator is None:
         return None
-    est = controller.estimator
+    est = nmpc.estimator
     return lambda: est.value.copy()
 
 
