@@ -17,6 +17,7 @@ the worker; the dataset artifact is a manifest of shard keys.  A rerun skips fin
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import time
 from pathlib import Path
 from typing import Any
@@ -49,7 +50,7 @@ SHARD_READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_mo
 SHARD_UPSTREAM = ("weather",)
 READS = ("seed", "dataset.months", "dataset.start")
 UPSTREAM = ("shard",)
-TIMING_COLUMNS = ("solver_ms", "wall_ms")  # measured, so not reproducible run to run
+TIMING_COLUMNS = ("solver_ms", "wall_ms", "estimator_us")  # measured, so not reproducible run to run
 
 
 def days(rec: WeatherRecord, start: str, months: float) -> list[dt.date]:
@@ -208,13 +209,38 @@ def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | No
                    "start": cfg.dataset.start, "months": cfg.dataset.months}
         art = ctx.store.put(STAGE, dkey, payload, tables={"manifest.parquet": pa.Table.from_pandas(manifest, preserve_index=False)},
                             metrics={"days": len(todo_days), "rows": int(manifest["rows"].sum()),
-                                     "failed_solves": int(manifest["failed_solves"].sum())})
+                                     "failed_solves": int(manifest["failed_solves"].sum()),
+                                     "rows_sha256": _digest(arts)})
     metrics = {"days": len(todo_days), "rows": int(manifest["rows"].sum()),
-               "failed_solves": int(manifest["failed_solves"].sum()), "wall_s": time.perf_counter() - t0,
+               "failed_solves": int(manifest["failed_solves"].sum()),
+               "rows_sha256": art.meta["metrics"].get("rows_sha256") or rows_digest(ctx.store, dkey),
+               "wall_s": time.perf_counter() - t0,
                "shards_computed": sum(1 for r in results if not r.get("cached")),
                "shards_cached": len(todo_days) - sum(1 for r in results if not r.get("cached")),
                "first_day": todo_days[0].isoformat(), "last_day": todo_days[-1].isoformat()}
     return StageResult(STAGE, dkey, cached, [str(art.file("manifest.parquet"))], metrics)
+
+
+def _digest(shards: list) -> str:
+    """SHA-256 of the labelled values of these shards in order: every numeric column but the timings as float64
+    bytes (w, u, the next state, the solver's success and iterations, the level), independent of the Parquet
+    encoding, so two machines can compare their datasets."""
+    h = hashlib.sha256()
+    for shard in shards:
+        df = shard.table().to_pandas().drop(columns=list(TIMING_COLUMNS), errors="ignore")
+        num = df.select_dtypes(include=["number", "bool"])
+        h.update(",".join(num.columns).encode())
+        h.update(np.ascontiguousarray(num.to_numpy(dtype=np.float64)).tobytes())
+    return h.hexdigest()
+
+
+def rows_digest(store: Store, dataset_key_: str) -> str:
+    """``_digest`` of a stored dataset's shards (for artifacts written before the digest was recorded)."""
+    art = store.get(STAGE, dataset_key_)
+    shards = [store.get(SHARD_STAGE, k) for k in art.table("manifest.parquet").column("shard").to_pylist()]
+    if any(s is None for s in shards):
+        raise GhcliError(f"a shard of dataset {dataset_key_[:12]} is missing or corrupt; rerun ghcli generate")
+    return _digest(shards)
 
 
 def load_rows(store: Store, dataset_key_: str) -> pd.DataFrame:

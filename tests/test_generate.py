@@ -74,6 +74,9 @@ def test_killed_run_resumes_to_identical_dataset(tmp_path, small_toml, small_ctx
     assert m["metrics"]["shards_cached"] == done and m["metrics"]["shards_computed"] == 3 - done
     assert m["key"] == small_dataset
     pd.testing.assert_frame_equal(_rows(Store(cache), m["key"]), _rows(small_ctx.store, small_dataset))
+    # the recorded digest of the resumed dataset is the uninterrupted one's, and it is the digest of its rows
+    assert m["metrics"]["rows_sha256"] == generate.rows_digest(small_ctx.store, small_dataset)
+    assert Store(cache).get("generate", m["key"]).meta["metrics"]["rows_sha256"] == m["metrics"]["rows_sha256"]
 
 
 def test_corrupt_shard_is_detected_and_recomputed(tmp_path, small_ctx, small_dataset):
@@ -87,6 +90,7 @@ def test_corrupt_shard_is_detected_and_recomputed(tmp_path, small_ctx, small_dat
     ctx = dataclasses.replace(small_ctx, store=store)
     res = generate.run(ctx, jobs=1)
     assert res.metrics["shards_computed"] == 1 and res.key == small_dataset
+    assert res.metrics["rows_sha256"] == generate.rows_digest(small_ctx.store, small_dataset)
     pd.testing.assert_frame_equal(_rows(store, res.key), _rows(small_ctx.store, small_dataset))
 
 
