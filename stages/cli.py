@@ -417,6 +417,8 @@ def generate(
     """Label months of NMPC closed loops as pairs w = [x, x_ref, u_ref, d] -> u (one row per 60 s).
 
     Resumable: finished days are kept as shards; the same command again computes only what is missing.
+    Reports days, rows, failed NMPC solves and rows_sha256 (a digest of the labelled values, for comparing
+    datasets across machines).
     """
     from stages import generate as stage
 
