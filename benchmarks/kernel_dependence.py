@@ -3,7 +3,8 @@
 Each setting runs in a fresh process (the settings are read when NumPy, PyTorch and MKL load): three plans
 (IPOPT), one NMPC closed-loop day at 10 %, and a 15-epoch fit of the default network on 50,000 dataset
 rows (the hash of the 60,000 sampled rows tells a different dataset from a different fit), and the same fit on
-20,000 seeded synthetic rows, which depends on the training kernels only.  A setting that changes a hash means that result depends on that kernel choice, i.e. on the CPU.
+20,000 seeded synthetic rows, which depends on the training kernels only.  A setting that changes a hash means
+that result depends on that kernel choice, i.e. on the CPU.
 
 Usage:  python benchmarks/kernel_dependence.py --cache-dir STORE --dataset KEY [--out FILE]
 (STORE holds the dataset KEY and the compiled solvers, e.g. after ``ghcli generate``.)
@@ -51,16 +52,18 @@ key = store.resolve("generate", sys.argv[2], "--dataset")
 rows = generate.load_rows(store, key).sample(60000, random_state=0)
 X, Y = rows[list(W_NAMES)].to_numpy(), rows[list(INPUT_NAMES)].to_numpy()
 out["rows"] = hashlib.sha256(np.ascontiguousarray(X).tobytes() + np.ascontiguousarray(Y).tobytes()).hexdigest()[:12]
+def weights(net):
+    return hashlib.sha256(b"".join(p.detach().numpy().tobytes() for p in net.parameters())).hexdigest()[:12]
 t0 = time.perf_counter()
 net, _ = fit(X[:50000], Y[:50000], X[50000:], Y[50000:], dataclasses.replace(cfg.train, max_epochs=15), 1, (26,) * 5, "relu")
 out["fit_s"] = time.perf_counter() - t0
-out["fit"] = hashlib.sha256(b"".join(p.detach().numpy().tobytes() for p in net.parameters())).hexdigest()[:12]
+out["fit"] = weights(net)
 # the same fit on seeded synthetic rows: a training-only hash that does not depend on the dataset
 rng = np.random.default_rng(0)
 Xs = rng.uniform(-1.0, 1.0, (20000, X.shape[1])) * X.std(0).round(3) + X.mean(0).round(3)
 Ys = np.clip(0.5 + 0.4 * np.tanh(rng.standard_normal((X.shape[1], Y.shape[1])).T @ ((Xs - Xs.mean(0)) / Xs.std(0)).T).T, 0, 1)
 net, _ = fit(Xs[:16000], Ys[:16000], Xs[16000:], Ys[16000:], dataclasses.replace(cfg.train, max_epochs=15), 1, (26,) * 5, "relu")
-out["fit_synthetic"] = hashlib.sha256(b"".join(p.detach().numpy().tobytes() for p in net.parameters())).hexdigest()[:12]
+out["fit_synthetic"] = weights(net)
 out["torch_kernels"] = torch.backends.cpu.get_cpu_capability()
 print(json.dumps(out))
 '''

@@ -423,7 +423,7 @@ def generate(
     from stages import generate as stage
 
     params = dict(locals())
-    _emit(_guard(lambda: stage.run(_context(params), jobs, backend, address)), as_json, "generate")
+    _emit(_guard(lambda: stage.run(_context(params), jobs, backend, address, digest=True)), as_json, "generate")
 
 
 @app.command()

@@ -149,7 +149,8 @@ def plan_days(ctx: RunContext) -> tuple[WeatherRecord, list[dt.date]]:
     return rec, days(rec, ctx.config.dataset.start, ctx.config.dataset.months)
 
 
-def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | None = None) -> StageResult:
+def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | None = None,
+        digest: bool = False) -> StageResult:
     """Label ``dataset.months`` of days from ``dataset.start`` with ``jobs`` worker processes."""
     from joblib import Parallel, delayed, parallel_config
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -213,7 +214,8 @@ def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | No
                                      "rows_sha256": _digest(arts)})
     metrics = {"days": len(todo_days), "rows": int(manifest["rows"].sum()),
                "failed_solves": int(manifest["failed_solves"].sum()),
-               "rows_sha256": art.meta["metrics"].get("rows_sha256") or rows_digest(ctx.store, dkey),
+               # stored with the artifact; one written before the digest existed is hashed here only if asked
+               "rows_sha256": art.meta["metrics"].get("rows_sha256") or (rows_digest(ctx.store, dkey) if digest else None),
                "wall_s": time.perf_counter() - t0,
                "shards_computed": sum(1 for r in results if not r.get("cached")),
                "shards_cached": len(todo_days) - sum(1 for r in results if not r.get("cached")),
