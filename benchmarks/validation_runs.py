@@ -10,8 +10,11 @@ hard-violation minutes and the tracking RMSE of T and RH:
 
 A controller is ``of:TARGET:TAU_S`` (the offset-free NMPC with ``nmpc.disturbance_target`` and
 ``nmpc.disturbance_tau_s``; ``of:input:TAU_S:LAMBDA`` also sets the target's damping) or ``net:KEY`` (the network of train artifact KEY as ``evaluate`` runs it:
-compiled, its safety layer and guard).  The plain NMPC (``nmpc``) is always run.  With
-``--replan-every S`` every controller re-plans the rest of the day every S seconds.
+compiled, its safety layer and guard; ``net:KEY:band[:EUR_H]`` with the band check on at that
+``evaluate.band_eur_h``, ``net:KEY:noband`` with it off).  The plain NMPC (``nmpc``) is always run;
+``--reuse-nmpc FILE`` takes its runs from an earlier output of the same settings instead (the NMPC's
+closed loops reproduce across machines, docs/results.md).  With ``--replan-every S`` every
+controller re-plans the rest of the day every S seconds.
 """
 
 from __future__ import annotations
@@ -57,10 +60,27 @@ def _with_lambda(ctrl: object, spec: str) -> object:
     return ctrl
 
 
+def net_name(spec: str) -> str:
+    """``net:KEY`` of ``net:KEY``, ``net:KEY:band`` or ``net:KEY:band:EUR_H``."""
+    return ":".join(spec.split(":")[:2])
+
+
+def band_config(cfg: Config, spec: str) -> Config:
+    """``evaluate.band`` on for ``net:KEY:band`` (off for ``net:KEY:noband``), with ``band_eur_h`` from
+    ``net:KEY:band:EUR_H``; else ``cfg``."""
+    parts = spec.split(":")
+    if len(parts) < 3:
+        return cfg
+    ev = dataclasses.replace(cfg.evaluate, band=parts[2] == "band",
+                             band_eur_h=float(parts[3]) if len(parts) > 3 else cfg.evaluate.band_eur_h)
+    return dataclasses.replace(cfg, evaluate=ev)
+
+
 def build(cfg: Config, store: Store, spec: str, nets: dict[str, tuple]) -> object:
     if spec.startswith("net:"):
-        weights, ext = nets[spec]
-        return evaluate_stage.controllers(cfg, store, weights, cfg.evaluate.safety, ext)[1]
+        weights, ext = nets[net_name(spec)]
+        c = band_config(cfg, spec)
+        return evaluate_stage.controllers(c, store, weights, c.evaluate.safety, ext)[1]
     return _with_lambda(controller(nmpc_config(cfg, spec), store), spec)
 
 
@@ -82,7 +102,8 @@ def one_day(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u: n
             rows.append({"date": date.isoformat(), "draw": draw, "controller": spec, "S": m["S_eur"],
                          "L": m["L_eur"], "hard": m["hard_violation_min"], "rmse_T": m["rmse_T"],
                          "rmse_RH": m["rmse_RH"], "failures": int(np.sum(~info["success"].astype(bool))),
-                         "guard_fallbacks": int(np.sum(info.get("guarded", np.zeros(0))))})
+                         "guard_fallbacks": int(np.sum(info.get("guarded", np.zeros(0)))),
+                         "band_fallbacks": int(np.sum(info.get("banded", np.zeros(0))))})
     return rows
 
 
@@ -96,6 +117,7 @@ def main() -> None:
     ap.add_argument("--replan-every", type=float, default=0.0)
     ap.add_argument("--controllers", default="of:none:600,of:input:600")
     ap.add_argument("--out")
+    ap.add_argument("--reuse-nmpc", help="take the plain NMPC's runs from this earlier output of the same settings")
     args = ap.parse_args()
     base = Config()
     cfg = dataclasses.replace(base, plant=dataclasses.replace(base.plant, error=args.plant_error),
@@ -106,17 +128,32 @@ def main() -> None:
     _, val, _ = split_days(np.array([d.isoformat() for d in season]), cfg.seed, cfg.train.val_fraction)
     dates = [dt.date.fromisoformat(d) for d in sorted(val)]
     specs = ["nmpc", *args.controllers.split(",")]
+    reused = []
+    if args.reuse_nmpc:
+        with open(args.reuse_nmpc) as f:
+            prev = json.load(f)
+        same = {"plant_error": args.plant_error, "uncertainty": args.uncertainty, "replan_every_s": args.replan_every,
+                "days": [d.isoformat() for d in dates], "draws": args.draws}
+        if any(prev.get(k) != v for k, v in same.items()):
+            raise SystemExit(f"--reuse-nmpc: {args.reuse_nmpc} was run with other settings")
+        reused = [r for r in prev["runs"] if r["controller"] == "nmpc"]
+        specs = specs[1:]
     nets = {}
     for spec in specs:
-        if spec.startswith("net:"):
-            art = store.get(train_stage.STAGE, store.resolve(train_stage.STAGE, spec[4:], "--controllers"))
+        if spec.startswith("net:") and net_name(spec) not in nets:
+            art = store.get(train_stage.STAGE, store.resolve(train_stage.STAGE, net_name(spec)[4:], "--controllers"))
             weights = train_stage.load_weights(art)
-            nets[spec] = (weights, evaluate_stage.policy_extension(ctx, weights, art.key)[0])
+            nets[net_name(spec)] = (weights, evaluate_stage.policy_extension(ctx, weights, art.key)[0])
         compile_solvers(nmpc_config(cfg, spec), store, ("nmpc", "replan") if args.replan_every > 0 else ("nmpc",))
+    compile_solvers(cfg, store, ("nmpc", "replan") if args.replan_every > 0 else ("nmpc",))
     plans = {d: plan_stage.get(ctx, rec, d)[0] for d in dates}
     out = Parallel(n_jobs=args.jobs)(delayed(one_day)(cfg, str(store.root.resolve()), d, plans[d].x, plans[d].u,
                                                       args.uncertainty, args.draws, specs, nets) for d in dates)
-    rows = [r for day in out for r in day]
+    rows = reused + [r for day in out for r in day]
+    if args.out:  # the runs first: a failing summary loses no closed loop
+        with open(args.out, "w") as f:
+            json.dump({"runs": rows}, f)
+    specs = ["nmpc", *args.controllers.split(",")]
     runs = {(r["date"], r["draw"], r["controller"]): r for r in rows}
     pairs = sorted({(r["date"], r["draw"]) for r in rows})
     report = {"machine": machine(), "plant_error": args.plant_error, "uncertainty": args.uncertainty,
@@ -126,8 +163,8 @@ def main() -> None:
     L_nmpc = float(np.mean([r["L"] for r in plain]))
     for spec in specs:
         mine = [runs[(d, k, spec)] for d, k in pairs]
-        cols = ("S", "L", "hard", "rmse_T", "rmse_RH", "failures", "guard_fallbacks")
-        entry = {c: float(np.mean([r[c] for r in mine])) for c in cols}
+        cols = ("S", "L", "hard", "rmse_T", "rmse_RH", "failures", "guard_fallbacks", "band_fallbacks")
+        entry = {c: float(np.mean([r.get(c, 0) for r in mine])) for c in cols}  # reused rows may predate a count
         if spec != "nmpc":
             for c in ("S", "hard", "rmse_T", "rmse_RH"):
                 entry[f"d_{c}"] = mean_ci(np.array([a[c] - b[c] for a, b in zip(mine, plain, strict=True)]))

@@ -251,6 +251,11 @@ class EvalConfig:
                            "0 = raw commands (docs/results.md)", "A", lo=0.0, hi=0.5)
     guard: bool = par(True, "-", "a network step whose w is outside its trained region goes to the NMPC (guard fallback)",
                       legacy=False)
+    band: bool = par(False, "-", "a network step whose one-step prediction leaves the soft band (where penalties act) goes "
+                     "to the NMPC (band fallback; docs/model.md, The band check)", legacy=False)
+    band_eur_h: float = par(0.0, "EUR h-1", "band check: hand over when the predicted next state's soft-band penalty "
+                            "(the economics' c_T, c_C, c_RH over the compartment) exceeds this rate", "A", lo=0.0,
+                            hi=1e6, legacy=0.0)
     offset_free: bool = par(False, "-", "also run the offset-free NMPC (nmpc.disturbance = estimated) beside the plain one",
                             legacy=False)
 

@@ -5,7 +5,10 @@ the region the network was trained on (Mahalanobis distance above the threshold 
 validation days, or a feature outside the training box) goes to the NMPC, counted as a guard
 fallback.  Safety layer (on by default): before u is applied, one RK4 step of the model predicts the
 next state; if that prediction leaves the hard box X while the current state is inside it,
-the step falls back to the NMPC (counted as a fallback).  The time per step reported for
+the step falls back to the NMPC (counted as a fallback).  Band check (off by default,
+``evaluate.band``): the same prediction leaving the soft band of T, CO2 or RH by a penalty above
+``evaluate.band_eur_h`` (where penalties act and a small imitation error costs the most) also hands
+the step to the NMPC, counted as a band fallback apart from both.  The time per step reported for
 the network is the policy call alone (the compiled C policy as a CPython extension when a
 compiler exists, else numpy); the safety check's time is reported separately.
 """
@@ -37,21 +40,32 @@ class NetworkStep:
     success: bool = True
     guarded: bool = False  # w outside the trained region: the NMPC's u (not counted in ``fallback``)
     d2: float = 0.0  # the guard's score of w: squared Mahalanobis distance, +inf outside the training box [-]
+    banded: bool = False  # the predicted next state leaves the soft band: the NMPC's u (not in ``fallback``)
 
 
 class NetworkController:
     """pi_NN(w) with output clipping and an optional one-step safety check."""
 
     def __init__(self, cfg: Config, policy: Callable[[np.ndarray], np.ndarray], reference: NumpyPolicy,
-                 safety: bool, fallback: TrackingNmpc | None, guard: Guard | None = None) -> None:
+                 safety: bool, fallback: TrackingNmpc | None, guard: Guard | None = None, band: bool = False) -> None:
         self.policy, self.reference = policy, reference
-        self.safety, self.fallback, self.guard = safety, fallback, guard
+        self.safety, self.fallback, self.guard, self.band = safety, fallback, guard, band
         self.d2_out = getattr(policy, "d2", None)  # the compiled policy computes d2 in the same call
         self.d2_max = np.inf if guard is None else guard.d2_max
         self._fb_prev = False  # whether the fallback NMPC ran the previous step (its warm start is current)
         self.F = build_rk4(cfg.model, cfg.nmpc.dt, 1)
         self.lo = np.array(cfg.bounds.x_hard_min[:3])
         self.hi = np.array(cfg.bounds.x_hard_max[:3])
+        self.soft_lo = np.array(cfg.bounds.x_soft_min[:3])
+        self.soft_hi = np.array(cfg.bounds.x_soft_max[:3])
+        e = cfg.economics  # the band check's penalty rate [EUR h-1 per unit outside the band], as L charges it
+        self.c_soft = cfg.model.k_A_gh * np.array([e.c_T, e.c_C, e.c_RH])
+        self.band_eur_h = cfg.evaluate.band_eur_h
+
+    def penalty_rate(self, x: np.ndarray) -> float:
+        """Soft-band penalty rate [EUR h-1] of state x (T, C, RH): c_j A times the distance outside the band."""
+        out = np.maximum(self.soft_lo - x[:3], 0.0) + np.maximum(x[:3] - self.soft_hi, 0.0)
+        return float(self.c_soft @ out)
 
     def reset(self) -> None:
         self._fb_prev = False
@@ -91,16 +105,25 @@ class NetworkController:
             fb = self._handover(x, xref, uref, d)
             return NetworkStep(u=np.asarray(fb.u, float), wall_ms=wall_ms + fb.wall_ms, safety_ms=0.0, clipped=clipped,
                                fallback=False, success=fb.success, guarded=True, d2=d2)
-        if self.safety:
+        banded = False
+        if self.safety or self.band:
             t1 = time.perf_counter()
             x_next = np.asarray(self.F(x, u, d[0])).ravel()[:3]
+            finite = bool(np.all(np.isfinite(x_next)))
             inside_now = np.all((x[:3] >= self.lo) & (x[:3] <= self.hi))
-            leaves = bool(np.any((x_next < self.lo) | (x_next > self.hi)) or not np.all(np.isfinite(x_next)))
+            leaves = bool(np.any((x_next < self.lo) | (x_next > self.hi)) or not finite)
             safety_ms = (time.perf_counter() - t1) * 1e3
-            if leaves and inside_now and self.fallback is not None:
+            if self.safety and leaves and inside_now and self.fallback is not None:
                 fb = self._handover(x, xref, uref, d)
                 u, fallback = fb.u, True
                 wall_ms += fb.wall_ms  # the step then costs an NMPC solve, and is reported so
+            elif self.band and self.fallback is not None and (not finite or self.penalty_rate(x_next) > self.band_eur_h):
+                fb = self._handover(x, xref, uref, d)  # penalties act there: the NMPC weighs them, the network only imitates
+                u, banded = fb.u, True
+                wall_ms += fb.wall_ms
+                self._fb_prev = True
+                return NetworkStep(u=np.asarray(u, float), wall_ms=wall_ms, safety_ms=safety_ms, clipped=clipped,
+                                   fallback=False, success=fb.success, d2=d2, banded=True)
         self._fb_prev = fallback
         return NetworkStep(u=np.asarray(u, float), wall_ms=wall_ms, safety_ms=safety_ms, clipped=clipped,
-                           fallback=fallback, d2=d2)
+                           fallback=fallback, d2=d2, banded=banded)

@@ -553,7 +553,7 @@ def evaluate_table(res: StageResult) -> Table:
     t = Table(title=Text(f"Rules, NMPC and network {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
                          f"evaluate/{res.key[:12]}{' (cached)' if res.cached else ''}"), box=box.SIMPLE_HEAD, padding=(0, 1, 0, 0),
               caption=Text("S = V - L, L, V [EUR/day, mean ± 95 % CI]; soft, hard: minutes/day outside the bounds; "
-                           "step: time per control step [ms]; fb: fallbacks/day (network: safety/guard); net-NMPC: paired difference "
+                           "step: time per control step [ms]; fb: fallbacks/day (network: safety/guard[/band]); net-NMPC: paired difference "
                            "of S and the speed-up of the step; NMPC-rules, net-rules: paired S against the rules'; re: re-planning every replan.every_s; re-st: paired "
                            "re-planned - static (step column: re-planning solve time per day [s])"), caption_justify="left")
     for col in ("unc.", "ctrl", "S ± CI", "L", "V", "soft", "hard", "step", "fb"):
@@ -570,8 +570,9 @@ def evaluate_table(res: StageResult) -> Table:
             t.add_row(f"{float(level) * 100:g}%", label[name],
                       f"{s['S_eur']:.1f}±{s['S_eur_ci95']:.1f}", f"{s['L_eur']:.1f}", f"{s['V_eur']:.1f}",
                       f"{s['soft_violation_min']:.0f}", f"{s['hard_violation_min']:.1f}",
-                      f"{s['step_ms_mean']:.3g}", f"{s['fallbacks']:.1f}" + (f"/{s['guard_fallbacks']:.1f}"
-                                                                              if name.startswith("network") and "guard_fallbacks" in s else ""))
+                      f"{s['step_ms_mean']:.3g}", f"{s['fallbacks']:.1f}" + "".join(
+                          f"/{s[c]:.1f}" for c in ("guard_fallbacks", "band_fallbacks")
+                          if name.startswith("network") and c in s and (c == "guard_fallbacks" or s[c] > 0)))
         for name in ("nmpc", "network"):
             vs = entry.get("paired_vs_rules", {}).get(name)
             if vs is not None:

@@ -370,6 +370,7 @@ class Runtime:
             u, source = self.last_u, "hold"
         elif self.kind == "network":
             source = ("guard" if getattr(res, "guarded", False)  # w outside the trained region: the NMPC's u
+                      else "band" if getattr(res, "banded", False)  # predicted to leave the soft band: the NMPC's u
                       else "fallback" if getattr(res, "fallback", False) else "network")
         else:
             source = self.kind  # "nmpc" or "rules"

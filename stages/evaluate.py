@@ -66,7 +66,8 @@ REPLAN_REPORT = ("replans", "replans_skipped", "replan_failures", "replan_iterat
 GREENLIGHT_REPORT = ("gl_heat_kWh", "gl_co2_kg", "gl_cool_el_kWh", "gl_ch2o_g_m2", "gl_transpiration_kg_m2")
 REPORT = ("S_eur", "L_eur", "V_eur", *PART_NAMES, "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg", "soft_violation_min",
           "hard_violation_min", "rmse_T", "rmse_C", "rmse_RH", "step_ms_mean", "step_ms_sd", "step_ms_median",
-          "step_ms_p95", "step_ms_max", "fallbacks", "guard_fallbacks", "clipped_steps", "failures", "wall_s", *REPLAN_REPORT, *GREENLIGHT_REPORT)
+          "step_ms_p95", "step_ms_max", "fallbacks", "guard_fallbacks", "band_fallbacks", "clipped_steps", "failures", "wall_s",
+          *REPLAN_REPORT, *GREENLIGHT_REPORT)
 T975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23, 15: 2.13,
         20: 2.09, 30: 2.04}
 
@@ -294,6 +295,7 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
                 m.update({k.replace("wall_ms", "step_ms"): v for k, v in timing_stats(res.info["wall_ms"], "wall_ms").items()})
                 m["fallbacks"] = int(np.sum(res.info["fallback"]))
                 m["guard_fallbacks"] = int(np.sum(res.info.get("guarded", np.zeros(0))))  # network steps outside its region
+                m["band_fallbacks"] = int(np.sum(res.info.get("banded", np.zeros(0))))  # predicted to leave the soft band
                 m["clipped_steps"] = int(np.sum(res.info.get("clipped", np.zeros(0))))
                 m["failures"] = int(np.sum(~res.info["success"].astype(bool)))
                 if "safety_ms" in res.info:
@@ -328,13 +330,13 @@ def controllers(cfg: Config, store: Store, weights: PolicyWeights | None, safety
     if weights is not None:
         guard = weights.guard if cfg.evaluate.guard else None
         fallback = (TrackingNmpc(cfg, library=controller_library(cfg, store))  # its own warm start
-                    if safety or guard is not None else None)
+                    if safety or guard is not None or cfg.evaluate.band else None)
         ref = NumpyPolicy(weights)
         if policy_override is not None:
             policy = policy_override
         else:
             policy = ExtensionPolicy(Path(ext)) if ext is not None else NumpyPolicy(weights)
-        net = NetworkController(cfg, policy, ref, safety, fallback, guard)
+        net = NetworkController(cfg, policy, ref, safety, fallback, guard, cfg.evaluate.band)
     if cfg.evaluate.min_input > 0:  # the actuators' minimum part load, for both controllers alike
         nmpc = MinimumInput(nmpc, cfg.evaluate.min_input)
         net = None if net is None else MinimumInput(net, cfg.evaluate.min_input)
@@ -368,8 +370,8 @@ def imitation_gap(g: pd.DataFrame, nmpc: str, network: str, area_m2: float) -> d
     m, ci = mean_ci(short)
     return {"eur_day": m, "eur_day_ci95": ci, "pct_L": 100 * m / float(np.mean(L)),
             "pct_L_ci95": 100 * ci / float(np.mean(L)), "pct_L_worst_run": float(np.max(100 * short / L)),
-            "eur_m2_year": 365 * m / area_m2, "guard_fallbacks_day": float(b["guard_fallbacks"].mean())
-            if "guard_fallbacks" in b else 0.0}
+            "eur_m2_year": 365 * m / area_m2,
+            **{f"{c}_day": float(b[c].mean()) if c in b else 0.0 for c in ("guard_fallbacks", "band_fallbacks")}}
 
 
 def summarise(runs: pd.DataFrame, area_m2: float = 1000.0) -> dict[str, Any]:

@@ -97,6 +97,12 @@ def test_safety_layer_catches_a_nonsense_network(small_ctx, small_policy):
     net_g = guarded.metrics["0.01"]["network"]
     assert net_g["guard_fallbacks"] > 0 and net_g["fallbacks"] == 0
     assert net_g["hard_violation_min"] < net_off["hard_violation_min"]
+    # the band check hands the steps that would leave the soft band to the NMPC, counted apart
+    band = evaluate.run(ctx_with(guard=False, safety=False, band=True), [0.01], date="2001-07-20",
+                        policy_override=all_heat)
+    net_b = band.metrics["0.01"]["network"]
+    assert net_b["band_fallbacks"] > 0 and net_b["fallbacks"] == 0 and net_b["guard_fallbacks"] == 0
+    assert net_b["soft_violation_min"] < net_off["soft_violation_min"]
 
 
 def test_cli_json(runner, small_ctx, small_policy, small_toml):

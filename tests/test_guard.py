@@ -149,3 +149,31 @@ def test_guarded_steps_are_the_nmpc_and_counted(small_cfg, shared_store, weights
     assert trained.known(rows[5]) == (not step.guarded)
     if not step.guarded:
         assert np.allclose(step.u, ref(rows[5]))
+
+
+def test_band_steps_are_the_nmpc_and_counted(small_cfg, shared_store, weights, rows):
+    """With ``evaluate.band`` a network step whose one-step prediction leaves the soft band (full heating at
+    the band's upper edge of T, still inside the hard box) is the NMPC's u, counted as a band fallback apart
+    from safety and guard fallbacks; without it, the network's u is applied."""
+    from ghcli.network_controller import NetworkController
+    from ghcli.policy import NumpyPolicy
+    from ghcli.simulate import controller
+
+    def all_heat(w):
+        return np.array([0.0, 0.0, 1.0, 0.0])
+
+    b = small_cfg.bounds
+    x = rows[5, :4].copy()
+    x[0] = b.x_soft_max[0] - 0.05
+    xref, uref, d = np.tile(x, (6, 1)), np.tile(rows[5, 8:12], (5, 1)), np.tile(rows[5, 12:], (5, 1))
+    ref, nmpc = NumpyPolicy(weights), controller(small_cfg, shared_store)
+    plain = NetworkController(small_cfg, all_heat, ref, safety=True, fallback=controller(small_cfg, shared_store))
+    x_next = np.asarray(plain.F(x, np.array([0.0, 0.0, 1.0, 0.0]), d[0])).ravel()
+    assert b.x_soft_max[0] < x_next[0] < b.x_hard_max[0]  # the case: out of the soft band, inside the hard box
+    step = plain.step(x, xref, uref, d)
+    assert not step.banded and not step.fallback and np.allclose(step.u, [0, 0, 1, 0])
+    banded = NetworkController(small_cfg, all_heat, ref, safety=True, fallback=controller(small_cfg, shared_store),
+                               band=True)
+    step = banded.step(x, xref, uref, d)
+    want = nmpc.step(x, xref, uref, d)
+    assert step.banded and not step.fallback and not step.guarded and np.allclose(step.u, want.u, atol=1e-9)
