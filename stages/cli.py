@@ -124,6 +124,7 @@ PlotOpt = Annotated[str | None, typer.Option("--plot", help="Write a PNG figure 
 ModelOpt = Annotated[str | None, typer.Option("--model", help="A trained network: train key or unique prefix (6+ hex digits), from ghcli cache ls or ghcli train --json.")]
 ReplanOpt = Annotated[float | None, typer.Option("--replan-every", help="Re-plan the rest of the day from the measured state every this many seconds (a multiple of plan.dt, e.g. 3600); 0 = off " + _from_config("replan.every_s"))]
 GuardOpt = Annotated[bool | None, typer.Option("--guard/--no-guard", help="Hand a network step whose input lies outside its trained region to the NMPC " + _from_config("evaluate.guard"))]
+BandOpt = Annotated[bool | None, typer.Option("--band/--no-band", help="Hand a network step the model predicts would leave the soft band (penalty above evaluate.band_eur_h, EUR h-1) to the NMPC " + _from_config("evaluate.band"))]
 SafetyOpt = Annotated[bool | None, typer.Option("--safety/--no-safety", help="One-step model check of the network's u, falling back to the NMPC " + _from_config("evaluate.safety"))]
 
 err_console = Console(stderr=True)
@@ -139,7 +140,7 @@ OVERRIDES: dict[str, tuple[str, str]] = {
     "weather": ("weather.source", "--weather"), "forecast": ("weather.source", "--forecast"), "seed": ("seed", "--seed"),
     "months": ("dataset.months", "--months"), "start": ("dataset.start", "--start"), "x0": ("plan.x0", "--x0"),
     "days": ("evaluate.days", "--days"), "seeds": ("evaluate.seeds", "--seeds"),
-    "safety": ("evaluate.safety", "--safety"), "guard": ("evaluate.guard", "--guard"), "min_input": ("evaluate.min_input", "--min-input"),
+    "safety": ("evaluate.safety", "--safety"), "guard": ("evaluate.guard", "--guard"), "band": ("evaluate.band", "--band"), "min_input": ("evaluate.min_input", "--min-input"),
     "replan_every": ("replan.every_s", "--replan-every"), "offset_free": ("evaluate.offset_free", "--offset-free"),
     "plant_error_value": ("plant.error", "--plant-error"),  # one value of evaluate's --plant-error list
 }
@@ -481,7 +482,7 @@ def evaluate(
     days: Annotated[int | None, typer.Option("--days", help="Held-out days to evaluate " + _from_config("evaluate.days"))] = None,
     date: Annotated[str | None, typer.Option("--date", help="Evaluate this one day instead (YYYY-MM-DD).")] = None,
     seeds: Annotated[int | None, typer.Option("--seeds", help="Noise draws per day " + _from_config("evaluate.seeds"))] = None,
-    safety: SafetyOpt = None, guard: GuardOpt = None,
+    safety: SafetyOpt = None, guard: GuardOpt = None, band: BandOpt = None,
     min_input: Annotated[float | None, typer.Option("--min-input", help="Actuator minimum for both controllers, a fraction of full scale: commands below it are applied as 0; 0 = the raw commands " + _from_config("evaluate.min_input"))] = None,
     model: ModelOpt = None,
     plot: Annotated[str | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
@@ -593,7 +594,8 @@ def control(
     forecast: Annotated[str | None, typer.Option("--forecast", help="Weather forecast the plans use: a file in any format ghcli reads (read again at every planning time) or a bundled record " + _from_config("weather.source"))] = None,
     date: Annotated[str | None, typer.Option("--date", help="First day, YYYY-MM-DD (typical-year records use month and day) [default: today].")] = None,
     start_time: Annotated[str | None, typer.Option("--start-time", help="Time of the first request, HH:MM (local standard time); earlier requests are refused [default: 00:00].")] = None,
-    replan_every: ReplanOpt = None, safety: SafetyOpt = None, guard: GuardOpt = None, seed: SeedOpt = None,
+    replan_every: ReplanOpt = None, safety: SafetyOpt = None, guard: GuardOpt = None, band: BandOpt = None,
+    seed: SeedOpt = None,
     b_start: Annotated[float | None, typer.Option("--b-start", help="Crop fresh weight B [kg m-2] to start from when requests omit x.B [default: plan.x0's B].")] = None,
     http: Annotated[str | None, typer.Option("--http", help="Serve HTTP on HOST:PORT instead of stdio (127.0.0.1 unless --token-file).")] = None,
     token_file: Annotated[str | None, typer.Option("--token-file", help="File holding the bearer token every HTTP request must carry (required off 127.0.0.1).")] = None,

@@ -86,14 +86,15 @@ def test_safety_layer_catches_a_nonsense_network(small_ctx, small_policy):
         return dataclasses.replace(small_ctx, config=dataclasses.replace(
             small_ctx.config, evaluate=dataclasses.replace(small_ctx.config.evaluate, **ev)))
 
-    on = evaluate.run(ctx_with(guard=False), [0.01], date="2001-07-20", policy_override=all_heat)
-    off = evaluate.run(ctx_with(guard=False, safety=False), [0.01], date="2001-07-20", policy_override=all_heat)
+    on = evaluate.run(ctx_with(guard=False, band=False), [0.01], date="2001-07-20", policy_override=all_heat)
+    off = evaluate.run(ctx_with(guard=False, safety=False, band=False), [0.01], date="2001-07-20",
+                       policy_override=all_heat)
     net_on, net_off = on.metrics["0.01"]["network"], off.metrics["0.01"]["network"]
     assert net_on["fallbacks"] > 0 and net_off["fallbacks"] == 0
     assert net_off["hard_violation_min"] > 0 and net_on["hard_violation_min"] < net_off["hard_violation_min"]
     # the guard (on by default) hands the states the heating drives into, which training never saw, to the
     # NMPC before the safety layer has to
-    guarded = evaluate.run(ctx_with(safety=False), [0.01], date="2001-07-20", policy_override=all_heat)
+    guarded = evaluate.run(ctx_with(safety=False, band=False), [0.01], date="2001-07-20", policy_override=all_heat)
     net_g = guarded.metrics["0.01"]["network"]
     assert net_g["guard_fallbacks"] > 0 and net_g["fallbacks"] == 0
     assert net_g["hard_violation_min"] < net_off["hard_violation_min"]
