@@ -94,7 +94,7 @@ def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:
     if isinstance(value, (int, float)):
         nums = [value + 1, value - 1] if isinstance(value, int) else [value * 1.01, value * 0.99, value * 2, value / 2,
                                                                       value + 0.01]
-        return nums
+        return [n for n in nums if n != value]  # a float at 0 has only its additive variation
     if isinstance(value, tuple):
         return [[c, *value[1:]] for c in _candidates(field, value[0], other_weather)]
     raise AssertionError(f"no variation for {field}")
