@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ghcli.config import Config
+from ghcli.economics import soft_penalty
 from ghcli.guard import Guard
 from ghcli.model import build_rk4
 from ghcli.nmpc import TrackingNmpc
@@ -56,16 +57,13 @@ class NetworkController:
         self.F = build_rk4(cfg.model, cfg.nmpc.dt, 1)
         self.lo = np.array(cfg.bounds.x_hard_min[:3])
         self.hi = np.array(cfg.bounds.x_hard_max[:3])
-        self.soft_lo = np.array(cfg.bounds.x_soft_min[:3])
-        self.soft_hi = np.array(cfg.bounds.x_soft_max[:3])
-        e = cfg.economics  # the band check's penalty rate [EUR h-1 per unit outside the band], as L charges it
-        self.c_soft = cfg.model.k_A_gh * np.array([e.c_T, e.c_C, e.c_RH])
         self.band_eur_h = cfg.evaluate.band_eur_h
+        e, b, area = cfg.economics, cfg.bounds, cfg.model.k_A_gh
+        self._band = [(j, b.x_soft_min[j], b.x_soft_max[j], area * c) for j, c in enumerate((e.c_T, e.c_C, e.c_RH))]
 
     def penalty_rate(self, x: np.ndarray) -> float:
-        """Soft-band penalty rate [EUR h-1] of state x (T, C, RH): c_j A times the distance outside the band."""
-        out = np.maximum(self.soft_lo - x[:3], 0.0) + np.maximum(x[:3] - self.soft_hi, 0.0)
-        return float(self.c_soft @ out)
+        """Soft-band penalty rate [EUR h-1] of state x (T, C, RH), as L charges it (``economics.soft_penalty``)."""
+        return float(sum(soft_penalty(x[j], lo, hi, c, None) for j, lo, hi, c in self._band))
 
     def reset(self) -> None:
         self._fb_prev = False
@@ -105,7 +103,6 @@ class NetworkController:
             fb = self._handover(x, xref, uref, d)
             return NetworkStep(u=np.asarray(fb.u, float), wall_ms=wall_ms + fb.wall_ms, safety_ms=0.0, clipped=clipped,
                                fallback=False, success=fb.success, guarded=True, d2=d2)
-        banded = False
         if self.safety or self.band:
             t1 = time.perf_counter()
             x_next = np.asarray(self.F(x, u, d[0])).ravel()[:3]
@@ -118,12 +115,9 @@ class NetworkController:
                 u, fallback = fb.u, True
                 wall_ms += fb.wall_ms  # the step then costs an NMPC solve, and is reported so
             elif self.band and self.fallback is not None and (not finite or self.penalty_rate(x_next) > self.band_eur_h):
-                fb = self._handover(x, xref, uref, d)  # penalties act there: the NMPC weighs them, the network only imitates
-                u, banded = fb.u, True
-                wall_ms += fb.wall_ms
-                self._fb_prev = True
-                return NetworkStep(u=np.asarray(u, float), wall_ms=wall_ms, safety_ms=safety_ms, clipped=clipped,
-                                   fallback=False, success=fb.success, d2=d2, banded=True)
+                fb = self._handover(x, xref, uref, d)  # where penalties act (docs/model.md, The band check)
+                return NetworkStep(u=np.asarray(fb.u, float), wall_ms=wall_ms + fb.wall_ms, safety_ms=safety_ms,
+                                   clipped=clipped, fallback=False, success=fb.success, d2=d2, banded=True)
         self._fb_prev = fallback
         return NetworkStep(u=np.asarray(u, float), wall_ms=wall_ms, safety_ms=safety_ms, clipped=clipped,
-                           fallback=fallback, d2=d2, banded=banded)
+                           fallback=fallback, d2=d2)
