@@ -10,7 +10,7 @@ Request (one JSON object; units as everywhere in ghcli)::
 Answer::
 
     {"time": ..., "step": k, "u": {"u_V": ..., "u_C": ..., "u_Qh": ..., "u_Qc": ...},
-     "source": "network" | "nmpc" | "rules" | "fallback" | "guard" | "hold", "plan": "<plan key>",
+     "source": "network" | "nmpc" | "rules" | "fallback" | "guard" | "band" | "hold", "plan": "<plan key>",
      "estimated": [...], "warnings": [...], "error": "<one line>" (only for a refused request)}
 
 The schema is ``ghcli/data/control_protocol_v1.schema.json``; the first line a controller prints is
@@ -144,8 +144,9 @@ def parse_request(raw: str | bytes | dict[str, Any], co2_out_ppm: float,
 
 
 # who gave the command: the network, the NMPC, the rules, the NMPC for the network (safety layer: "fallback";
-# input outside the trained region: "guard"), or nobody (the last command held)
-SOURCES = ("network", "nmpc", "rules", "fallback", "guard", "hold")
+# input outside the trained region: "guard"; predicted to leave the soft band: "band"), or nobody (the last
+# command held)
+SOURCES = ("network", "nmpc", "rules", "fallback", "guard", "band", "hold")
 
 
 def answer(time: dt.datetime | str | None, step: int | None, u: np.ndarray, source: str, plan: str | None,

@@ -347,3 +347,24 @@ def test_background_replans_never_block_and_are_adopted(replan_toml, shared_stor
     finally:
         proc.stdin.close()
         assert proc.wait(timeout=120) == 0
+
+
+def test_band_check_answers_with_its_source(small_toml, shared_store, small_policy):
+    """With ``--band`` (guard off, so it cannot take the step first) a measurement 1.5 K below the soft band's
+    18 degC, which no 60 s step can bring back, is answered by the NMPC with ``"source": "band"``; an ordinary
+    one stays the network's."""
+    proc = subprocess.Popen([sys.executable, "-m", "stages.cli", "control", "--model", small_policy.key, "--band",
+                             "--no-guard", "--date", DATE, "--config", str(small_toml), "--cache-dir",
+                             str(shared_store.root), "--wait-for-plans"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+    assert json.loads(proc.stdout.readline())["controller"] == "network"
+    answers = []
+    for minute, T in ((0, 20.0), (1, 16.5)):
+        m = {"x": {**GOOD["x"], "T": T}, "d": GOOD["d"]}
+        proc.stdin.write(json.dumps({"time": f"{DATE}T00:{minute:02d}:00", **m}) + "\n")
+        proc.stdin.flush()
+        answers.append(json.loads(proc.stdout.readline()))
+    proc.stdin.close()
+    assert proc.wait(timeout=60) == 0
+    assert all("error" not in a for a in answers), answers
+    assert answers[0]["source"] == "network" and answers[1]["source"] == "band"
