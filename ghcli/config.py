@@ -9,6 +9,7 @@ cache key, so any change to any field is a cache miss.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import tomllib
@@ -302,9 +303,15 @@ class Config:
     replan: ReplanConfig = field(default_factory=ReplanConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
 
+    @functools.cached_property
+    def _canonical(self) -> str:
+        """``to_dict``'s JSON, made once per (frozen) configuration: every stage key reads it, a dataset's
+        key through one shard key per day."""
+        return json.dumps(dataclasses.asdict(self))
+
     def to_dict(self) -> dict[str, Any]:
-        """Plain nested dict (tuples as lists), the canonical form that enters keys."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        """Plain nested dict (tuples as lists), the canonical form that enters keys; a fresh copy."""
+        return json.loads(self._canonical)
 
     def section(self, name: str) -> dict[str, Any]:
         """One section as a plain dict."""
@@ -312,7 +319,11 @@ class Config:
 
     def key_dict(self) -> dict[str, Any]:
         """``to_dict`` without the fields that sit at their ``legacy`` value or do nothing (the disturbance
-        estimator's settings of an NMPC that estimates none): what cache keys hash."""
+        estimator's settings of an NMPC that estimates none): what cache keys hash; a fresh copy."""
+        return json.loads(self._key_canonical)
+
+    @functools.cached_property
+    def _key_canonical(self) -> str:
         data = self.to_dict()
         for f in fields(self):
             value = getattr(self, f.name)
@@ -323,7 +334,7 @@ class Config:
         if self.nmpc.disturbance == "none":  # they act on the offset-free NMPC alone (evaluate's key adds them)
             for name in ("disturbance_tau_s", "disturbance_target"):
                 data["nmpc"].pop(name, None)
-        return data
+        return json.dumps(data)
 
 
 def _choices() -> dict[tuple[str, str], tuple[str, ...]]:

@@ -9,6 +9,7 @@ artifact (``tests/test_keys.py`` checks this for every field).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from ghcli.config import Config
@@ -26,7 +27,7 @@ def declared(cfg: Config, reads: tuple[str, ...]) -> dict[str, Any]:
         if not name:
             out[section] = data[section]
         else:
-            if name not in cfg.section(section):
+            if name not in data[section] and not any(f.name == name for f in dataclasses.fields(getattr(cfg, section))):
                 raise KeyError(f"unknown configuration field {item!r}")
             if name in data[section]:  # absent: a field at its legacy value
                 out.setdefault(section, {})[name] = data[section][name]
