@@ -96,7 +96,11 @@ def main() -> None:
         print(f"| {name} | {r['plans']} | {r['nmpc_day']} | {r['rows']} | {r['fit']} ({r['torch_kernels']}) | {r['fit_synthetic']} | "
               f"{r['fit_s']:.1f} |",
               flush=True)
-    if args.out:
+    if args.out:  # the settings' results, and the machine they ran on (its CPU's vendor matters: docs/results.md)
+        from ghcli.bench import machine
+
+        flags = next((line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")), "")
+        results["machine"] = {**machine(), "avx512f": " avx512f" in flags, "avx2": " avx2" in flags}
         args.out.write_text(json.dumps(results, indent=1) + "\n")
 
 

@@ -10,7 +10,8 @@ unless the user set them:
 * ``NPY_DISABLE_CPU_FEATURES``: NumPy's dispatched kernels off, its x86-64-v2 baseline on;
 * ``ATEN_CPU_CAPABILITY=avx2`` on a CPU with AVX2 (``default`` without), and ``MKL_CBWR=COMPATIBLE``:
   PyTorch's AVX2 kernels on every AVX2 machine (an AVX-512 one would otherwise take its own), and
-  MKL's CPU-independent path (training is one thread already: ``stages.train``).  PyTorch's
+  MKL's compatible path (training is one thread already: ``stages.train``), which gives the same fit
+  on every CPU of one vendor but not across vendors (measured: docs/results.md).  PyTorch's
   ``default`` kernels would make a CPU without AVX2 agree too, at a third more training time
   (``benchmarks/kernel_dependence.py``), so they are used only where AVX2 is missing;
 * ``OPENBLAS_NUM_THREADS=1``, ``OMP_NUM_THREADS=1``: no threaded reductions in BLAS or OpenMP,
