@@ -34,10 +34,13 @@ class Block:
 
 
 class Layout:
-    """An ordered set of named blocks; ``Layout(("X", 4, 6), ("U", 4, 5))``. Blocks of zero size are dropped."""
+    """An ordered set of named blocks; ``Layout(("X", 4, 6), ("U", 4, 5))``. Blocks of zero size are dropped
+    (``in`` is False for them); values and symbols given for them are ignored, so a problem with an optional
+    block is packed and built by one call whether the block is there or not."""
 
     def __init__(self, *blocks: tuple[str, int, int]) -> None:
         out, offset = [], 0
+        self._empty = frozenset(name for name, rows, cols in blocks if rows * cols == 0)
         for name, rows, cols in blocks:
             if rows * cols == 0:
                 continue
@@ -72,9 +75,9 @@ class Layout:
     def pack(self, **values: Any) -> np.ndarray:
         """The vector with each block set to ``values[name]`` (a scalar, or anything that broadcasts to the
         block's (cols, rows) form); every block must be given."""
-        missing = set(self.names) - set(values)
-        if missing or set(values) - set(self.names):
-            raise ValueError(f"layout: blocks {sorted(missing)} missing, {sorted(set(values) - set(self.names))} unknown")
+        missing, unknown = set(self.names) - set(values), set(values) - set(self.names) - self._empty
+        if missing or unknown:
+            raise ValueError(f"layout: blocks {sorted(missing)} missing, {sorted(unknown)} unknown")
         v = np.empty(self.size)
         for b in self.blocks:
             v[b.slice] = np.broadcast_to(np.asarray(values[b.name], float), (b.cols, b.rows)).ravel()
@@ -88,6 +91,6 @@ class Layout:
             if s.shape != (b.rows, b.cols):
                 raise ValueError(f"layout: {b.name} is {s.shape}, expected {(b.rows, b.cols)}")
             parts.append(ca.vec(s))
-        if set(symbols) - set(self.names):
-            raise ValueError(f"layout: unknown blocks {sorted(set(symbols) - set(self.names))}")
+        if set(symbols) - set(self.names) - self._empty:
+            raise ValueError(f"layout: unknown blocks {sorted(set(symbols) - set(self.names) - self._empty)}")
         return ca.vertcat(*parts)

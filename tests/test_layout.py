@@ -29,6 +29,12 @@ def test_blocks_views_and_packing():
         lay.vertcat(X=ca.SX.sym("X", 3, 2), U=ca.SX.sym("U", 1, 2))
     sym = lay.vertcat(X=ca.SX.sym("X", 2, 3), U=ca.SX.sym("U", 1, 2))
     assert sym.shape == (8, 1)
+    # a block of zero size is not in the layout; what is given for it is ignored, an unknown name is refused
+    assert "empty" not in lay
+    assert lay.pack(X=0.0, U=1.0, empty=5.0).tolist() == [0.0] * 6 + [1.0, 1.0]
+    assert lay.vertcat(X=ca.SX.sym("X", 2, 3), U=ca.SX.sym("U", 1, 2), empty=ca.SX.sym("E", 4, 0)).shape == (8, 1)
+    with pytest.raises(ValueError, match="unknown"):
+        lay.pack(X=0.0, U=1.0, other=1.0)
 
 
 def test_the_planners_layouts_are_its_vectors_and_its_former_offsets():
