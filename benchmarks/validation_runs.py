@@ -10,8 +10,8 @@ hard-violation minutes and the tracking RMSE of T and RH:
 
 A controller is ``of:TARGET:TAU_S`` (the offset-free NMPC with ``nmpc.disturbance_target`` and
 ``nmpc.disturbance_tau_s``; ``of:input:TAU_S:LAMBDA`` also sets the target's damping) or ``net:KEY`` (the network of train artifact KEY as ``evaluate`` runs it:
-compiled, its safety layer and guard; ``net:KEY:band[:EUR_H]`` with the band check on at that
-``evaluate.band_eur_h``, ``net:KEY:noband`` with it off).  The plain NMPC (``nmpc``) is always run;
+compiled, its safety layer and guard; ``net:KEY:band[:EUR_H[:T/C/RH]]`` with the band check on at that
+``evaluate.band_eur_h`` and the weights ``evaluate.band_c_soft``, ``net:KEY:noband`` with it off).  The plain NMPC (``nmpc``) is always run;
 ``--reuse-nmpc FILE`` takes its runs from an earlier output of the same settings instead (the NMPC's
 closed loops reproduce across machines, docs/results.md).  With ``--replan-every S`` every
 controller re-plans the rest of the day every S seconds.
@@ -61,18 +61,19 @@ def _with_lambda(ctrl: object, spec: str) -> object:
 
 
 def net_name(spec: str) -> str:
-    """``net:KEY`` of ``net:KEY``, ``net:KEY:band`` or ``net:KEY:band:EUR_H``."""
+    """``net:KEY`` of ``net:KEY``, ``net:KEY:band``, ``net:KEY:band:EUR_H`` or ``net:KEY:band:EUR_H:T/C/RH``."""
     return ":".join(spec.split(":")[:2])
 
 
 def band_config(cfg: Config, spec: str) -> Config:
-    """``evaluate.band`` on for ``net:KEY:band`` (off for ``net:KEY:noband``), with ``band_eur_h`` from
-    ``net:KEY:band:EUR_H``; else ``cfg``."""
+    """``evaluate.band`` on for ``net:KEY:band`` (off for ``net:KEY:noband``), with ``band_eur_h`` and
+    ``band_c_soft`` from ``net:KEY:band:EUR_H:T/C/RH``; else ``cfg``."""
     parts = spec.split(":")
     if len(parts) < 3:
         return cfg
     ev = dataclasses.replace(cfg.evaluate, band=parts[2] == "band",
-                             band_eur_h=float(parts[3]) if len(parts) > 3 else cfg.evaluate.band_eur_h)
+                             band_eur_h=float(parts[3]) if len(parts) > 3 else cfg.evaluate.band_eur_h,
+                             band_c_soft=tuple(float(v) for v in parts[4].split('/')) if len(parts) > 4 else cfg.evaluate.band_c_soft)
     return dataclasses.replace(cfg, evaluate=ev)
 
 

@@ -177,6 +177,9 @@ class NmpcConfig:
     solver: str = par("sqp", "-", "sqp (sqpmethod+qrqp) or ipopt", choices=("sqp", "ipopt"))
     max_iter: int = par(50, "-", "solver iterations", lo=1, hi=100000)
     c_hard: float = par(1e4, "-", "exact-penalty weight on scaled hard-bound slack", **NONNEG)
+    c_soft: tuple[float, ...] = par((0.0, 0.0, 0.0), "-", "exact-penalty weights on scaled soft-band slack of T, C, RH "
+                                    "(0: the paper's NMPC, none built; docs/model.md, The band check)", **NONNEG,
+                                    legacy=(0.0, 0.0, 0.0))
     disturbance: str = par("none", "-", "none, or estimated: an additive disturbance on dT/dt, dC/dt, dRH/dt estimated from the "
                            "one-step prediction error (docs/model.md, Offset-free NMPC)", choices=("none", "estimated"),
                            legacy="none")
@@ -257,6 +260,10 @@ class EvalConfig:
     band_eur_h: float = par(0.0, "EUR h-1", "band check: hand over when the predicted next state's soft-band penalty "
                             "(the economics' c_T, c_C, c_RH over the compartment) exceeds this rate", "A", lo=0.0,
                             hi=1e6, legacy=0.0)
+    band_c_soft: tuple[float, ...] = par((100.0, 0.0, 15.0), "-", "band check: the fallback NMPC's nmpc.c_soft for T, C, RH "
+                                         "(validation days: T 100, RH at its economic ratio 0.15, C 0; docs/model.md, "
+                                         "The band check)", "A", **NONNEG, hi=1e8,
+                                         legacy=(0.0, 0.0, 0.0))
     offset_free: bool = par(False, "-", "also run the offset-free NMPC (nmpc.disturbance = estimated) beside the plain one",
                             legacy=False)
 
@@ -319,7 +326,8 @@ class Config:
 
     def key_dict(self) -> dict[str, Any]:
         """``to_dict`` without the fields that sit at their ``legacy`` value or do nothing (the disturbance
-        estimator's settings of an NMPC that estimates none): what cache keys hash; a fresh copy."""
+        estimator's settings of an NMPC that estimates none, the band check's without the check): what cache
+        keys hash; a fresh copy."""
         return json.loads(self._key_canonical)
 
     @functools.cached_property
@@ -334,6 +342,9 @@ class Config:
         if self.nmpc.disturbance == "none":  # they act on the offset-free NMPC alone (evaluate's key adds them)
             for name in ("disturbance_tau_s", "disturbance_target"):
                 data["nmpc"].pop(name, None)
+        if not self.evaluate.band:  # the band check's settings do nothing without it
+            for name in ("band_eur_h", "band_c_soft"):
+                data["evaluate"].pop(name, None)
         return json.dumps(data)
 
 
@@ -436,6 +447,8 @@ def _validate(cfg: Config) -> None:
         (ds.steps_per_day * nc.dt <= 86400, "dataset.steps_per_day * nmpc.dt must not exceed a day (86400 s)"),
         (len(ds.uncertainty_levels) >= 1, "dataset.uncertainty_levels must list at least one level"),
         (len(cfg.train.hidden) >= 1, "train.hidden must list at least one width"),
+        (len(nc.c_soft) == 3, f"nmpc.c_soft must list 3 weights (T, C, RH), got {len(nc.c_soft)}"),
+        (len(cfg.evaluate.band_c_soft) == 3, f"evaluate.band_c_soft must list 3 weights (T, C, RH), got {len(cfg.evaluate.band_c_soft)}"),
         (bool(cfg.weather.source.strip()), "weather.source must not be empty"),
         (all(a < c for a, c in zip(b.x_soft_min, b.x_soft_max, strict=True)), "bounds: x_soft_min must be below x_soft_max"),
         (all(a < c for a, c in zip(b.x_hard_min, b.x_hard_max, strict=True)), "bounds: x_hard_min must be below x_hard_max"),

@@ -1,8 +1,14 @@
 """Lower level: the tracking NMPC (paper Sec. III-B, eq. 10), built once per process.
 
 min  sum_{j<N} ||(x_j - xref_j)/s||^2_Q + ||u_j - uref_j||^2_R + ||(x_N - xref_N)/s||^2_P + c ||slack||_1
+     [+ sum_j c_soft . soft slack_j]
 s.t. x_0 = x,  x_{j+1} = F(x_j, u_j, d_j) (one RK4 step of 60 s, stable there, flag F7),
-     0 <= u <= 1,  x_j in X relaxed by slacks (exact penalty) for j >= 1.
+     0 <= u <= 1,  x_j in X relaxed by slacks (exact penalty) for j >= 1
+     [and, with nmpc.c_soft > 0, x_j in the soft band relaxed by slacks weighted c_soft per T, C, RH].
+
+The soft-band term is off in the paper's NMPC (c_soft = 0: no such variables are built); the band
+check's fallback NMPC switches it on (docs/model.md, The band check), so that a state handed over
+outside the band is driven back into it rather than only towards the plan.
 
 States are scaled by ``nmpc.x_scale`` (soft-band widths) before Q = q I applies, since with C
 in ppm the CO2 term would swamp the rest.  Solvers: casadi ``sqpmethod`` with ``qrqp``
@@ -167,6 +173,8 @@ class TrackingNmpc:
         Xs = ca.SX.sym("Xs", NX, N + 1)
         U = ca.SX.sym("U", NU, N)
         S = ca.SX.sym("S", 3, N)
+        n_soft = N if any(v > 0 for v in c.c_soft) else 0  # the soft band's slacks, only where they are weighted
+        Ss = ca.SX.sym("Ss", 3, n_soft)
         x0 = ca.SX.sym("x0", NX)
         Xref = ca.SX.sym("Xref", NX, N + 1)
         Uref = ca.SX.sym("Uref", NU, N)
@@ -177,20 +185,26 @@ class TrackingNmpc:
         X = Xs * ca.repmat(scm, 1, N + 1)
         E = Xs - Xref / ca.repmat(scm, 1, N + 1)
         J = c.q * ca.sumsqr(E) + c.r * ca.sumsqr(U - Uref) + c.c_hard * ca.sum1(ca.sum2(S))
+        if n_soft:
+            J = J + ca.sum2(ca.DM(c.c_soft).T @ Ss)
         band = ca.DM(np.array(b.x_soft_max) - np.array(b.x_soft_min))
         lo = ca.DM(b.x_hard_min[:3])
         hi = ca.DM(b.x_hard_max[:3])
+        slo, shi = ca.DM(b.x_soft_min[:3]), ca.DM(b.x_soft_max[:3])
         # the named layouts of the decision vector, the parameters and the constraints (ghcli.layout)
-        self.w_layout = Layout(("X", NX, N + 1), ("U", NU, N), ("S", 3, N))
+        self.w_layout = Layout(("X", NX, N + 1), ("U", NU, N), ("S", 3, N), ("Ss", 3, n_soft))
         self.p_layout = Layout(("x0", NX, 1), ("Xref", NX, N + 1), ("Uref", NU, N), ("D", ND, N),
                                ("dist", NX, 1 if self.offset_free else 0))
-        self.g_layout = Layout(("init", NX, 1), ("dyn", NX, N), ("hard", 6, N))  # hard: [above lo; below hi]
+        self.g_layout = Layout(("init", NX, 1), ("dyn", NX, N), ("hard", 6, N),  # hard: [above lo; below hi]
+                               ("soft", 6, n_soft))  # soft: the same for the soft band
         g = {"init": Xs[:, 0] - x0 / scm,
              "dyn": ca.horzcat(*[(F(X[:, j], U[:, j], D[:, j]) + c.dt * dist) / scm - Xs[:, j + 1] if self.offset_free
                                  else F(X[:, j], U[:, j], D[:, j]) / scm - Xs[:, j + 1] for j in range(N)]),
              "hard": ca.horzcat(*[ca.vertcat((X[:3, j + 1] - lo) / band + S[:, j], (hi - X[:3, j + 1]) / band + S[:, j])
-                                  for j in range(N)])}
-        w = self.w_layout.vertcat(X=Xs, U=U, S=S)
+                                  for j in range(N)]),
+             "soft": ca.horzcat(*[ca.vertcat((X[:3, j + 1] - slo) / band + Ss[:, j], (shi - X[:3, j + 1]) / band + Ss[:, j])
+                                  for j in range(n_soft)])}
+        w = self.w_layout.vertcat(X=Xs, U=U, S=S, Ss=Ss)  # without soft slacks their blocks are empty, ignored
         p = self.p_layout.vertcat(x0=x0, Xref=Xref, Uref=Uref, D=D, **({"dist": dist} if self.offset_free else {}))
         nlp = {"x": w, "p": p, "f": J, "g": self.g_layout.vertcat(**g)}
         self.nlp = nlp  # the symbolic problem (its vectors follow the layouts)
@@ -198,7 +212,7 @@ class TrackingNmpc:
             # Gauss-Newton Hessian of the tracking cost (constant, positive definite): the QPs stay
             # convex without regularisation and the SQP converges like a tracking problem should.
             nw = w.numel()
-            diag = self.w_layout.pack(X=2 * c.q, U=2 * c.r, S=1e-6)
+            diag = self.w_layout.pack(X=2 * c.q, U=2 * c.r, S=1e-6, Ss=1e-6)
             lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", nlp["g"].numel())
             wsym, psym = ca.SX.sym("x", nw), ca.SX.sym("p", p.numel())
             hess = ca.Function("nlp_hess_l", [wsym, psym, lam_f, lam_g],
@@ -224,9 +238,9 @@ class TrackingNmpc:
             self._interpreted = self.solver
         self.compiled = library is not None and c.solver == "sqp"
         self._lbg = np.zeros(self.g_layout.size)
-        self._ubg = self.g_layout.pack(init=0.0, dyn=0.0, hard=np.inf)
-        self._lbx = self.w_layout.pack(X=-np.inf, U=0.0, S=0.0)
-        self._ubx = self.w_layout.pack(X=np.inf, U=1.0, S=np.inf)
+        self._ubg = self.g_layout.pack(init=0.0, dyn=0.0, hard=np.inf, soft=np.inf)
+        self._lbx = self.w_layout.pack(X=-np.inf, U=0.0, S=0.0, Ss=0.0)
+        self._ubx = self.w_layout.pack(X=np.inf, U=1.0, S=np.inf, Ss=np.inf)
         self._sc = sc
         # one set of preallocated argument and result arrays, bound to the solver once: the dict call
         # (x0=..., p=...) and its result conversion cost about a quarter of a solve
@@ -271,11 +285,11 @@ class TrackingNmpc:
         """Initial guess: previous solution shifted one step, or x tiled and u_ref when cold."""
         lw = self.w_layout
         if self._w is None:
-            return lw.pack(X=x / self._sc, U=uref, S=0.0)
+            return lw.pack(X=x / self._sc, U=uref, S=0.0, Ss=0.0)
         xs, us = lw.view(self._w, "X"), lw.view(self._w, "U")
         xs = np.vstack([xs[1:], xs[-1:]])
         xs[0] = x / self._sc
-        return lw.pack(X=xs, U=np.vstack([us[1:], us[-1:]]), S=0.0)
+        return lw.pack(X=xs, U=np.vstack([us[1:], us[-1:]]), S=0.0, Ss=0.0)
 
     def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> NmpcStep:
         """Solve for state x (4,), references xref (N+1, 4), uref (N, 4), weather d (N, 4)."""

@@ -320,6 +320,14 @@ def offset_free_config(cfg: Config) -> Config:
     return dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, disturbance="estimated"))
 
 
+def band_fallback_config(cfg: Config) -> Config:
+    """The fallback NMPC's configuration: with the band check on, ``nmpc.c_soft = evaluate.band_c_soft`` (the
+    NMPC also weighs leaving the soft band); else ``cfg``."""
+    if not cfg.evaluate.band or cfg.evaluate.band_c_soft == cfg.nmpc.c_soft:
+        return cfg
+    return dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, c_soft=cfg.evaluate.band_c_soft))
+
+
 def controllers(cfg: Config, store: Store, weights: PolicyWeights | None, safety: bool, ext: str | None,
                 policy_override: Any = None) -> tuple[Any, Any]:
     """The evaluated controllers (NMPC, network with its safety layer and NMPC fallback), as ``evaluate``
@@ -329,7 +337,8 @@ def controllers(cfg: Config, store: Store, weights: PolicyWeights | None, safety
     net = None
     if weights is not None:
         guard = weights.guard if cfg.evaluate.guard else None
-        fallback = (TrackingNmpc(cfg, library=controller_library(cfg, store))  # its own warm start
+        fb_cfg = band_fallback_config(cfg)
+        fallback = (TrackingNmpc(fb_cfg, library=controller_library(fb_cfg, store))  # its own warm start
                     if safety or guard is not None or cfg.evaluate.band else None)
         ref = NumpyPolicy(weights)
         if policy_override is not None:

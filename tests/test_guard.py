@@ -177,3 +177,16 @@ def test_band_steps_are_the_nmpc_and_counted(small_cfg, shared_store, weights, r
     step = banded.step(x, xref, uref, d)
     want = nmpc.step(x, xref, uref, d)
     assert step.banded and not step.fallback and not step.guarded and np.allclose(step.u, want.u, atol=1e-9)
+
+
+def test_the_band_checks_fallback_nmpc_weighs_the_soft_band(small_cfg):
+    """With the band check on, the fallback NMPC is built with ``nmpc.c_soft = evaluate.band_c_soft``
+    (``stages.evaluate.band_fallback_config``); with it off, the NMPC's own configuration."""
+    from stages.evaluate import band_fallback_config
+
+    def with_eval(**ev):
+        return dataclasses.replace(small_cfg, evaluate=dataclasses.replace(small_cfg.evaluate, **ev))
+
+    assert band_fallback_config(with_eval(band=True, band_c_soft=(250.0, 25.0, 35.0))).nmpc.c_soft == (250.0, 25.0, 35.0)
+    assert band_fallback_config(with_eval(band=False, band_c_soft=(250.0, 25.0, 35.0))).nmpc == small_cfg.nmpc
+    assert band_fallback_config(with_eval(band=True, band_c_soft=(0.0, 0.0, 0.0))).nmpc.c_soft == (0.0, 0.0, 0.0)

@@ -81,7 +81,8 @@ CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activati
            "train.dagger_replan_share": 0.5, "train.dagger_plant_error": 0.1, "nmpc.disturbance_target": "none"}
 # fields that act only together with another setting: varied, and compared, with it in place
 ACTIVE_WITH = {"nmpc.disturbance_tau_s": {"nmpc": {"disturbance": "estimated"}},
-               "nmpc.disturbance_target": {"nmpc": {"disturbance": "estimated"}}}
+               "nmpc.disturbance_target": {"nmpc": {"disturbance": "estimated"}},
+               "evaluate.band_eur_h": {"evaluate": {"band": True}}, "evaluate.band_c_soft": {"evaluate": {"band": True}}}
 
 
 def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:
@@ -181,6 +182,17 @@ def test_the_estimators_settings_stay_out_of_keys_without_the_estimator():
     beside = apply_overrides(cfg, {"evaluate": {"offset_free": True}})  # evaluate --offset-free runs it beside the plain one
     beside_moved = apply_overrides(beside, {"nmpc": {"disturbance_tau_s": 120.0}})
     assert all_keys(beside_moved)["evaluate"] != all_keys(beside)["evaluate"]
+
+
+def test_the_band_checks_settings_stay_out_of_keys_without_the_check():
+    """``evaluate.band_eur_h`` and ``band_c_soft`` act only with ``evaluate.band``: out of the keys without it."""
+    cfg = Config()
+    moved = apply_overrides(cfg, {"evaluate": {"band_eur_h": 5.0, "band_c_soft": [1.0, 2.0, 3.0]}})
+    assert all_keys(moved) == all_keys(cfg)
+    on = apply_overrides(cfg, {"evaluate": {"band": True}})
+    on_moved = apply_overrides(on, {"evaluate": {"band_c_soft": [1.0, 2.0, 3.0]}})
+    assert all_keys(on_moved)["evaluate"] != all_keys(on)["evaluate"]
+    assert all_keys(on_moved)["train"] == all_keys(cfg)["train"]
 
 
 def test_the_coarser_planners_share_compiled_nlps():

@@ -127,3 +127,25 @@ def test_nmpc_stage_tracks_and_is_reproducible(runner, tmp_path):
     c = invoke_json(runner, ["nmpc", "--date", "2001-07-15", "--uncertainty", "0.2", "--seed", "3",
                              "--config", str(toml), "--cache-dir", str(tmp_path / "a")])
     assert c["key"] != a["key"]
+
+
+def test_soft_band_weight_drives_a_state_back_into_the_band(day):
+    """``nmpc.c_soft`` (the band check's fallback NMPC): handed a state 1.5 K above the soft band, a heavier
+    weight predicts less time above it over the horizon; at 0 (the paper's NMPC) no soft slacks are built."""
+    from ghcli.closed_loop import day_inputs
+
+    cfg, rec, sol = day
+    refs, d_fc, _ = day_inputs(cfg, rec, DATE, sol.x, sol.u, 0.0, 0, 700)
+    N, k, hi = cfg.nmpc.n_horizon, 600, cfg.bounds.x_soft_max[0]
+    x = refs.x_ref[k].copy()
+    x[0] = hi + 1.5
+    excess, sizes = [], []
+    for c_soft in ((0.0,) * 3, (100.0,) * 3, (1e3,) * 3):
+        n = TrackingNmpc(dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, c_soft=c_soft)))
+        step = n.step(x, refs.x_ref[k:k + N + 1], refs.u_ref[k:k + N], d_fc[k:k + N])
+        assert step.success
+        T = n.w_layout.view(n._w, "X")[1:, 0] * cfg.nmpc.x_scale[0]
+        excess.append(float(np.sum(np.maximum(T - hi, 0.0))))
+        sizes.append(("Ss" in n.w_layout, "soft" in n.g_layout))
+    assert sizes == [(False, False), (True, True), (True, True)]
+    assert excess[0] > excess[1] > excess[2], excess
