@@ -110,11 +110,14 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for name, r in rows.items():
         diff = r.get("max_state_difference_rel")
-        print(f"| {name} | {r['steps']} | {r['latency_ms_median']:.2f} | {r['latency_ms_p99']:.2f} | "
-              f"{r['latency_ms_max']:.2f} | {r.get('replans_adopted', '-')} | {'-' if diff is None else f'{diff:.1e}'} |")
+        print(
+            f"| {name} | {r['steps']} | {r['latency_ms_median']:.2f} | {r['latency_ms_p99']:.2f} | "
+            f"{r['latency_ms_max']:.2f} | {r.get('replans_adopted', '-')} | {'-' if diff is None else f'{diff:.1e}'} |"
+        )
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps({"machine": m, "date": a.date, "uncertainty": a.uncertainty, "runs": rows},
-                                      indent=1))
+    Path(a.out).write_text(
+        json.dumps({"machine": m, "date": a.date, "uncertainty": a.uncertainty, "runs": rows}, indent=1)
+    )
 
 
 if __name__ == "__main__":

@@ -14,8 +14,8 @@ import numpy as np
 
 from ghcli.bench import bench_nmpc
 from ghcli.config import Config
-from ghcli.ocp import DayPlanner
-from ghcli.weather import day_weather, load_weather
+from ghcli.solvers.planner import DayPlanner
+from ghcli.weather.records import day_weather, load_weather
 
 
 def main() -> None:

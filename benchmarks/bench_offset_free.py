@@ -19,10 +19,12 @@ import numpy as np
 
 from ghcli.bench import machine
 from ghcli.config import Config
-from ghcli.context import RunContext
-from ghcli.simulate import controller, record, simulate_day
-from ghcli.store import Store
-from stages import plan as plan_stage
+from ghcli.control.day import simulate_day
+from ghcli.solvers.factories import tracking_nmpc
+from ghcli.store.artifacts import Store
+from ghcli.store.context import RunContext
+from ghcli.weather.records import cached_record
+from stages import pipeline
 
 
 def main() -> None:
@@ -36,21 +38,26 @@ def main() -> None:
     cfg = dataclasses.replace(base, plant=dataclasses.replace(base.plant, error=args.plant_error))
     store = Store(args.cache_dir)
     ctx = RunContext(config=cfg, store=store, quiet=True)
-    rec = record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    rec = cached_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     date = dt.date.fromisoformat(args.date)
-    plan = plan_stage.get(ctx, rec, date)[0]
+    plan = pipeline.plan(ctx, rec, date)[0]
     out = {"machine": machine(), "date": args.date, "uncertainty": args.uncertainty,
            "plant_error": args.plant_error}
     of = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, disturbance="estimated"))
     no_target = dataclasses.replace(of, nmpc=dataclasses.replace(of.nmpc, disturbance_target="none"))
     for name, c in (("plain", cfg), ("offset_free", of), ("offset_free_no_target", no_target)):
-        nmpc = controller(c, store)
+        nmpc = tracking_nmpc(c, store)
         day = simulate_day(c, rec, date, plan.x, plan.u, nmpc, args.uncertainty, 0, 1440)
         ms = day.result.info["wall_ms"]
         est = day.result.info["estimator_us"]
-        out[name] = {"compiled": nmpc.compiled, "solve_ms_median": float(np.median(ms)),
-                     "solve_ms_p95": float(np.percentile(ms, 95)), "estimator_us_mean": float(np.mean(est)),
-                     "estimator_us_p95": float(np.percentile(est, 95)), "failures": int(np.sum(~day.result.info["success"]))}
+        out[name] = {
+            "compiled": nmpc.compiled,
+            "solve_ms_median": float(np.median(ms)),
+            "solve_ms_p95": float(np.percentile(ms, 95)),
+            "estimator_us_mean": float(np.mean(est)),
+            "estimator_us_p95": float(np.percentile(est, 95)),
+            "failures": int(np.sum(~day.result.info["success"])),
+        }
     print(json.dumps(out, indent=1))
 
 

@@ -13,8 +13,9 @@ from pathlib import Path
 
 from ghcli.bench import bench_policy
 from ghcli.config import Config
-from ghcli.export import compiler, to_c
-from ghcli.policy import PolicyNet, PolicyWeights
+from ghcli.learning.export import to_c
+from ghcli.learning.fit import PolicyNet, weights_of
+from ghcli.toolchain import c_compiler
 
 HARNESS = r"""
 #include <stdio.h>
@@ -44,8 +45,8 @@ def main() -> None:
     import numpy as np
     import torch
 
-    from ghcli.export import CFLAGS
-    from ghcli.guard import Guard
+    from ghcli.learning.export import CFLAGS
+    from ghcli.learning.guard import Guard
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, default=None)
@@ -53,7 +54,7 @@ def main() -> None:
     cfg = Config()
     out = {"python": bench_policy(cfg)}
     torch.manual_seed(0)
-    w = PolicyWeights.from_net(PolicyNet(tuple(cfg.train.hidden), cfg.train.activation))
+    w = weights_of(PolicyNet(tuple(cfg.train.hidden), cfg.train.activation))
     rng = np.random.default_rng(0)
     w.guard = Guard.fit(rng.normal(size=(5000, 16)), rng.normal(size=(2000, 16)), 0.999)
     d = Path(tempfile.mkdtemp())
@@ -62,12 +63,27 @@ def main() -> None:
     for flags in (["-O2"], list(CFLAGS), ["-O3", "-march=native", "-ffast-math"]):
         for guard in (False, True):
             extra = ["-DWITH_GUARD"] if guard else []
-            subprocess.run([compiler(), *flags, *extra, "-o", str(d / "bench"), str(d / "main.c"), str(d / "ghcli_policy.c"),
-                            "-lm"], check=True)
-            runs = [float(subprocess.run([str(d / "bench")], capture_output=True, text=True, check=True).stdout)
-                    for _ in range(5)]
-            out[f"c_loop {' '.join(flags)}{' +guard' if guard else ''}"] = {"us_per_call_median": float(np.median(runs)),
-                                                                          "runs": runs}
+            subprocess.run(
+                [
+                    c_compiler().path,
+                    *flags,
+                    *extra,
+                    "-o",
+                    str(d / "bench"),
+                    str(d / "main.c"),
+                    str(d / "ghcli_policy.c"),
+                    "-lm",
+                ],
+                check=True,
+            )
+            runs = [
+                float(subprocess.run([str(d / "bench")], capture_output=True, text=True, check=True).stdout)
+                for _ in range(5)
+            ]
+            out[f"c_loop {' '.join(flags)}{' +guard' if guard else ''}"] = {
+                "us_per_call_median": float(np.median(runs)),
+                "runs": runs,
+            }
     text = json.dumps(out, indent=1)
     print(text)
     if args.out:

@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from ghcli.config import Config
-from ghcli.model import greenhouse_fluxes
-from ghcli.weather import load_weather
+from ghcli.model.greenhouse import greenhouse_fluxes
+from ghcli.weather.records import load_weather
 
 sys.path.insert(0, str(Path(__file__).parent))
 from compare_greenlight import DAY_SETS, DM_CONTENT, ghcli_day
@@ -95,10 +95,19 @@ def main() -> None:
         for rec, d in days:
             ref = refs[(rec, d)]
             g = ghcli_day(cfg, records[rec], dt.date.fromisoformat(d))
-            rows.append({"record": rec, "day": d, "growth": g["growth_gDM_m2"], "heat": g["heat_kWh_m2"],
-                         "transpiration": g["transpiration_kg_m2"], "growth_on_gl_climate": crop_on_greenlight_climate(cfg, ref),
-                         "gl_growth": ref["growth_gDM_m2"], "gl_heat": ref["heat_kWh_m2"],
-                         "gl_transpiration": ref["transpiration_kg_m2"]})
+            rows.append(
+                {
+                    "record": rec,
+                    "day": d,
+                    "growth": g["growth_gDM_m2"],
+                    "heat": g["heat_kWh_m2"],
+                    "transpiration": g["transpiration_kg_m2"],
+                    "growth_on_gl_climate": crop_on_greenlight_climate(cfg, ref),
+                    "gl_growth": ref["growth_gDM_m2"],
+                    "gl_heat": ref["heat_kWh_m2"],
+                    "gl_transpiration": ref["transpiration_kg_m2"],
+                }
+            )
         bright = [r for r in rows if r["gl_growth"] > 5]
         gm = math.exp(np.mean([math.log(max(r["growth"], 1e-3) / r["gl_growth"]) for r in bright]))
         gm_c = math.exp(np.mean([math.log(max(r["growth_on_gl_climate"], 1e-3) / r["gl_growth"]) for r in bright]))
@@ -106,8 +115,12 @@ def main() -> None:
         bands = ratio_ranges(rows)
         out[name].update(bands)
         cells = " ".join(f"{r['growth'] / r['gl_growth']:5.2f}" for r in rows)
-        print(f"{name:54s} bright-day growth ratio {gm:.2f} (crop on GreenLight's climate {gm_c:.2f}); ranges: "
-              + ", ".join(f"{k} {lo:.2f}-{hi:.2f}" for k, (lo, hi) in bands.items()) + f" | {cells}", flush=True)
+        print(
+            f"{name:54s} bright-day growth ratio {gm:.2f} (crop on GreenLight's climate {gm_c:.2f}); ranges: "
+            + ", ".join(f"{k} {lo:.2f}-{hi:.2f}" for k, (lo, hi) in bands.items())
+            + f" | {cells}",
+            flush=True,
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"set": args.set, "variants": out}, indent=1))
 

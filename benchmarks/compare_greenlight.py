@@ -42,11 +42,11 @@ import numpy as np
 import pandas as pd
 
 from ghcli.config import Config
-from ghcli.model import greenhouse_fluxes
-from ghcli.plant import Plant
-from ghcli.rules import RuleSettings
-from ghcli.rules import rules as ghcli_rules
-from ghcli.weather import WeatherRecord, load_weather, sample
+from ghcli.control.rules import RuleSettings
+from ghcli.control.rules import rules as ghcli_rules
+from ghcli.model.greenhouse import greenhouse_fluxes
+from ghcli.plants.cvodes import CvodesPlant
+from ghcli.weather.records import WeatherRecord, load_weather, sample
 
 # Two sets of days, both covering the seasons of both records, with hot and dull days: the crop is
 # calibrated on CALIBRATION (the ten days first compared) and reported on REPORT (chosen before
@@ -77,7 +77,7 @@ def rules(x: np.ndarray, q_rad: float, heating: bool = True) -> np.ndarray:
 def ghcli_day(cfg: Config, rec: WeatherRecord, day: dt.date) -> dict[str, float]:
     """ghcli's model under the matched rules: spin-up day, compared day, and the free-cooling hour."""
     p, step = cfg.model, 60.0
-    plant = Plant(p, step)
+    plant = CvodesPlant(p, step)
     t0 = np.datetime64(dt.datetime.combine(day - dt.timedelta(days=1), dt.time()), "s")
     times = t0 + (np.arange(2 * 1440) * step).astype("timedelta64[s]")
     d = sample(rec, times)
@@ -137,8 +137,14 @@ def greenlight_mods(heating_off_at: float | None) -> list[dict]:
             "co2SpDay": str(CO2_SET)}
     out = [{k: {"definition": v} for k, v in mods.items()}, {k: {"init": str(v)} for k, v in CROP_INIT.items()}]
     if heating_off_at is not None:
-        out.append({"uBoil": {"definition": f"(time_state < {heating_off_at}) * proportionalControl(tAir, heatSetPoint, tHeatBand, 0, 1)"},
-                    "uRoof": {"definition": f"(time_state < {heating_off_at}) * min(ventCold, max(ventHeat, ventRh))"}})
+        out.append(
+            {
+                "uBoil": {
+                    "definition": f"(time_state < {heating_off_at}) * proportionalControl(tAir, heatSetPoint, tHeatBand, 0, 1)"  # noqa: E501
+                },
+                "uRoof": {"definition": f"(time_state < {heating_off_at}) * min(ventCold, max(ventHeat, ventRh))"},
+            }
+        )
     return out
 
 
@@ -151,19 +157,22 @@ def read_greenlight(path: Path) -> pd.DataFrame:
 
 def run_greenlight(python: str, weather: Path, mods: list[dict], out: Path) -> pd.DataFrame:
     spec = out.with_suffix(".json")
-    spec.write_text(json.dumps({"weather": str(weather), "t_end": 2 * 86400, "mods": mods, "out": str(out),
-                                "output_step": 300}))
+    spec.write_text(
+        json.dumps({"weather": str(weather), "t_end": 2 * 86400, "mods": mods, "out": str(out), "output_step": 300})
+    )
     subprocess.run([python, str(DRIVER), str(spec)], check=True, capture_output=True, text=True)
     return read_greenlight(out)
 
 
-def greenlight_day(python: str, rec: WeatherRecord, day: dt.date, work: Path, gl_file: Path | None,
-                   cache: dict) -> dict:
+def greenlight_day(
+    python: str, rec: WeatherRecord, day: dt.date, work: Path, gl_file: Path | None, cache: dict
+) -> dict:
     """GreenLight's figures for one day, from ``cache`` when its inputs (weather file, modifications) are unchanged."""
     weather = work / f"w_{rec.name}_{day}.csv"
     greenlight_weather(rec, day, weather, gl_file)
-    key = hashlib.sha256(weather.read_bytes() + json.dumps([greenlight_mods(None), greenlight_mods(1.0)]).encode()
-                         ).hexdigest()[:16]
+    key = hashlib.sha256(
+        weather.read_bytes() + json.dumps([greenlight_mods(None), greenlight_mods(1.0)]).encode()
+    ).hexdigest()[:16]
     if key not in cache:
         cache[key] = {"record": rec.name, "day": str(day), **_greenlight_run_day(python, rec, day, work, weather)}
     return cache[key]
@@ -176,8 +185,9 @@ def _greenlight_run_day(python: str, rec: WeatherRecord, day: dt.date, work: Pat
         h, f = f_heat.result(), f_free.result()
     s = h[(h["Time"] >= 86400) & (h["Time"] < 2 * 86400)]
     crop = {k: float((s[k] * 300).sum() / 1000) for k in ("mcAirBuf", "mcBufAir", "mcOrgAir")}  # [g CH2O m-2 d-1]
-    crop["buffer_change"] = float((h.loc[h["Time"] == 2 * 86400 - 300, "cBuf"].iloc[0]
-                                   - h.loc[h["Time"] == 86400, "cBuf"].iloc[0]) / 1000)
+    crop["buffer_change"] = float(
+        (h.loc[h["Time"] == 2 * 86400 - 300, "cBuf"].iloc[0] - h.loc[h["Time"] == 86400, "cBuf"].iloc[0]) / 1000
+    )
     series = {k: [round(float(v), 4) for v in s[k]] for k in SERIES}
     heat = float(((s["hBoilPipe"] + s["hBoilGroPipe"]) * 300).sum() / 3.6e6)
     trans = float((s["mvCanAir"] * 300).sum())
@@ -185,9 +195,16 @@ def _greenlight_run_day(python: str, rec: WeatherRecord, day: dt.date, work: Pat
     t_mid = float(f.loc[f["Time"] == 86400, "tAir"].iloc[0])
     t_1h = float(f.loc[f["Time"] == 86400 + 3600, "tAir"].iloc[0])
     t_out = float(f.loc[f["Time"] == 86400, "tOut"].iloc[0])
-    return {"heat_kWh_m2": heat, "transpiration_kg_m2": trans, "growth_gDM_m2": growth,
-            "free_cooling_K_h": t_mid - t_1h, "T_minus_Tout_K": t_mid - t_out, "T_max": float(s["tAir"].max()),
-            "crop": crop, "series": series}
+    return {
+        "heat_kWh_m2": heat,
+        "transpiration_kg_m2": trans,
+        "growth_gDM_m2": growth,
+        "free_cooling_K_h": t_mid - t_1h,
+        "T_minus_Tout_K": t_mid - t_out,
+        "T_max": float(s["tAir"].max()),
+        "crop": crop,
+        "series": series,
+    }
 
 
 def greenlight_resources(python: str) -> Path:
@@ -195,9 +212,13 @@ def greenlight_resources(python: str) -> Path:
     return Path(subprocess.run([python, "-c", code], check=True, capture_output=True, text=True).stdout.strip())
 
 
-METRICS = [("heat_kWh_m2", "heating [kWh m-2 d-1]"), ("transpiration_kg_m2", "transpiration [kg m-2 d-1]"),
-           ("growth_gDM_m2", "growth [g DM m-2 d-1]"), ("free_cooling_K_h", "free cooling [K h-1]"),
-           ("T_max", "max air T [degC]")]
+METRICS = [
+    ("heat_kWh_m2", "heating [kWh m-2 d-1]"),
+    ("transpiration_kg_m2", "transpiration [kg m-2 d-1]"),
+    ("growth_gDM_m2", "growth [g DM m-2 d-1]"),
+    ("free_cooling_K_h", "free cooling [K h-1]"),
+    ("T_max", "max air T [degC]"),
+]
 
 
 # the calibration bands (issue: growth within 1.5x where GreenLight grows more than 5 g DM m-2 d-1,
@@ -231,8 +252,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--greenlight-python", default=sys.executable, help="interpreter with greenlight 2.0.5 installed")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/greenlight.json"))
-    ap.add_argument("--reference", type=Path, default=Path("benchmarks/results/greenlight_reference.json"),
-                    help="cache of GreenLight's figures, keyed by a hash of its inputs (reused when they match)")
+    ap.add_argument(
+        "--reference",
+        type=Path,
+        default=Path("benchmarks/results/greenlight_reference.json"),
+        help="cache of GreenLight's figures, keyed by a hash of its inputs (reused when they match)",
+    )
     ap.add_argument("--sets", default="calibration,report", help=f"day sets, of {sorted(DAY_SETS)}")
     ap.add_argument("--records", default="bleiswijk,greensboro")
     args = ap.parse_args()
@@ -248,14 +273,17 @@ def main() -> None:
                 for text in DAY_SETS[set_name][name]:
                     day = dt.date.fromisoformat(text)
                     g = ghcli_day(cfg, rec, day)
-                    gl = greenlight_day(args.greenlight_python, rec, day, Path(tmp),
-                                        gl_blw if name == "bleiswijk" else None, cache)
+                    gl = greenlight_day(
+                        args.greenlight_python, rec, day, Path(tmp), gl_blw if name == "bleiswijk" else None, cache
+                    )
                     args.reference.parent.mkdir(parents=True, exist_ok=True)
                     args.reference.write_text(json.dumps(cache, indent=0))
                     gl = {k: v for k, v in gl.items() if k not in ("record", "day", "series")}
                     rows.append({"set": set_name, "record": name, "day": text, "ghcli": g, "greenlight": gl})
-                    print(f"{set_name} {name} {text}: " + ", ".join(f"{k} {g[k]:.2f}/{gl[k]:.2f}" for k, _ in METRICS),
-                          flush=True)
+                    print(
+                        f"{set_name} {name} {text}: " + ", ".join(f"{k} {g[k]:.2f}/{gl[k]:.2f}" for k, _ in METRICS),
+                        flush=True,
+                    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"rows": rows, "ghcli_config": cfg.section("model")}, indent=1, default=str))
     for set_name in args.sets.split(","):

@@ -24,8 +24,8 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from ghcli.greenlight import build_model, export
-from ghcli.weather import load_weather
+from ghcli.plants.greenlight import build_model, export
+from ghcli.weather.records import load_weather
 
 sys.path.insert(0, str(Path(__file__).parent))
 from compare_greenlight import DAY_SETS, greenlight_mods, greenlight_resources, greenlight_weather, read_greenlight

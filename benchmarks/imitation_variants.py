@@ -32,20 +32,20 @@ import pandas as pd
 import torch
 from joblib import Parallel, delayed
 
-from ghcli.closed_loop import W_NAMES
 from ghcli.config import Config
-from ghcli.context import RunContext
-from ghcli.economics import score
-from ghcli.model import INPUT_NAMES
-from ghcli.network_controller import NetworkController
-from ghcli.nmpc import TrackingNmpc
-from ghcli.policy import NumpyPolicy, PolicyNet, PolicyWeights
-from ghcli.simulate import controller, controller_library, simulate_day
-from ghcli.simulate import record as sim_record
-from ghcli.store import Store
-from stages import generate, train
-from stages import plan as plan_stage
-from stages import weather as weather_stage
+from ghcli.control.day import simulate_day
+from ghcli.control.network import NetworkController
+from ghcli.learning.fit import PolicyNet, split_days, weights_of
+from ghcli.learning.policy import NumpyPolicy, PolicyWeights
+from ghcli.model.economics import score
+from ghcli.model.signals import INPUT_NAMES, W_NAMES
+from ghcli.solvers.factories import nmpc_library, tracking_nmpc
+from ghcli.solvers.nmpc import TrackingNmpc
+from ghcli.store.artifacts import Store
+from ghcli.store.context import RunContext
+from ghcli.weather.records import cached_record as sim_record
+from ghcli.weather.records import with_absolute_source
+from stages import generate, pipeline, train
 
 UREF = slice(2 * 4, 3 * 4)  # u_ref in w = [x, x_ref, u_ref, d]
 
@@ -84,9 +84,9 @@ def parse(spec: str) -> Variant:
 
 
 def _over_loss(pred: torch.Tensor, y: torch.Tensor, power: float, over: float) -> torch.Tensor:
-    """train.applied_loss with errors above the label weighted by ``over``."""
+    """fit.applied_loss with errors above the label weighted by ``over``."""
     err = pred - y
-    free = ((y <= train.BOUND_TOL) & (err < 0)) | ((y >= 1 - train.BOUND_TOL) & (err > 0))
+    free = ((y <= fit.BOUND_TOL) & (err < 0)) | ((y >= 1 - fit.BOUND_TOL) & (err > 0))
     kept = torch.where(free, torch.zeros_like(err), err).abs().pow(power)
     return torch.where(err > 0, over * kept, kept).mean()
 
@@ -103,7 +103,7 @@ class Residual(torch.nn.Module):
 
 
 def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, tc, v: Variant) -> torch.nn.Module:
-    """The product's one-cycle fit (``train.fit``, schedule "onecycle") with the variant's change."""
+    """The product's one-cycle fit (``ghcli.learning.fit.fit``, schedule "onecycle") with the variant's change."""
     torch.manual_seed(v.seed)
     torch.use_deterministic_algorithms(True)
     net = PolicyNet(tuple(tc.hidden), tc.activation)
@@ -125,9 +125,9 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
         for i in range(0, len(X), tc.batch_size):
             idx = perm[i:i + tc.batch_size]
             opt.zero_grad()
-            # train.applied_loss per output, then weighted: weights of 1 give the product's loss exactly
+            # fit.applied_loss per output, then weighted: weights of 1 give the product's loss exactly
             pred = model(X[idx])
-            per = torch.stack([train.applied_loss(pred[:, j], Y[idx, j], power) for j in range(4)]) if v.over == 1.0 \
+            per = torch.stack([fit.applied_loss(pred[:, j], Y[idx, j], power) for j in range(4)]) if v.over == 1.0 \
                 else torch.stack([_over_loss(pred[:, j], Y[idx, j], power, v.over) for j in range(4)])
             (per * wt).mean().backward()
             opt.step()
@@ -135,7 +135,7 @@ def fit(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray, 
         model.eval()
         with torch.no_grad():
             pv = model(Xv)
-            e = train.applied_error(pv, Yv, power)
+            e = fit.applied_error(pv, Yv, power)
             if v.over != 1.0:  # the same asymmetry in the criterion that picks the epoch
                 e = torch.where(pv.clamp(0, 1) > Yv, v.over * e, e)
             val = float(e.mean())
@@ -160,16 +160,16 @@ class ResidualPolicy:
 
 
 def _day(root: str, date: dt.date, level: float, nets: dict[str, tuple[PolicyWeights, bool]]) -> list[dict]:
-    cfg = generate.worker_config(Config())
+    cfg = with_absolute_source(Config())
     store = Store(root)
     ctx = RunContext(config=cfg, store=store, quiet=True)
-    plan = plan_stage.get(ctx, weather_stage.record(ctx), date)[0]
+    plan = pipeline.plan(ctx, pipeline.record(ctx), date)[0]
     rec = sim_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
-    ctrls = {"nmpc": controller(cfg, store)}
+    ctrls = {"nmpc": tracking_nmpc(cfg, store)}
     for name, (weights, residual) in nets.items():
         pol = ResidualPolicy(weights, residual)
         ctrls[name] = NetworkController(cfg, pol, pol, cfg.evaluate.safety,
-                                        TrackingNmpc(cfg, library=controller_library(cfg, store)))
+                                        TrackingNmpc(cfg, library=nmpc_library(cfg, store)))
     rows = []
     for name, ctrl in ctrls.items():
         run = simulate_day(cfg, rec, date, plan.x, plan.u, ctrl, level, 0, cfg.dataset.steps_per_day)
@@ -194,10 +194,17 @@ def main() -> None:
     art = store.get(train.STAGE, store.resolve(train.STAGE, args.model, "--model"))
     rows = generate.load_rows(store, art.meta["payload"]["dataset"])
     rows = rows[rows["success"].astype(bool)]
-    split = dict(zip(("train", "val", "test"), train.split_days(rows["day"].to_numpy(), cfg.seed, cfg.train.val_fraction),
-                     strict=True))
-    xy = {n: (rows[rows.day.isin(s)][list(W_NAMES)].to_numpy(), rows[rows.day.isin(s)][list(INPUT_NAMES)].to_numpy())
-          for n, s in split.items()}
+    split = dict(
+        zip(
+            ("train", "val", "test"),
+            split_days(rows["day"].to_numpy(), cfg.seed, cfg.train.val_fraction),
+            strict=True,
+        )
+    )
+    xy = {
+        n: (rows[rows.day.isin(s)][list(W_NAMES)].to_numpy(), rows[rows.day.isin(s)][list(INPUT_NAMES)].to_numpy())
+        for n, s in split.items()
+    }
     Xt, Yt = (torch.from_numpy(a.astype(np.float32)) for a in xy["test"])
     nets, facts = {}, {}
     for v in variants:
@@ -206,7 +213,7 @@ def main() -> None:
         with torch.no_grad():
             mse = float(((model(Xt).clamp(0, 1) - Yt) ** 2).mean())
         inner = model.net if v.residual else model
-        nets[v.name] = (PolicyWeights.from_net(inner), v.residual)
+        nets[v.name] = (weights_of(inner), v.residual)
         facts[v.name] = {"fit_s": time.perf_counter() - t0, "test_mse": mse}
         print(f"{v.name}: fit {facts[v.name]['fit_s']:.0f} s, test MSE {mse:.3e}", flush=True)
     days = [dt.date.fromisoformat(d) for d in sorted(split["val"])]
@@ -216,12 +223,16 @@ def main() -> None:
     s = df.pivot_table(index="date", columns="controller", values="S_eur")
     soft = df.groupby("controller")["soft_violation_min"].sum()
     ref = float(s["nmpc"].mean())
-    print(f"{len(days)} validation days at {args.level:g}: NMPC S {ref:.2f} EUR/day, soft-band minutes {soft['nmpc']:.0f}")
+    print(
+        f"{len(days)} validation days at {args.level:g}: NMPC S {ref:.2f} EUR/day, soft-band minutes {soft['nmpc']:.0f}"
+    )
     for v in variants:
         gap = s[v.name] - s["nmpc"]
-        print(f"{v.name:>16}: gap {gap.mean():+.2f} ± {gap.std(ddof=1) / np.sqrt(len(gap)):.2f} EUR/day "
-              f"({100 * gap.mean() / abs(ref):+.1f} % of |S|), test MSE {facts[v.name]['test_mse']:.3e}, "
-              f"soft-band minutes {soft[v.name]:.0f}")
+        print(
+            f"{v.name:>16}: gap {gap.mean():+.2f} ± {gap.std(ddof=1) / np.sqrt(len(gap)):.2f} EUR/day "
+            f"({100 * gap.mean() / abs(ref):+.1f} % of |S|), test MSE {facts[v.name]['test_mse']:.3e}, "
+            f"soft-band minutes {soft[v.name]:.0f}"
+        )
 
 
 if __name__ == "__main__":

@@ -22,32 +22,33 @@ import numpy as np
 import pandas as pd
 from joblib import Parallel, delayed
 
-from ghcli.closed_loop import MinimumInput
 from ghcli.config import Config
-from ghcli.context import RunContext
-from ghcli.economics import score
-from ghcli.network_controller import NetworkController
-from ghcli.nmpc import TrackingNmpc
-from ghcli.policy import NumpyPolicy
-from ghcli.simulate import controller, controller_library, simulate_day
-from ghcli.simulate import record as sim_record
-from ghcli.store import Store
-from stages import generate, train
-from stages import plan as plan_stage
-from stages import weather as weather_stage
+from ghcli.control.assembly import MinimumInput
+from ghcli.control.day import simulate_day
+from ghcli.control.network import NetworkController
+from ghcli.learning.fit import split_days
+from ghcli.learning.policy import NumpyPolicy
+from ghcli.model.economics import score
+from ghcli.solvers.factories import nmpc_library, tracking_nmpc
+from ghcli.solvers.nmpc import TrackingNmpc
+from ghcli.store.artifacts import Store
+from ghcli.store.context import RunContext
+from ghcli.weather.records import cached_record as sim_record
+from ghcli.weather.records import with_absolute_source
+from stages import generate, pipeline, train
 
 
 def _day(root: str, model: str, date: dt.date, level: float, sweep: list[float], network_only: bool) -> list[dict]:
-    cfg = generate.worker_config(Config())
+    cfg = with_absolute_source(Config())
     store = Store(root)
     ctx = RunContext(config=cfg, store=store, quiet=True)
-    plan = plan_stage.get(ctx, weather_stage.record(ctx), date)[0]
+    plan = pipeline.plan(ctx, pipeline.record(ctx), date)[0]
     rec = sim_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     weights = train.load_weights(store.get(train.STAGE, model))
     policy = NumpyPolicy(weights)
-    ctrls = {"nmpc": controller(cfg, store),  # built once per day; the loop resets them for every run
+    ctrls = {"nmpc": tracking_nmpc(cfg, store),  # built once per day; the loop resets them for every run
              "network": NetworkController(cfg, policy, policy, cfg.evaluate.safety,
-                                          TrackingNmpc(cfg, library=controller_library(cfg, store)))}
+                                          TrackingNmpc(cfg, library=nmpc_library(cfg, store)))}
     rows, raw = [], None
     for u_min in sweep:
         for name, ctrl in ctrls.items():
@@ -78,18 +79,23 @@ def main() -> None:
     store = Store(args.cache_dir)
     art = store.get(train.STAGE, store.resolve(train.STAGE, args.model, "--model"))
     rows = generate.load_rows(store, art.meta["payload"]["dataset"])
-    _, val, _ = train.split_days(rows["day"].to_numpy(), Config().seed, Config().train.val_fraction)
+    _, val, _ = split_days(rows["day"].to_numpy(), Config().seed, Config().train.val_fraction)
     days = [dt.date.fromisoformat(d) for d in sorted(val)]
     levels = [float(v) for v in args.levels.split(",")]
     sweep = [float(v) for v in args.sweep.split(",")]
     root = str(store.root.resolve())
-    parts = Parallel(n_jobs=args.jobs)(delayed(_day)(root, art.key, d, lv, sweep, args.network_only) for d in days for lv in levels)
+    parts = Parallel(n_jobs=args.jobs)(
+        delayed(_day)(root, art.key, d, lv, sweep, args.network_only) for d in days for lv in levels
+    )
     df = pd.DataFrame([r for p in parts for r in p])
     s = df.pivot_table(index=["level", "u_min", "date"], columns="controller", values="S_eur")
     s["diff"] = s["network"] - s["nmpc"]
     g = s.groupby(level=["level", "u_min"])
-    out = g.mean().rename(columns=lambda c: f"{c}_mean").join(
-        g["diff"].agg(lambda v: 1.96 * np.std(v, ddof=1) / np.sqrt(len(v))).rename("diff_ci95"))
+    out = (
+        g.mean()
+        .rename(columns=lambda c: f"{c}_mean")
+        .join(g["diff"].agg(lambda v: 1.96 * np.std(v, ddof=1) / np.sqrt(len(v))).rename("diff_ci95"))
+    )
     print(f"{len(days)} validation days: {', '.join(d.isoformat() for d in days)}")
     print(out.round(3).to_string())
     soft = df.pivot_table(index=["level", "u_min"], columns="controller", values="soft_violation_min")

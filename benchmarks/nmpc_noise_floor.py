@@ -18,13 +18,15 @@ import math
 import numpy as np
 
 from ghcli.config import Config
-from ghcli.context import RunContext
-from ghcli.economics import score
-from ghcli.nmpc import TrackingNmpc
-from ghcli.simulate import controller, record, simulate_day
-from ghcli.store import Store
-from stages import evaluate
-from stages import plan as plan_stage
+from ghcli.control.day import simulate_day
+from ghcli.evaluation.summary import t975
+from ghcli.model.economics import score
+from ghcli.solvers.factories import tracking_nmpc
+from ghcli.solvers.nmpc import TrackingNmpc
+from ghcli.store.artifacts import Store
+from ghcli.store.context import RunContext
+from ghcli.weather.records import cached_record
+from stages import evaluate, pipeline
 
 
 def main() -> None:
@@ -38,12 +40,12 @@ def main() -> None:
     ctx = RunContext(config=cfg, store=store, quiet=True)
     art = store.get(evaluate.STAGE, store.resolve(evaluate.STAGE, args.evaluate, "--evaluate"))
     dates = [dt.date.fromisoformat(d) for d in art.meta["payload"]["dates"]]
-    rec = record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
-    sqp = controller(cfg, store)
+    rec = cached_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    sqp = tracking_nmpc(cfg, store)
     ipopt = TrackingNmpc(dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, solver="ipopt")))
     rows = []
     for date in dates:
-        plan, _ = plan_stage.get(ctx, rec, date)
+        plan, _ = pipeline.plan(ctx, rec, date)
         s = {}
         for name, ctrl in (("sqp", sqp), ("ipopt", ipopt)):
             day = simulate_day(cfg, rec, date, plan.x, plan.u, ctrl, args.uncertainty, 0, cfg.dataset.steps_per_day)
@@ -52,7 +54,7 @@ def main() -> None:
         print(json.dumps(rows[-1]), flush=True)
     diff = np.array([r["diff"] for r in rows])
     s_sqp = np.mean([r["S_sqp"] for r in rows])
-    ci = float(evaluate.t975(len(diff) - 1) * diff.std(ddof=1) / math.sqrt(len(diff)))
+    ci = float(t975(len(diff) - 1) * diff.std(ddof=1) / math.sqrt(len(diff)))
     print(json.dumps({"uncertainty": args.uncertainty, "days": len(rows), "S_sqp_mean": s_sqp,
                       "paired_diff_mean": float(diff.mean()), "paired_diff_ci95": ci,
                       "mean_abs_diff": float(np.abs(diff).mean()),

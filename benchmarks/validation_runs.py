@@ -9,9 +9,10 @@ hard-violation minutes and the tracking RMSE of T and RH:
         [--draws 3] [--jobs 2] [--replan-every 0] [--controllers of:none:600,of:input:600,net:KEY] [--out FILE]
 
 A controller is ``of:TARGET:TAU_S`` (the offset-free NMPC with ``nmpc.disturbance_target`` and
-``nmpc.disturbance_tau_s``; ``of:input:TAU_S:LAMBDA`` also sets the target's damping) or ``net:KEY`` (the network of train artifact KEY as ``evaluate`` runs it:
-compiled, its safety layer and guard; ``net:KEY:band[:EUR_H[:T/C/RH]]`` with the band check on at that
-``evaluate.band_eur_h`` and the weights ``evaluate.band_c_soft``, ``net:KEY:noband`` with it off).  The plain NMPC (``nmpc``) is always run;
+``nmpc.disturbance_tau_s``; ``of:input:TAU_S:LAMBDA`` also sets the target's damping) or ``net:KEY`` (the network of
+train artifact KEY as ``evaluate`` runs it: compiled, its safety layer and guard; ``net:KEY:band[:EUR_H[:T/C/RH]]``
+with the band check on at that ``evaluate.band_eur_h`` and the weights ``evaluate.band_c_soft``, ``net:KEY:noband``
+with it off).  The plain NMPC (``nmpc``) is always run;
 ``--reuse-nmpc FILE`` takes its runs from an earlier output of the same settings instead (the NMPC's
 closed loops reproduce across machines, docs/results.md).  With ``--replan-every S`` every
 controller re-plans the rest of the day every S seconds.
@@ -28,19 +29,21 @@ import numpy as np
 from joblib import Parallel, delayed
 
 from ghcli.bench import machine
-from ghcli.closed_loop import tracking_rmse
 from ghcli.config import Config
-from ghcli.context import RunContext
-from ghcli.economics import score
-from ghcli.nmpc import tracking_nmpc
-from ghcli.simulate import compile_solvers, controller, evaluation_plant, record, replanner, simulate_day
-from ghcli.store import Store
-from stages import evaluate as evaluate_stage
-from stages import generate as generate_stage
-from stages import plan as plan_stage
+from ghcli.control.assembly import evaluated_controllers, policy_extension
+from ghcli.control.day import simulate_day
+from ghcli.control.loop import tracking_rmse
+from ghcli.control.session import inner_nmpc
+from ghcli.evaluation.summary import mean_ci
+from ghcli.learning.fit import split_days
+from ghcli.model.economics import score
+from ghcli.plants.factory import evaluation_plant
+from ghcli.solvers.factories import compile_solvers, replanner, tracking_nmpc
+from ghcli.store.artifacts import Store
+from ghcli.store.context import RunContext
+from ghcli.weather.records import cached_record
+from stages import pipeline
 from stages import train as train_stage
-from stages.evaluate import mean_ci
-from stages.train import split_days
 
 
 def nmpc_config(cfg: Config, spec: str) -> Config:
@@ -48,15 +51,19 @@ def nmpc_config(cfg: Config, spec: str) -> Config:
     if spec == "nmpc" or spec.startswith("net:"):
         return cfg
     _, target, tau = spec.split(":")[:3]
-    return dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, disturbance="estimated", disturbance_target=target,
-                                                             disturbance_tau_s=float(tau)))
+    return dataclasses.replace(
+        cfg,
+        nmpc=dataclasses.replace(
+            cfg.nmpc, disturbance="estimated", disturbance_target=target, disturbance_tau_s=float(tau)
+        ),
+    )
 
 
 def _with_lambda(ctrl: object, spec: str) -> object:
     """``of:input:TAU:LAMBDA`` sets the target calculation's damping (``InputTarget.LAMBDA``) of this controller."""
     parts = spec.split(":")
     if len(parts) == 4:
-        tracking_nmpc(ctrl).target.LAMBDA = float(parts[3])
+        inner_nmpc(ctrl).target.LAMBDA = float(parts[3])
     return ctrl
 
 
@@ -71,9 +78,12 @@ def band_config(cfg: Config, spec: str) -> Config:
     parts = spec.split(":")
     if len(parts) < 3:
         return cfg
-    ev = dataclasses.replace(cfg.evaluate, band=parts[2] == "band",
-                             band_eur_h=float(parts[3]) if len(parts) > 3 else cfg.evaluate.band_eur_h,
-                             band_c_soft=tuple(float(v) for v in parts[4].split('/')) if len(parts) > 4 else cfg.evaluate.band_c_soft)
+    ev = dataclasses.replace(
+        cfg.evaluate,
+        band=parts[2] == "band",
+        band_eur_h=float(parts[3]) if len(parts) > 3 else cfg.evaluate.band_eur_h,
+        band_c_soft=tuple(float(v) for v in parts[4].split("/")) if len(parts) > 4 else cfg.evaluate.band_c_soft,
+    )
     return dataclasses.replace(cfg, evaluate=ev)
 
 
@@ -81,30 +91,60 @@ def build(cfg: Config, store: Store, spec: str, nets: dict[str, tuple]) -> objec
     if spec.startswith("net:"):
         weights, ext = nets[net_name(spec)]
         c = band_config(cfg, spec)
-        return evaluate_stage.controllers(c, store, weights, c.evaluate.safety, ext)[1]
-    return _with_lambda(controller(nmpc_config(cfg, spec), store), spec)
+        return evaluated_controllers(c, store, weights, ext).network
+    return _with_lambda(tracking_nmpc(nmpc_config(cfg, spec), store), spec)
 
 
-def one_day(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray, level: float, draws: int,
-            specs: list[str], nets: dict[str, tuple]) -> list[dict]:
+def one_day(
+    cfg: Config,
+    root: str,
+    date: dt.date,
+    plan_x: np.ndarray,
+    plan_u: np.ndarray,
+    level: float,
+    draws: int,
+    specs: list[str],
+    nets: dict[str, tuple],
+) -> list[dict]:
     store = Store(root)
-    rec = record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    rec = cached_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     rp = replanner(cfg, store) if cfg.replan.every_s > 0 else None
     rows = []
     for draw in range(draws):
         sim = evaluation_plant(cfg, store, date, draw)
         for spec in specs:
             c = nmpc_config(cfg, spec)
-            day = simulate_day(c, rec, date, plan_x, plan_u, build(cfg, store, spec, nets), level, draw,
-                               cfg.dataset.steps_per_day, plant_=sim, replanner=rp)
+            day = simulate_day(
+                c,
+                rec,
+                date,
+                plan_x,
+                plan_u,
+                build(cfg, store, spec, nets),
+                level,
+                draw,
+                cfg.dataset.steps_per_day,
+                plant=sim,
+                replanner=rp,
+            )
             m = score(day.result.x, day.result.u, cfg.nmpc.dt, cfg)
             m.update(tracking_rmse(day.result.x, day.refs.x_ref))
             info = day.result.info
-            rows.append({"date": date.isoformat(), "draw": draw, "controller": spec, "S": m["S_eur"],
-                         "L": m["L_eur"], "hard": m["hard_violation_min"], "rmse_T": m["rmse_T"],
-                         "rmse_RH": m["rmse_RH"], "failures": int(np.sum(~info["success"].astype(bool))),
-                         "guard_fallbacks": int(np.sum(info.get("guarded", np.zeros(0)))),
-                         "band_fallbacks": int(np.sum(info.get("banded", np.zeros(0))))})
+            rows.append(
+                {
+                    "date": date.isoformat(),
+                    "draw": draw,
+                    "controller": spec,
+                    "S": m["S_eur"],
+                    "L": m["L_eur"],
+                    "hard": m["hard_violation_min"],
+                    "rmse_T": m["rmse_T"],
+                    "rmse_RH": m["rmse_RH"],
+                    "failures": int(np.sum(~info["success"].astype(bool))),
+                    "guard_fallbacks": int(np.sum(info.get("guarded", np.zeros(0)))),
+                    "band_fallbacks": int(np.sum(info.get("banded", np.zeros(0)))),
+                }
+            )
     return rows
 
 
@@ -121,11 +161,14 @@ def main() -> None:
     ap.add_argument("--reuse-nmpc", help="take the plain NMPC's runs from this earlier output of the same settings")
     args = ap.parse_args()
     base = Config()
-    cfg = dataclasses.replace(base, plant=dataclasses.replace(base.plant, error=args.plant_error),
-                              replan=dataclasses.replace(base.replan, every_s=args.replan_every, min_error=0.0))
+    cfg = dataclasses.replace(
+        base,
+        plant=dataclasses.replace(base.plant, error=args.plant_error),
+        replan=dataclasses.replace(base.replan, every_s=args.replan_every, min_error=0.0),
+    )
     store = Store(args.cache_dir)
     ctx = RunContext(config=cfg, store=store, quiet=True)
-    rec, season = generate_stage.plan_days(ctx)
+    rec, season = pipeline.season(ctx)
     _, val, _ = split_days(np.array([d.isoformat() for d in season]), cfg.seed, cfg.train.val_fraction)
     dates = [dt.date.fromisoformat(d) for d in sorted(val)]
     specs = ["nmpc", *args.controllers.split(",")]
@@ -133,8 +176,13 @@ def main() -> None:
     if args.reuse_nmpc:
         with open(args.reuse_nmpc) as f:
             prev = json.load(f)
-        same = {"plant_error": args.plant_error, "uncertainty": args.uncertainty, "replan_every_s": args.replan_every,
-                "days": [d.isoformat() for d in dates], "draws": args.draws}
+        same = {
+            "plant_error": args.plant_error,
+            "uncertainty": args.uncertainty,
+            "replan_every_s": args.replan_every,
+            "days": [d.isoformat() for d in dates],
+            "draws": args.draws,
+        }
         if any(prev.get(k) != v for k, v in same.items()):
             raise SystemExit(f"--reuse-nmpc: {args.reuse_nmpc} was run with other settings")
         reused = [r for r in prev["runs"] if r["controller"] == "nmpc"]
@@ -144,12 +192,16 @@ def main() -> None:
         if spec.startswith("net:") and net_name(spec) not in nets:
             art = store.get(train_stage.STAGE, store.resolve(train_stage.STAGE, net_name(spec)[4:], "--controllers"))
             weights = train_stage.load_weights(art)
-            nets[net_name(spec)] = (weights, evaluate_stage.policy_extension(ctx, weights, art.key)[0])
+            nets[net_name(spec)] = (weights, policy_extension(ctx.store, weights, art.key)[0])
         compile_solvers(nmpc_config(cfg, spec), store, ("nmpc", "replan") if args.replan_every > 0 else ("nmpc",))
     compile_solvers(cfg, store, ("nmpc", "replan") if args.replan_every > 0 else ("nmpc",))
-    plans = {d: plan_stage.get(ctx, rec, d)[0] for d in dates}
-    out = Parallel(n_jobs=args.jobs)(delayed(one_day)(cfg, str(store.root.resolve()), d, plans[d].x, plans[d].u,
-                                                      args.uncertainty, args.draws, specs, nets) for d in dates)
+    plans = {d: pipeline.plan(ctx, rec, d)[0] for d in dates}
+    out = Parallel(n_jobs=args.jobs)(
+        delayed(one_day)(
+            cfg, str(store.root.resolve()), d, plans[d].x, plans[d].u, args.uncertainty, args.draws, specs, nets
+        )
+        for d in dates
+    )
     rows = reused + [r for day in out for r in day]
     if args.out:  # the runs first: a failing summary loses no closed loop
         with open(args.out, "w") as f:
@@ -157,9 +209,16 @@ def main() -> None:
     specs = ["nmpc", *args.controllers.split(",")]
     runs = {(r["date"], r["draw"], r["controller"]): r for r in rows}
     pairs = sorted({(r["date"], r["draw"]) for r in rows})
-    report = {"machine": machine(), "plant_error": args.plant_error, "uncertainty": args.uncertainty,
-              "replan_every_s": args.replan_every, "days": [d.isoformat() for d in dates], "draws": args.draws,
-              "controllers": {}, "runs": rows}
+    report = {
+        "machine": machine(),
+        "plant_error": args.plant_error,
+        "uncertainty": args.uncertainty,
+        "replan_every_s": args.replan_every,
+        "days": [d.isoformat() for d in dates],
+        "draws": args.draws,
+        "controllers": {},
+        "runs": rows,
+    }
     plain = [runs[(d, k, "nmpc")] for d, k in pairs]
     L_nmpc = float(np.mean([r["L"] for r in plain]))
     for spec in specs:

@@ -11,13 +11,15 @@ from typing import Any
 
 import numpy as np
 
-from ghcli.closed_loop import timing_stats
 from ghcli.config import Config
-from ghcli.export import CPolicy, ExtensionPolicy, compile_c, compile_extension, compiler
-from ghcli.nmpc import TrackingNmpc
-from ghcli.policy import NumpyPolicy, PolicyNet, PolicyWeights
-from ghcli.simulate import simulate_day
-from ghcli.weather import day_weather, load_weather
+from ghcli.control.day import simulate_day
+from ghcli.control.loop import timing_stats
+from ghcli.learning.export import CPolicy, ExtensionPolicy, compile_c, compile_extension
+from ghcli.learning.fit import PolicyNet, weights_of
+from ghcli.learning.policy import NumpyPolicy
+from ghcli.solvers.nmpc import TrackingNmpc
+from ghcli.toolchain import c_compiler
+from ghcli.weather.records import day_weather, load_weather
 
 DATES = (dt.date(2001, 3, 20), dt.date(2001, 5, 2), dt.date(2001, 7, 15))
 
@@ -25,7 +27,7 @@ DATES = (dt.date(2001, 3, 20), dt.date(2001, 5, 2), dt.date(2001, 7, 15))
 def bench_planner(cfg: Config, dates: tuple[dt.date, ...] = DATES) -> dict[str, Any]:
     """Build time [s] and per-day solve times [s] of the day planner (in-process; with ``plan.start =
     "coarse"`` its coarse twin included, in build and solve times)."""
-    from ghcli.simulate import build_planner
+    from ghcli.solvers.factories import build_planner
 
     rec = load_weather(cfg.weather.source)
     t0 = time.perf_counter()
@@ -43,13 +45,13 @@ def bench_nmpc(cfg: Config, sol: Any, date: dt.date, steps: int, level: float = 
     """Per-solve wall times [ms] of each NMPC path over ``steps`` closed-loop steps: sqpmethod in CasADi's
     virtual machine, the same sqpmethod compiled to C (if there is a compiler), and IPOPT; and how far
     the compiled path's applied inputs lie from the interpreted one's."""
-    from ghcli.simulate import controller_library
-    from ghcli.store import Store
+    from ghcli.solvers.factories import nmpc_library
+    from ghcli.store.artifacts import Store
 
     rec = load_weather(cfg.weather.source)
     store = Store(store_dir or Path(tempfile.mkdtemp(prefix="bench-nmpc-")))
     t0 = time.perf_counter()
-    lib = controller_library(cfg, store)
+    lib = nmpc_library(cfg, store)
     compile_s = time.perf_counter() - t0
     paths: dict[str, tuple[Config, Any]] = {"sqp": (cfg, None)}
     if lib is not None:
@@ -76,16 +78,16 @@ def bench_policy(cfg: Config, calls: int = 20000) -> dict[str, dict[str, float]]
     import torch
 
     torch.manual_seed(0)
-    w = PolicyWeights.from_net(PolicyNet(tuple(cfg.train.hidden), cfg.train.activation))
+    w = weights_of(PolicyNet(tuple(cfg.train.hidden), cfg.train.activation))
     x = np.random.default_rng(0).normal(size=16)
     paths = {"numpy": NumpyPolicy(w)}
-    if compiler() is not None:
+    if c_compiler() is not None:
         build = Path(tempfile.mkdtemp()) / "c"
         paths["c (ctypes)"] = CPolicy(compile_c(w, build))
         ext = ExtensionPolicy(compile_extension(w, build))
         ext.input[:] = x
     out = {}
-    if compiler() is not None:
+    if c_compiler() is not None:
         run, ts = ext.run, np.empty(calls)
         for i in range(calls):
             t0 = time.perf_counter_ns()

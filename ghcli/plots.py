@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ghcli.config import Config
-from ghcli.model import INPUT_NAMES, STATE_NAMES, STATE_UNITS
+from ghcli.model.signals import INPUT_NAMES, STATE_NAMES, STATE_UNITS
 
 
 def plot_day(path: Path, cfg: Config, hours_x: np.ndarray, runs: dict[str, tuple[np.ndarray, np.ndarray]],

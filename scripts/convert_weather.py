@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ghcli.weather import canonicalise, h_from_vp, ppm_from_mgm3, read_tmy3
+from ghcli.weather.records import canonicalise, h_from_vp, ppm_from_mgm3, read_tmy3
 
 OUT = Path(__file__).resolve().parents[1] / "ghcli" / "data" / "weather"
 

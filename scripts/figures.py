@@ -21,12 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from ghcli.config import Config
-from ghcli.context import RunContext
-from ghcli.model import INPUT_NAMES, STATE_NAMES
+from ghcli.model.signals import INPUT_NAMES, STATE_NAMES
 from ghcli.plots import plot_day
-from ghcli.store import Store
-from stages import plan as plan_stage
-from stages import weather as weather_stage
+from ghcli.store.artifacts import Store
+from ghcli.store.context import RunContext
+from stages import pipeline
 
 
 def main() -> None:
@@ -55,8 +54,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
 
     ctx = RunContext(config=cfg, store=store, quiet=True)
-    rec = weather_stage.record(ctx)
-    plan, cached = plan_stage.get(ctx, rec, dt.date.fromisoformat(date))
+    rec = pipeline.record(ctx)
+    plan, cached = pipeline.plan(ctx, rec, dt.date.fromisoformat(date))
     hours_p = np.arange(len(plan.x)) * cfg.plan.dt / 3600
     p1 = plot_day(out / "plan_day.png", cfg, hours_p, {"plan": (plan.x, plan.u)}, None, None,
                   f"The economic plan of {date} ({rec.name}): S = {plan.metrics['S_eur']:.1f} EUR")

@@ -20,10 +20,10 @@ import numpy as np
 import pandas as pd
 
 from ghcli.config import Config
-from ghcli.economics import PART_NAMES
-from ghcli.plant import UNCERTAIN
-from ghcli.store import Store
-from stages.evaluate import imitation_gap, mean_ci
+from ghcli.evaluation.summary import imitation_gap, mean_ci
+from ghcli.model.economics import PART_NAMES
+from ghcli.plants.drawn import UNCERTAIN
+from ghcli.store.artifacts import Store
 
 PAPER_S = {"nmpc": (113.33, 68.76, 76.44, 70.25), "network": (100.24, 103.08, 101.63, 99.21)}
 
@@ -42,38 +42,54 @@ def step(ms: float) -> str:
     return f"{ms:.2f} ms" if ms >= 0.1 else f"{ms * 1e3:.2f} us"
 
 
-LABEL = {"rules": "rules", "nmpc": "NMPC", "nmpc_of": "offset-free NMPC", "network": "network",
-         "nmpc_replan": "re-planned NMPC", "nmpc_of_replan": "re-planned offset-free NMPC", "network_replan": "re-planned network"}
+LABEL = {
+    "rules": "rules",
+    "nmpc": "NMPC",
+    "nmpc_of": "offset-free NMPC",
+    "network": "network",
+    "nmpc_replan": "re-planned NMPC",
+    "nmpc_of_replan": "re-planned offset-free NMPC",
+    "network_replan": "re-planned network",
+}
 
 
 def fallbacks(s: pd.DataFrame, name: str) -> str:
     """Fallbacks a day: the safety layer's and, for the network, the guard's after a comma."""
     fb = f"{s['fallbacks'].mean():.1f}"
-    return fb + (f", {s['guard_fallbacks'].mean():.1f}" if name.startswith("network") and "guard_fallbacks" in s else "")
+    return fb + (
+        f", {s['guard_fallbacks'].mean():.1f}" if name.startswith("network") and "guard_fallbacks" in s else ""
+    )
 
 
 def main_table(df: pd.DataFrame) -> str:
-    out = ["| uncertainty | controller | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft viol. [min] | hard viol. [min] "
-           "| fallbacks (safety, guard) | step mean (SD) |", "|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| uncertainty | controller | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft viol. [min] | hard viol. [min] "
+        "| fallbacks (safety, guard) | step mean (SD) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for level, g in df.groupby("uncertainty"):
         for name, label in LABEL.items():
             s = g[g["controller"] == name]
             if s.empty:
                 continue
             fb = fallbacks(s, name)
-            out.append(f"| {level * 100:g} % | {label} | {s['S_eur'].mean():.2f} ± {ci95(s['S_eur'].to_numpy()):.2f} | "
-                       f"{s['L_eur'].mean():.2f} | {s['V_eur'].mean():.2f} | {s['soft_violation_min'].mean():.1f} | "
-                       f"{s['hard_violation_min'].mean():.1f} | {fb} | "
-                       f"{step(s['step_ms_mean'].mean())} ({step(s['step_ms_sd'].mean())}) |")
+            out.append(
+                f"| {level * 100:g} % | {label} | {s['S_eur'].mean():.2f} ± {ci95(s['S_eur'].to_numpy()):.2f} | "
+                f"{s['L_eur'].mean():.2f} | {s['V_eur'].mean():.2f} | {s['soft_violation_min'].mean():.1f} | "
+                f"{s['hard_violation_min'].mean():.1f} | {fb} | "
+                f"{step(s['step_ms_mean'].mean())} ({step(s['step_ms_sd'].mean())}) |"
+            )
     return "\n".join(out)
 
 
 def gap_text(g: pd.DataFrame, nmpc: str = "nmpc", network: str = "network") -> str:
     """The network's paired shortfall against the NMPC: EUR a day, % of the NMPC's L, worst run, EUR/m2/year."""
     gp = imitation_gap(g, nmpc, network, Config().model.k_A_gh)
-    return (f"{gp['eur_day']:+.2f} ± {gp['eur_day_ci95']:.2f} EUR a day = {gp['pct_L']:+.2f} ± {gp['pct_L_ci95']:.2f} % "
-            f"of the NMPC's L (worst run {gp['pct_L_worst_run']:+.2f} %; {gp['eur_m2_year']:+.3f} EUR m-2 a-1; "
-            f"guard fallbacks {gp['guard_fallbacks_day']:.1f} a day)")
+    return (
+        f"{gp['eur_day']:+.2f} ± {gp['eur_day_ci95']:.2f} EUR a day = {gp['pct_L']:+.2f} ± {gp['pct_L_ci95']:.2f} % "
+        f"of the NMPC's L (worst run {gp['pct_L_worst_run']:+.2f} %; {gp['eur_m2_year']:+.3f} EUR m-2 a-1; "
+        f"guard fallbacks {gp['guard_fallbacks_day']:.1f} a day)"
+    )
 
 
 def paired(df: pd.DataFrame) -> str:
@@ -90,14 +106,19 @@ def l_over_v(df: pd.DataFrame) -> str:
     out = ["| uncertainty | " + " | ".join(PART_NAMES) + " | L | V | L/V |", "|" + "---|" * (len(PART_NAMES) + 4)]
     for level, g in df[df["controller"] == "nmpc"].groupby("uncertainty"):
         cells = [f"{g[p].mean():.2f}" for p in PART_NAMES]
-        out.append(f"| {level * 100:g} % | " + " | ".join(cells) + f" | {g['L_eur'].mean():.2f} | "
-                   f"{g['V_eur'].mean():.2f} | {g['L_eur'].mean() / g['V_eur'].mean():.2f} |")
+        out.append(
+            f"| {level * 100:g} % | " + " | ".join(cells) + f" | {g['L_eur'].mean():.2f} | "
+            f"{g['V_eur'].mean():.2f} | {g['L_eur'].mean() / g['V_eur'].mean():.2f} |"
+        )
     return "\n".join(out)
 
 
 def models_table(cor: pd.DataFrame, ind: pd.DataFrame) -> str:
-    out = ["| uncertainty | NMPC S, correlated | network S, correlated | NMPC S, independent | network S, independent "
-           "| paper NMPC S | paper DNN S |", "|---|---|---|---|---|---|---|"]
+    out = [
+        "| uncertainty | NMPC S, correlated | network S, correlated | NMPC S, independent | network S, independent "
+        "| paper NMPC S | paper DNN S |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for i, (level, g) in enumerate(cor.groupby("uncertainty")):
         h = ind[ind["uncertainty"] == level]
         cells = []
@@ -105,8 +126,10 @@ def models_table(cor: pd.DataFrame, ind: pd.DataFrame) -> str:
             for name in ("nmpc", "network"):
                 s = frame[frame["controller"] == name]["S_eur"].to_numpy()
                 cells.append(f"{s.mean():.2f} ± {ci95(s):.2f}" if len(s) else "-")
-        out.append(f"| {level * 100:g} % | " + " | ".join(cells) + f" | {PAPER_S['nmpc'][i]:.2f} | "
-                   f"{PAPER_S['network'][i]:.2f} |")
+        out.append(
+            f"| {level * 100:g} % | " + " | ".join(cells) + f" | {PAPER_S['nmpc'][i]:.2f} | "
+            f"{PAPER_S['network'][i]:.2f} |"
+        )
     return "\n".join(out)
 
 
@@ -118,25 +141,35 @@ def _pair(g: pd.DataFrame, a: str, b: str, col: str) -> np.ndarray:
 
 def replan_table(df: pd.DataFrame) -> str:
     """Static against re-planned, per level and controller: S, paired gain, violation minutes, re-plan time."""
-    out = ["| uncertainty | controller | S static | S re-planned | re-planned - static (paired) | soft min static -> re | "
-           "hard min static -> re | re-plans/day, failed | re-plan solve [s/day] |", "|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| uncertainty | controller | S static | S re-planned | re-planned - static (paired) | soft min static -> re | "
+        "hard min static -> re | re-plans/day, failed | re-plan solve [s/day] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for level, g in df.groupby("uncertainty"):
         for name, label in (("nmpc", "NMPC"), ("network", "network")):
             st, re = g[g["controller"] == name], g[g["controller"] == f"{name}_replan"]
             if re.empty:
                 continue
             d = _pair(g, name, f"{name}_replan", "S_eur")
-            out.append(f"| {level * 100:g} % | {label} | {st['S_eur'].mean():.2f} ± {ci95(st['S_eur'].to_numpy()):.2f} | "
-                       f"{re['S_eur'].mean():.2f} ± {ci95(re['S_eur'].to_numpy()):.2f} | {d.mean():+.2f} ± {ci95(d):.2f} | "
-                       f"{st['soft_violation_min'].mean():.0f} -> {re['soft_violation_min'].mean():.0f} | "
-                       f"{st['hard_violation_min'].mean():.1f} -> {re['hard_violation_min'].mean():.1f} | "
-                       f"{re['replans'].mean():.0f}, {re['replan_failures'].sum():.0f} | "
-                       f"{re['replan_s'].mean():.1f} (max one {re['replan_s_max'].max():.1f} s) |")
+            out.append(
+                f"| {level * 100:g} % | {label} | {st['S_eur'].mean():.2f} ± {ci95(st['S_eur'].to_numpy()):.2f} | "
+                f"{re['S_eur'].mean():.2f} ± {ci95(re['S_eur'].to_numpy()):.2f} | {d.mean():+.2f} ± {ci95(d):.2f} | "
+                f"{st['soft_violation_min'].mean():.0f} -> {re['soft_violation_min'].mean():.0f} | "
+                f"{st['hard_violation_min'].mean():.1f} -> {re['hard_violation_min'].mean():.1f} | "
+                f"{re['replans'].mean():.0f}, {re['replan_failures'].sum():.0f} | "
+                f"{re['replan_s'].mean():.1f} (max one {re['replan_s_max'].max():.1f} s) |"
+            )
         if (g["controller"] == "nmpc_replan").any():
             d = _pair(g, "nmpc_replan", "network_replan", "S_eur")
-            out.append(f"| {level * 100:g} % | network - NMPC, re-planned | | | {d.mean():+.2f} ± {ci95(d):.2f} | | | | |")
-    gaps = [f"{level * 100:g} %: {gap_text(g, 'nmpc_replan', 'network_replan')}" for level, g in df.groupby("uncertainty")
-            if (g["controller"] == "nmpc_replan").any()]
+            out.append(
+                f"| {level * 100:g} % | network - NMPC, re-planned | | | {d.mean():+.2f} ± {ci95(d):.2f} | | | | |"
+            )
+    gaps = [
+        f"{level * 100:g} %: {gap_text(g, 'nmpc_replan', 'network_replan')}"
+        for level, g in df.groupby("uncertainty")
+        if (g["controller"] == "nmpc_replan").any()
+    ]
     return "\n".join(out) + "\n\nRe-planned network's shortfall against the re-planned NMPC: " + "; ".join(gaps) + "."
 
 
@@ -147,10 +180,15 @@ def replan_models_table(cor: pd.DataFrame, ind: pd.DataFrame) -> str:
     out = [f"| uncertainty | {head} | paper NMPC | paper DNN |", "|---|" + "---|" * 10]
     for i, (level, g) in enumerate(cor.groupby("uncertainty")):
         h = ind[ind["uncertainty"] == level]
-        cells = [f"{f[f['controller'] == n]['S_eur'].mean():.1f}" if (f["controller"] == n).any() else "-"
-                 for f in (g, h) for n in names]
-        out.append(f"| {level * 100:g} % | " + " | ".join(cells) + f" | {PAPER_S['nmpc'][i]:.2f} | "
-                   f"{PAPER_S['network'][i]:.2f} |")
+        cells = [
+            f"{f[f['controller'] == n]['S_eur'].mean():.1f}" if (f["controller"] == n).any() else "-"
+            for f in (g, h)
+            for n in names
+        ]
+        out.append(
+            f"| {level * 100:g} % | " + " | ".join(cells) + f" | {PAPER_S['nmpc'][i]:.2f} | "
+            f"{PAPER_S['network'][i]:.2f} |"
+        )
     return "\n".join(out)
 
 
@@ -158,8 +196,11 @@ def vs_rules(df: pd.DataFrame) -> str:
     """Each model-based controller's S less the rules', paired by day and draw."""
     parts = []
     for level, g in df.groupby("uncertainty"):
-        cells = [f"{LABEL[n]} {_pair(g, 'rules', n, 'S_eur').mean():+.2f} ± {ci95(_pair(g, 'rules', n, 'S_eur')):.2f}"
-                 for n in ("nmpc", "nmpc_of", "network") if (g["controller"] == n).any()]
+        cells = [
+            f"{LABEL[n]} {_pair(g, 'rules', n, 'S_eur').mean():+.2f} ± {ci95(_pair(g, 'rules', n, 'S_eur')):.2f}"
+            for n in ("nmpc", "nmpc_of", "network")
+            if (g["controller"] == n).any()
+        ]
         parts.append(f"{level * 100:g} %: " + ", ".join(cells))
     return "Paired S - rules' S [EUR]: " + "; ".join(parts) + "."
 
@@ -172,17 +213,42 @@ def decomposition(df: pd.DataFrame, level: float = 0.01) -> str:
     g = df[(df["uncertainty"] == level) & (df["controller"] == "nmpc")].mean(numeric_only=True)
     eur_per_kg = e.p_y * e.k_B_fruit * p.k_A_s_frac
     rows = [
-        ("V: crop", f"{g['biomass_kg_m2']:.3f} kg fresh m-2 ({g['biomass_kg_m2'] * 65:.1f} g DM m-2)",
-         f"{eur_per_kg:.3f} EUR per kg fresh (p_y {e.p_y} x fruit {e.k_B_fruit})", g["V_eur"]),
-        ("L: heating", f"{g['heat_kWh'] / A:.3f} kWh heat m-2", f"p_E / COP_h = {e.p_E / e.COP_h:.4f} EUR kWh-1", g["L_heat"]),
-        ("L: cooling", f"{g['cool_kWh'] / A:.3f} kWh heat m-2 ({g['cool_kWh'] / A / e.COP_c:.3f} kWh el.)",
-         f"p_E / COP_c = {e.p_E / e.COP_c:.4f} EUR kWh-1", g["L_cool"]),
+        (
+            "V: crop",
+            f"{g['biomass_kg_m2']:.3f} kg fresh m-2 ({g['biomass_kg_m2'] * 65:.1f} g DM m-2)",
+            f"{eur_per_kg:.3f} EUR per kg fresh (p_y {e.p_y} x fruit {e.k_B_fruit})",
+            g["V_eur"],
+        ),
+        (
+            "L: heating",
+            f"{g['heat_kWh'] / A:.3f} kWh heat m-2",
+            f"p_E / COP_h = {e.p_E / e.COP_h:.4f} EUR kWh-1",
+            g["L_heat"],
+        ),
+        (
+            "L: cooling",
+            f"{g['cool_kWh'] / A:.3f} kWh heat m-2 ({g['cool_kWh'] / A / e.COP_c:.3f} kWh el.)",
+            f"p_E / COP_c = {e.p_E / e.COP_c:.4f} EUR kWh-1",
+            g["L_cool"],
+        ),
         ("L: CO2", f"{g['co2_kg'] / A * 1000:.0f} g CO2 m-2", f"p_C = {e.p_C} EUR kg-1", g["L_co2"]),
-        ("L: ventilation", f"{g['L_vent'] / (e.p_E * A) * 1000:.2f} Wh el. m-2", f"p_E = {e.p_E} EUR kWh-1", g["L_vent"]),
-        ("L: soft-band penalties", f"{g['soft_violation_min']:.0f} min outside the band", "c_T, c_C, c_RH per unit and hour",
-         g["L_penalty"]),
+        (
+            "L: ventilation",
+            f"{g['L_vent'] / (e.p_E * A) * 1000:.2f} Wh el. m-2",
+            f"p_E = {e.p_E} EUR kWh-1",
+            g["L_vent"],
+        ),
+        (
+            "L: soft-band penalties",
+            f"{g['soft_violation_min']:.0f} min outside the band",
+            "c_T, c_C, c_RH per unit and hour",
+            g["L_penalty"],
+        ),
     ]
-    out = [f"| part ({level * 100:g} %, NMPC) | per m2 and day | price | EUR per day ({A:.0f} m2) |", "|---|---|---|---|"]
+    out = [
+        f"| part ({level * 100:g} %, NMPC) | per m2 and day | price | EUR per day ({A:.0f} m2) |",
+        "|---|---|---|---|",
+    ]
     out += [f"| {a} | {b} | {c} | {d:.2f} |" for a, b, c, d in rows]
     out.append(f"| **S = V - L** | | | **{g['S_eur']:.2f}** (L {g['L_eur']:.2f}) |")
     return "\n".join(out)
@@ -192,9 +258,11 @@ def plant_error_table(frames: list[pd.DataFrame]) -> str:
     """Per plant error and forecast-error level: each controller's S, tracking RMSE and violations; the
     paired difference to the plain NMPC (offset-free NMPC, network) and to the rules (NMPC, network); with
     ``--replan-every`` also the re-planned controllers, paired against the re-planned plain NMPC."""
-    out = ["| plant error | forecast error | controller | S [EUR] | S - NMPC's S (paired) | S - rules' S (paired) | RMSE T [K] "
-           "| RMSE RH [%] | RMSE T, RH - NMPC's (paired) | soft [min] | hard [min] | fallbacks (network: safety, guard) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| plant error | forecast error | controller | S [EUR] | S - NMPC's S (paired) | S - rules' S (paired) | RMSE T [K] "  # noqa: E501
+        "| RMSE RH [%] | RMSE T, RH - NMPC's (paired) | soft [min] | hard [min] | fallbacks (network: safety, guard) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for df in frames:
         err = f"{_plant_error(df):g}"
         for level, g in df.groupby("uncertainty"):
@@ -207,13 +275,20 @@ def plant_error_table(frames: list[pd.DataFrame]) -> str:
                 vs_r = _pair(g, "rules", name, "S_eur") if name != "rules" else None
                 rm = [_pair(g, ref, name, c) for c in ("rmse_T", "rmse_RH")] if name not in (ref, "rules") else None
                 out.append(
-                    f"| {err} | {level * 100:g} % | {LABEL[name]} | {s['S_eur'].mean():.1f} ± {ci95(s['S_eur'].to_numpy()):.1f} | "
-                    + (f"{vs_n.mean():+.1f} ± {ci95(vs_n):.1f}" if vs_n is not None else "") + " | "
-                    + (f"{vs_r.mean():+.1f} ± {ci95(vs_r):.1f}" if vs_r is not None else "") + " | "
+                    f"| {err} | {level * 100:g} % | {LABEL[name]} | {s['S_eur'].mean():.1f} ± {ci95(s['S_eur'].to_numpy()):.1f} | "  # noqa: E501
+                    + (f"{vs_n.mean():+.1f} ± {ci95(vs_n):.1f}" if vs_n is not None else "")
+                    + " | "
+                    + (f"{vs_r.mean():+.1f} ± {ci95(vs_r):.1f}" if vs_r is not None else "")
+                    + " | "
                     f"{s['rmse_T'].mean():.3f} | {s['rmse_RH'].mean():.2f} | "
-                    + (f"{rm[0].mean():+.3f} ± {ci95(rm[0]):.3f}, {rm[1].mean():+.2f} ± {ci95(rm[1]):.2f}" if rm else "")
+                    + (
+                        f"{rm[0].mean():+.3f} ± {ci95(rm[0]):.3f}, {rm[1].mean():+.2f} ± {ci95(rm[1]):.2f}"
+                        if rm
+                        else ""
+                    )
                     + f" | {s['soft_violation_min'].mean():.0f} | {s['hard_violation_min'].mean():.1f} | "
-                    f"{fallbacks(s, name)} |")
+                    f"{fallbacks(s, name)} |"
+                )
     return "\n".join(out)
 
 
@@ -225,26 +300,32 @@ def _plant_error(df: pd.DataFrame) -> float:
     import datetime as dt
 
     r = df.iloc[0]
-    rng = np.random.default_rng(np.random.SeedSequence([0, dt.date.fromisoformat(r["date"]).toordinal(), int(r["draw"]),
-                                                        0x706C616E]))
+    rng = np.random.default_rng(
+        np.random.SeedSequence([0, dt.date.fromisoformat(r["date"]).toordinal(), int(r["draw"]), 0x706C616E])
+    )
     z = np.clip(rng.standard_normal(len(UNCERTAIN)), -2.0, 2.0)[list(UNCERTAIN).index("k_U")]
     return float(np.round((r["plant_k_U"] - 1.0) / (UNCERTAIN["k_U"] * z), 6))
 
 
 def greenlight_table(gl: pd.DataFrame, own: pd.DataFrame) -> str:
     """The same controllers, days and draws on GreenLight's greenhouse and on ghcli's own plant."""
-    out = ["| forecast error | controller | plant | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft [min] | hard [min] "
-           "| fallbacks (network: safety, guard) | wall [s per day] |", "|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| forecast error | controller | plant | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft [min] | hard [min] "
+        "| fallbacks (network: safety, guard) | wall [s per day] |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for level in sorted(gl["uncertainty"].unique()):
         for name in ("rules", "nmpc", "nmpc_of", "network"):
             for plant, df in (("GreenLight", gl), ("ghcli", own)):
                 s = df[(df["uncertainty"] == level) & (df["controller"] == name)]
                 if s.empty:
                     continue
-                out.append(f"| {level * 100:g} % | {LABEL[name]} | {plant} | {s['S_eur'].mean():.1f} ± "
-                           f"{ci95(s['S_eur'].to_numpy()):.1f} | {s['L_eur'].mean():.1f} | {s['V_eur'].mean():.1f} | "
-                           f"{s['soft_violation_min'].mean():.0f} | {s['hard_violation_min'].mean():.1f} | "
-                           f"{fallbacks(s, name)} | {s['wall_s'].mean():.1f} |")
+                out.append(
+                    f"| {level * 100:g} % | {LABEL[name]} | {plant} | {s['S_eur'].mean():.1f} ± "
+                    f"{ci95(s['S_eur'].to_numpy()):.1f} | {s['L_eur'].mean():.1f} | {s['V_eur'].mean():.1f} | "
+                    f"{s['soft_violation_min'].mean():.0f} | {s['hard_violation_min'].mean():.1f} | "
+                    f"{fallbacks(s, name)} | {s['wall_s'].mean():.1f} |"
+                )
     return "\n".join(out)
 
 

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ghcli import export as ex
-from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
-from stages import train as train_stage
+from ghcli.learning import export as ex
+from ghcli.learning.policy import PolicyWeights
+from ghcli.store.artifacts import Artifact
+from ghcli.store.context import StageResult
 
 STAGE = "export"
 FORMATS = ("onnx", "c")
@@ -21,17 +22,9 @@ def check_args(fmt: str, out: Path) -> None:
         raise GhcliError(f"--out {out}: exists and is not a folder")
 
 
-def run(ctx: RunContext, fmt: str, out: Path, model: str | None = None) -> StageResult:
-    """Export the policy of train artifact ``model`` (a key or unique prefix), or the configured pipeline's."""
+def export(art: Artifact, weights: PolicyWeights, fmt: str, out: Path) -> StageResult:
+    """Write the policy of train artifact ``art`` as ``fmt`` into the folder ``out``."""
     check_args(fmt, out)
-    if model is None:
-        art, _ = train_stage.get(ctx, train_stage.default_dataset(ctx))
-    else:
-        key = ctx.store.resolve(train_stage.STAGE, model, "--model")
-        art = ctx.store.get(train_stage.STAGE, key)
-        if art is None:
-            raise GhcliError(f"--model {model}: the train artifact was damaged and is quarantined; retrain with ghcli train")
-    weights = train_stage.load_weights(art)
     out.mkdir(parents=True, exist_ok=True)
     paths = [ex.to_onnx(weights, out / "ghcli_policy.onnx")] if fmt == "onnx" else list(ex.to_c(weights, out))
     metrics = {"params": art.meta["metrics"]["params"], "bytes_fp32": art.meta["metrics"]["bytes"],

@@ -19,24 +19,26 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import time
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from ghcli.closed_loop import loop_table
 from ghcli.config import Config, parse_start
-from ghcli.context import RunContext, StageResult
+from ghcli.control.labelling import dataset_day, origins
+from ghcli.control.loop import loop_table
 from ghcli.errors import GhcliError
-from ghcli.keys import stage_key
-from ghcli.simulate import compile_solvers, controller, perturbation, record, simulate_day
-from ghcli.store import Store
-from ghcli.weather import BUNDLED, NOMINAL_YEAR, WeatherRecord, resolve_day
+from ghcli.solvers.factories import compile_solvers, tracking_nmpc
+from ghcli.store.artifacts import Store
+from ghcli.store.context import RunContext, StageResult
+from ghcli.store.keys import stage_key
+from ghcli.store.progress import stage_progress
+from ghcli.weather.records import NOMINAL_YEAR, WeatherRecord, cached_record, resolve_day, with_absolute_source
 from stages import STAGE_VERSIONS
 from stages import plan as plan_stage
-from stages import weather as weather_stage
+from stages.work import check_args, workers
 
 STAGE = "generate"
 VERSION = STAGE_VERSIONS[STAGE]
@@ -44,13 +46,16 @@ SHARD_STAGE = "shard"
 SHARD_VERSION = STAGE_VERSIONS[SHARD_STAGE]
 # a shard plans its day, perturbs it and runs the NMPC on the plant: it reads what plan and nmpc read,
 # the dataset's per-day settings (not months or start, which choose the days), and the forecast error
-SHARD_READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed",
-               "dataset.uncertainty_levels", "dataset.x0_spread", "dataset.kick_every_s", "dataset.kick_spread",
-               "dataset.warmup_s", "dataset.steps_per_day", "plant.error", "plant.overrides")
+SHARD_READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", "weather.error_tau_s",
+               "weather.error_T_floor", "seed", "dataset.uncertainty_levels", "dataset.x0_spread",
+               "dataset.kick_every_s", "dataset.kick_spread", "dataset.warmup_s", "dataset.steps_per_day",
+               "plant.error", "plant.overrides")
 SHARD_UPSTREAM = ("weather",)
 READS = ("seed", "dataset.months", "dataset.start")
 UPSTREAM = ("shard",)
 TIMING_COLUMNS = ("solver_ms", "wall_ms", "estimator_us")  # measured, so not reproducible run to run
+# the plan of a day, from the store or solved: (ctx, record, date) -> (Plan, cached) (``stages.pipeline.plan``)
+PlanOf = Callable[[RunContext, WeatherRecord, dt.date], tuple[plan_stage.Plan, bool]]
 
 
 def days(rec: WeatherRecord, start: str, months: float) -> list[dt.date]:
@@ -75,152 +80,175 @@ def days(rec: WeatherRecord, start: str, months: float) -> list[dt.date]:
     return out
 
 
-def shard_key(ctx: RunContext, rec: WeatherRecord, date: dt.date) -> str:
+def shard_key(ctx: RunContext, weather_key: str, date: dt.date) -> str:
+    """``weather_key``: the record's weather artifact at ``plan.dt``."""
     return stage_key(SHARD_STAGE, SHARD_VERSION, ctx.config, SHARD_READS,
-                     {"date": date.isoformat(), "plan_version": plan_stage.VERSION},
-                     {"weather": weather_stage.key(ctx, rec, ctx.config.plan.dt)})
-
-
-def label_day(cfg: Config, store_root: str, date_iso: str, key: str) -> dict[str, Any]:
-    """Worker: plan (store or compute), closed loop, shard.  Returns the shard's summary."""
-    ctx = RunContext(config=cfg, store=Store(store_root), quiet=True)
-    art = ctx.store.get(SHARD_STAGE, key)
-    if art is not None:
-        return {**art.meta["metrics"], "cached": True}
-    t_start = time.perf_counter()
-    rec = record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
-    date = dt.date.fromisoformat(date_iso)
-    n = cfg.dataset.steps_per_day
-    plan, _ = plan_stage.get(ctx, rec, date)
-    pert = perturbation(cfg, date, plan.x[0], n)
-    level, kicks = pert.level, pert.kicks
-    day = simulate_day(cfg, rec, date, plan.x, plan.u, controller(cfg, ctx.store), level, 0, n,
-                       x_start=pert.x_start, kicks=kicks)
-    res, refs = day.result, day.refs
-    times = resolve_day(rec, date) + (np.arange(n) * cfg.nmpc.dt).astype("timedelta64[s]")
-    cols = loop_table(res, refs, times)
-    t_s = np.arange(n) * cfg.nmpc.dt
-    origin = np.full(n, "nominal", dtype=object)
-    for k in kicks:
-        origin[(t_s >= k * cfg.nmpc.dt) & (t_s < k * cfg.nmpc.dt + 1800)] = "kick"
-    origin[t_s < cfg.dataset.warmup_s] = "warmup"
-    df = pd.DataFrame(cols)
-    df.insert(1, "day", date.isoformat())
-    df["origin"] = origin
-    df["uncertainty"] = level
-    df["seed"] = cfg.seed
-    metrics = {"date": date_iso, "rows": n, "failed_solves": int((~res.info["success"]).sum()),
-               "uncertainty": level, "plan_status": plan.metrics["status"],
-               "wall_s": time.perf_counter() - t_start}
-    payload = {"version": SHARD_VERSION, "date": date_iso, "seed": cfg.seed, "weather": rec.name,
-               "weather_key": weather_stage.key(ctx, rec, 300)}
-    ctx.store.put(SHARD_STAGE, key, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
-                  metrics=metrics)
-    return {**metrics, "cached": False}
+                     {"date": date.isoformat(), "plan_version": plan_stage.VERSION}, {"weather": weather_key})
 
 
 def dataset_key(ctx: RunContext, shard_keys: list[str]) -> str:
     return stage_key(STAGE, VERSION, ctx.config, READS, {}, {"shards": ",".join(shard_keys)})
 
 
-def check_args(jobs: int, backend: str = "loky", address: str | None = None) -> None:
-    """The generate options that are not configuration: refused before any work."""
-    if not 1 <= jobs <= 1024:
-        raise GhcliError(f"--jobs {jobs}: expected 1 to 1024 worker processes")
-    if backend not in ("loky", "dask"):
-        raise GhcliError(f"--backend {backend!r}: use loky or dask")
-    if backend == "dask" and not address:
-        raise GhcliError("--backend dask needs --address tcp://host:port")
+def label_day(
+    cfg: Config, store_root: str, date_iso: str, key: str, plan_of: PlanOf, record_key: str
+) -> dict[str, Any]:
+    """Worker: the day's plan (``plan_of``), its NMPC closed loop, stored as shard ``key``; the shard's summary."""
+    ctx = RunContext(config=cfg, store=Store(store_root), quiet=True)
+    art = ctx.store.get(SHARD_STAGE, key)
+    if art is not None:
+        return {**art.meta["metrics"], "cached": True}
+    t_start = time.perf_counter()
+    rec = cached_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    date = dt.date.fromisoformat(date_iso)
+    n = cfg.dataset.steps_per_day
+    plan, _ = plan_of(ctx, rec, date)
+    day, pert = dataset_day(cfg, rec, date, plan.x, plan.u, tracking_nmpc(cfg, ctx.store), 0, kicked=True)
+    res, refs = day.result, day.refs
+    times = resolve_day(rec, date) + (np.arange(n) * cfg.nmpc.dt).astype("timedelta64[s]")
+    df = pd.DataFrame(loop_table(res, refs, times))
+    df.insert(1, "day", date.isoformat())
+    df["origin"] = origins(cfg, pert.kicks, n)
+    df["uncertainty"] = pert.level
+    df["seed"] = cfg.seed
+    metrics = {
+        "date": date_iso,
+        "rows": n,
+        "failed_solves": int((~res.info["success"]).sum()),
+        "uncertainty": pert.level,
+        "plan_status": plan.metrics["status"],
+        "wall_s": time.perf_counter() - t_start,
+    }
+    payload = {
+        "version": SHARD_VERSION,
+        "date": date_iso,
+        "seed": cfg.seed,
+        "weather": rec.name,
+        "weather_key": record_key,
+    }
+    ctx.store.put(
+        SHARD_STAGE,
+        key,
+        payload,
+        tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
+        metrics=metrics,
+    )
+    return {**metrics, "cached": False}
 
 
-def worker_config(cfg: Config) -> Config:
-    """``cfg`` for worker processes: a weather file given by a relative path made absolute (workers may
-    run in another folder or on another host); bundled names stay names."""
-    import dataclasses
-
-    src = cfg.weather.source
-    src = src if src in BUNDLED else str(Path(src).resolve())
-    return dataclasses.replace(cfg, weather=dataclasses.replace(cfg.weather, source=src))
-
-
-def plan_days(ctx: RunContext) -> tuple[WeatherRecord, list[dt.date]]:
-    """The record and the days ``dataset.start`` + ``dataset.months`` select; an error if it does not cover them."""
-    rec = weather_stage.record(ctx)
-    return rec, days(rec, ctx.config.dataset.start, ctx.config.dataset.months)
-
-
-def run(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | None = None,
-        digest: bool = False) -> StageResult:
-    """Label ``dataset.months`` of days from ``dataset.start`` with ``jobs`` worker processes."""
-    from joblib import Parallel, delayed, parallel_config
-    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    from ghcli.progress import stage_progress
-
+def run(
+    ctx: RunContext,
+    rec: WeatherRecord,
+    todo_days: list[dt.date],
+    weather_key: str,
+    record_key: str,
+    plan_of: PlanOf,
+    jobs: int = 1,
+    backend: str = "loky",
+    address: str | None = None,
+    digest: bool = False,
+) -> StageResult:
+    """Label ``todo_days`` of ``rec`` with ``jobs`` worker processes (``backend``: loky or dask at ``address``);
+    the dataset artifact, a manifest of the days' shards."""
     check_args(jobs, backend, address)
-    cfg = ctx.config
-    rec, todo_days = plan_days(ctx)
-    cfg = worker_config(cfg)
-    keys = [shard_key(ctx, rec, d) for d in todo_days]
+    cfg = with_absolute_source(ctx.config)
+    keys = [shard_key(ctx, weather_key, d) for d in todo_days]
     dkey = dataset_key(ctx, keys)
     t0 = time.perf_counter()
     found = {k: ctx.store.get(SHARD_STAGE, k) for k in keys}  # each shard's files are hashed once per run
     missing = [(d, k) for d, k in zip(todo_days, keys, strict=True) if found[k] is None]
-    results: list[dict[str, Any]] = []
-    if missing:
-        ctx.log("ghcli: generate: loading or compiling the planner and the NMPC (compiled once per store)")
-        compile_solvers(cfg, ctx.store, ("plan", "nmpc"), ctx.store.notice)  # once here, side by side, not in every worker
-        steps = cfg.dataset.steps_per_day
-        columns = [TextColumn("[bold]labelling"), BarColumn(), MofNCompleteColumn(), TextColumn("days"),
-                   TextColumn("{task.fields[steps]:,} steps"), TimeElapsedColumn(), TextColumn("ETA"),
-                   TimeRemainingColumn()]
-        client = None
-        ctx.store.ensure_store()
-        if backend == "dask":
-            from dask.distributed import Client
-
-            try:
-                client = Client(address, timeout="10s")
-            except Exception as exc:  # connection errors come in many types
-                raise GhcliError(f"--address {address}: cannot reach the Dask scheduler ({exc})") from None
-        try:
-            with stage_progress(ctx.console, "generate", *columns, transient=False, disable=ctx.quiet) as prog, \
-                    parallel_config(backend=backend, n_jobs=jobs if backend == "loky" else -1):
-                task = prog.add_task("labelling", total=len(missing), unit="days", steps=0)
-                par = Parallel(return_as="generator_unordered")
-                for out in par(delayed(label_day)(cfg, str(ctx.store.root.resolve()), d.isoformat(), k)
-                               for d, k in missing):
-                    results.append(out)
-                    prog.update(task, advance=1, steps=len(results) * steps)
-        finally:
-            if client is not None:
-                client.close()
+    results = _label(ctx, cfg, missing, plan_of, record_key, jobs, backend, address) if missing else []
     arts = [found[k] if found[k] is not None else ctx.store.get(SHARD_STAGE, k) for k in keys]
     if any(a is None for a in arts):
         raise GhcliError("some shards are missing after the run; rerun to resume")
-    manifest = pd.DataFrame({"day": [d.isoformat() for d in todo_days], "shard": keys,
-                             "rows": [a.meta["metrics"]["rows"] for a in arts],
-                             "failed_solves": [a.meta["metrics"]["failed_solves"] for a in arts],
-                             "uncertainty": [a.meta["metrics"]["uncertainty"] for a in arts]})
+    manifest = pd.DataFrame(
+        {
+            "day": [d.isoformat() for d in todo_days],
+            "shard": keys,
+            "rows": [a.meta["metrics"]["rows"] for a in arts],
+            "failed_solves": [a.meta["metrics"]["failed_solves"] for a in arts],
+            "uncertainty": [a.meta["metrics"]["uncertainty"] for a in arts],
+        }
+    )
     art = ctx.store.get(STAGE, dkey)
     cached = art is not None and not results
     if art is None:
-        payload = {"version": VERSION, "weather": rec.name, "weather_source": cfg.weather.source,
-                   "weather_digest": rec.digest, "weather_key": weather_stage.key(ctx, rec, 300),
-                   "start": cfg.dataset.start, "months": cfg.dataset.months}
-        art = ctx.store.put(STAGE, dkey, payload, tables={"manifest.parquet": pa.Table.from_pandas(manifest, preserve_index=False)},
-                            metrics={"days": len(todo_days), "rows": int(manifest["rows"].sum()),
-                                     "failed_solves": int(manifest["failed_solves"].sum()),
-                                     "rows_sha256": _digest(arts)})
-    metrics = {"days": len(todo_days), "rows": int(manifest["rows"].sum()),
-               "failed_solves": int(manifest["failed_solves"].sum()),
-               # stored with the artifact; one written before the digest existed is hashed here only if asked
-               "rows_sha256": art.meta["metrics"].get("rows_sha256") or (rows_digest(ctx.store, dkey) if digest else None),
-               "wall_s": time.perf_counter() - t0,
-               "shards_computed": sum(1 for r in results if not r.get("cached")),
-               "shards_cached": len(todo_days) - sum(1 for r in results if not r.get("cached")),
-               "first_day": todo_days[0].isoformat(), "last_day": todo_days[-1].isoformat()}
+        payload = {
+            "version": VERSION,
+            "weather": rec.name,
+            "weather_source": cfg.weather.source,
+            "weather_digest": rec.digest,
+            "weather_key": record_key,
+            "start": cfg.dataset.start,
+            "months": cfg.dataset.months,
+        }
+        art = ctx.store.put(
+            STAGE,
+            dkey,
+            payload,
+            tables={"manifest.parquet": pa.Table.from_pandas(manifest, preserve_index=False)},
+            metrics={
+                "days": len(todo_days),
+                "rows": int(manifest["rows"].sum()),
+                "failed_solves": int(manifest["failed_solves"].sum()),
+                "rows_sha256": _digest(arts),
+            },
+        )
+    computed = sum(1 for r in results if not r.get("cached"))
+    metrics = {
+        "days": len(todo_days),
+        "rows": int(manifest["rows"].sum()),
+        "failed_solves": int(manifest["failed_solves"].sum()),
+        # stored with the artifact; one written before the digest existed is hashed here only if asked
+        "rows_sha256": art.meta["metrics"].get("rows_sha256") or (rows_digest(ctx.store, dkey) if digest else None),
+        "wall_s": time.perf_counter() - t0,
+        "shards_computed": computed,
+        "shards_cached": len(todo_days) - computed,
+        "first_day": todo_days[0].isoformat(),
+        "last_day": todo_days[-1].isoformat(),
+    }
     return StageResult(STAGE, dkey, cached, [str(art.file("manifest.parquet"))], metrics)
+
+
+def _label(
+    ctx: RunContext,
+    cfg: Config,
+    missing: list[tuple[dt.date, str]],
+    plan_of: PlanOf,
+    record_key: str,
+    jobs: int,
+    backend: str,
+    address: str | None,
+) -> list[dict[str, Any]]:
+    """Label the ``missing`` (day, shard key) pairs in parallel, with a progress bar; their summaries."""
+    from joblib import delayed
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    ctx.log("ghcli: generate: loading or compiling the planner and the NMPC (compiled once per store)")
+    compile_solvers(cfg, ctx.store, ("plan", "nmpc"), ctx.store.notice)  # once here, side by side, not in every worker
+    steps = cfg.dataset.steps_per_day
+    columns = [
+        TextColumn("[bold]labelling"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("days"),
+        TextColumn("{task.fields[steps]:,} steps"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    ]
+    ctx.store.ensure_store()
+    root = str(ctx.store.root.resolve())
+    results: list[dict[str, Any]] = []
+    with (
+        stage_progress(ctx.console, "generate", *columns, transient=False, disable=ctx.quiet) as prog,
+        workers(jobs, backend, address) as par,
+    ):
+        task = prog.add_task("labelling", total=len(missing), unit="days", steps=0)
+        for out in par(delayed(label_day)(cfg, root, d.isoformat(), k, plan_of, record_key) for d, k in missing):
+            results.append(out)
+            prog.update(task, advance=1, steps=len(results) * steps)
+    return results
 
 
 def _digest(shards: list) -> str:
@@ -254,6 +282,8 @@ def load_rows(store: Store, dataset_key_: str) -> pd.DataFrame:
     for k in art.table("manifest.parquet").column("shard").to_pylist():
         shard = store.get(SHARD_STAGE, k)
         if shard is None:
-            raise GhcliError(f"shard {k[:12]} of dataset {dataset_key_[:12]} is missing or corrupt; rerun ghcli generate")
+            raise GhcliError(
+                f"shard {k[:12]} of dataset {dataset_key_[:12]} is missing or corrupt; rerun ghcli generate"
+            )
         frames.append(shard.table().to_pandas())
     return pd.concat(frames, ignore_index=True)

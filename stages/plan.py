@@ -10,17 +10,16 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from ghcli.context import RunContext, StageResult
-from ghcli.economics import score
 from ghcli.errors import GhcliError
-from ghcli.interrupt import interruptible
-from ghcli.keys import stage_key
-from ghcli.model import DIST_NAMES, INPUT_NAMES, STATE_NAMES
-from ghcli.simulate import planner
-from ghcli.store import Artifact
-from ghcli.weather import WeatherRecord, day_weather, resolve_day
+from ghcli.model.economics import score
+from ghcli.model.signals import DIST_NAMES, INPUT_NAMES, STATE_NAMES
+from ghcli.solvers.factories import planner
+from ghcli.store.artifacts import Artifact
+from ghcli.store.context import RunContext
+from ghcli.store.interrupt import interruptible
+from ghcli.store.keys import stage_key
+from ghcli.weather.records import WeatherRecord, day_weather
 from stages import STAGE_VERSIONS
-from stages import weather as weather_stage
 
 STAGE = "plan"
 VERSION = STAGE_VERSIONS[STAGE]
@@ -54,9 +53,10 @@ def parse_x0(text: str | None) -> list[float] | None:
     return vals
 
 
-def key(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...]) -> str:
+def key(ctx: RunContext, weather_key: str, date: dt.date, x0: tuple[float, ...]) -> str:
+    """``weather_key``: the record's weather artifact at ``plan.dt``."""
     return stage_key(STAGE, VERSION, ctx.config, READS, {"date": date.isoformat(), "x0": list(x0)},
-                     {"weather": weather_stage.key(ctx, rec, ctx.config.plan.dt)})
+                     {"weather": weather_key})
 
 
 def from_artifact(art: Artifact) -> Plan:
@@ -67,23 +67,21 @@ def from_artifact(art: Artifact) -> Plan:
                 art.meta["metrics"])
 
 
-def get(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...] | None = None) -> tuple[Plan, bool]:
-    """The plan for ``date`` from the store, computed if missing; (plan, cached)."""
+def solve(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...], k: str,
+          record_key: str) -> tuple[Plan, bool]:
+    """Solve the plan of ``date`` from ``x0`` and store it under ``k`` (``record_key``: the record's identity,
+    kept in the payload); (plan, stored).  A solve that did not finish is used but never stored."""
     cfg = ctx.config
-    x0 = tuple(cfg.plan.x0) if x0 is None else x0
     times, d = day_weather(rec, date, cfg.plan.dt, cfg.plan.n_steps)
-    k = key(ctx, rec, date, x0)
-    art = ctx.store.get(STAGE, k)
-    if art is not None:
-        return from_artifact(art), True
     solver = planner(cfg, ctx.store, notice=ctx.store.notice)
     ctx.log(f"solving the plan of {date} ({cfg.plan.n_steps} x {cfg.plan.dt:g} s, IPOPT)")
     with interruptible():
         sol = solver.solve(np.asarray(x0, float), d)
     m = score(sol.x, sol.u, cfg.plan.dt, cfg)
     metrics = {"date": date.isoformat(), "status": sol.status, "success": sol.success, "iterations": sol.iterations,
-               "solve_s": sol.solve_s, "start": sol.start, "coarse_iterations": sol.coarse_iterations, "steps": cfg.plan.n_steps, **m, "B_start": float(sol.x[0, 3]),
-               "B_end": float(sol.x[-1, 3]), "max_hard_slack": float(sol.slack.max()), "x_end": sol.x[-1].tolist()}
+               "solve_s": sol.solve_s, "start": sol.start, "coarse_iterations": sol.coarse_iterations,
+               "steps": cfg.plan.n_steps, **m, "B_start": float(sol.x[0, 3]), "B_end": float(sol.x[-1, 3]),
+               "max_hard_slack": float(sol.slack.max()), "x_end": sol.x[-1].tolist()}
     df = pd.DataFrame({"time": times})
     for j, n in enumerate(STATE_NAMES):
         df[f"{n}_ref"] = sol.x[:-1, j]
@@ -92,35 +90,17 @@ def get(ctx: RunContext, rec: WeatherRecord, date: dt.date, x0: tuple[float, ...
     for j, n in enumerate(DIST_NAMES):
         df[n] = d[:, j]
     if sol.status in ABORTED or not np.all(np.isfinite(sol.x)):
-        return Plan(k, sol.x, sol.u, d, metrics), False  # used, but never cached
+        return Plan(k, sol.x, sol.u, d, metrics), False
     payload = {"version": VERSION, "date": date.isoformat(), "x0": list(x0), "weather": rec.name,
-               "weather_key": weather_stage.key(ctx, rec, 300)}
+               "weather_key": record_key}
     art = ctx.store.put(STAGE, k, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
                         metrics=metrics)
-    return from_artifact(art), False
+    return from_artifact(art), True
 
 
-def run(ctx: RunContext, date: dt.date, plot: Path | None = None) -> StageResult:
-    """Plan ``date`` from ``plan.x0`` on the configured weather; optionally draw the plan."""
-    rec = weather_stage.record(ctx)
-    resolve_day(rec, date)
-    x0 = tuple(ctx.config.plan.x0)
-    with ctx.console.status(f"planning {date} (288 x 300 s, IPOPT)", spinner="dots") if not ctx.quiet else _null():
-        plan, cached = get(ctx, rec, date, x0)
-    artifacts = [str(ctx.store.path(STAGE, plan.key) / "data.parquet")]
-    if plot is not None:
-        from ghcli.plots import plot_day
+def figure(ctx: RunContext, plan: Plan, title: str, path: Path) -> Path:
+    """The plan's states and inputs as a PNG."""
+    from ghcli.plots import plot_day
 
-        hours = np.arange(len(plan.x)) * ctx.config.plan.dt / 3600
-        plot_day(plot, ctx.config, hours, {"plan": (plan.x, plan.u)}, None, None, f"plan {date} ({rec.name})")
-        artifacts.append(str(plot))
-    metrics = {k: v for k, v in plan.metrics.items() if k != "x_end"}
-    return StageResult(STAGE, plan.key, cached, artifacts, metrics)
-
-
-class _null:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *a: object) -> None:
-        return None
+    hours = np.arange(len(plan.x)) * ctx.config.plan.dt / 3600
+    return plot_day(path, ctx.config, hours, {"plan": (plan.x, plan.u)}, None, None, title)

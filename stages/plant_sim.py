@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ghcli.context import RunContext
 from ghcli.errors import GhcliError
-from ghcli.model import INPUT_NAMES, STATE_NAMES
+from ghcli.model.signals import INPUT_NAMES, STATE_NAMES
+from ghcli.store.context import RunContext
 
 
 class StdioClient:
@@ -129,23 +129,23 @@ def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, c
           on_step: Any = None, pace_s: float = 0.0) -> pd.DataFrame:
     """Play ``steps`` control steps of ``date`` to ``client``, a request at most every ``pace_s`` seconds of
     wall time (0: as fast as the controller answers); the trajectory with each answer's latency [ms]."""
-    from ghcli.closed_loop import day_inputs
-    from ghcli.simulate import evaluation_plant
-    from stages import generate as generate_stage
-    from stages import plan as plan_stage
-    from stages import weather as weather_stage
+    from ghcli.control.day import day_inputs
+    from ghcli.control.rules import spin_up_rules
+    from ghcli.plants.factory import evaluation_plant
+    from ghcli.weather.records import with_absolute_source
+    from stages import pipeline
 
-    cfg = generate_stage.worker_config(ctx.config)
-    rec = weather_stage.record(ctx)
+    cfg = with_absolute_source(ctx.config)
+    rec = pipeline.record(ctx)
     n = cfg.dataset.steps_per_day
     if not 1 <= steps <= n:
         raise GhcliError(f"--steps {steps}: expected 1 to {n} (dataset.steps_per_day)")
-    p, _ = plan_stage.get(ctx, rec, date)
+    p, _ = pipeline.plan(ctx, rec, date)
     _refs, _d_fc, d_act = day_inputs(cfg, rec, date, p.x, p.u, level, draw, n)
     sim = evaluation_plant(cfg, ctx.store, date, draw)  # plant.model: ghcli's own model or GreenLight's greenhouse
     x = np.asarray(p.x[0], float).copy()
     if hasattr(sim, "start"):  # GreenLight: its state after a spin-up day, the same evaluate starts from
-        x = sim.start(cfg, rec, date, x)
+        x = sim.start(rec, date, x, spin_up_rules(cfg))
     midnight = dt.datetime.combine(date, dt.time())
     rows = []
     import gc
@@ -185,5 +185,9 @@ def write(df: pd.DataFrame, out: Path) -> None:
 
 def latency(df: pd.DataFrame) -> dict[str, float]:
     ms = df["latency_ms"].to_numpy()
-    return {"steps": int(len(ms)), "latency_ms_median": float(np.median(ms)), "latency_ms_p99": float(np.percentile(ms, 99)),
-            "latency_ms_max": float(ms.max())}
+    return {
+        "steps": int(len(ms)),
+        "latency_ms_median": float(np.median(ms)),
+        "latency_ms_p99": float(np.percentile(ms, 99)),
+        "latency_ms_max": float(ms.max()),
+    }

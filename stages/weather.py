@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-from ghcli.context import RunContext, StageResult
 from ghcli.errors import GhcliError
-from ghcli.keys import stage_key
-from ghcli.weather import WeatherRecord, load_weather, table
+from ghcli.store.context import RunContext, StageResult
+from ghcli.store.keys import stage_key
+from ghcli.weather.records import WeatherRecord, load_weather, table
 from stages import STAGE_VERSIONS
 
 STAGE = "weather"
@@ -32,10 +32,14 @@ def key(ctx: RunContext, rec: WeatherRecord, step: float) -> str:
                      {"digest": rec.digest, "step": step, "typical_year": rec.typical_year})
 
 
-def run(ctx: RunContext, step: int = 300) -> StageResult:
-    """Load, validate and resample the record; store it as Parquet under its key."""
+def check_step(step: int) -> None:
     if step != int(step) or step < 60 or 86400 % step:
         raise GhcliError(f"--step {step:g}: expected whole seconds, at least 60, dividing a day (60, 300, 3600)")
+
+
+def run(ctx: RunContext, step: int = 300) -> StageResult:
+    """Load, validate and resample the record; store it as Parquet under its key."""
+    check_step(step)
     rec = record(ctx)
     k = key(ctx, rec, step)
     art = ctx.store.get(STAGE, k)

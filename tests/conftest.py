@@ -10,8 +10,8 @@ import pytest
 from typer.testing import CliRunner
 
 from ghcli.config import Config, load_config
-from ghcli.context import RunContext
-from ghcli.store import Store
+from ghcli.store.artifacts import Store
+from ghcli.store.context import RunContext
 
 SMALL_TOML = """
 [dataset]
@@ -72,16 +72,16 @@ def small_ctx(small_cfg: Config, shared_store: Store) -> RunContext:
 
 @pytest.fixture(scope="session")
 def small_dataset(small_ctx: RunContext) -> str:
-    from stages import generate
+    from stages import pipeline
 
-    return generate.run(small_ctx, jobs=2).key
+    return pipeline.dataset(small_ctx, jobs=2).key
 
 
 @pytest.fixture(scope="session")
 def small_policy(small_ctx: RunContext, small_dataset: str):
-    from stages import train
+    from stages import pipeline
 
-    art, _ = train.get(small_ctx, small_dataset)
+    art, _ = pipeline.network(small_ctx, small_dataset)
     return art
 
 

@@ -9,9 +9,10 @@ import numpy as np
 import pandas as pd
 
 from ghcli.config import Config
-from ghcli.nmpc import TrackingNmpc
-from ghcli.simulate import planner, simulate_day
-from ghcli.weather import load_weather
+from ghcli.control.day import simulate_day
+from ghcli.solvers.factories import planner
+from ghcli.solvers.nmpc import TrackingNmpc
+from ghcli.weather.records import load_weather
 
 GOLDEN = Path(__file__).parent / "data" / "nmpc_golden.parquet"
 DATE = dt.date(2001, 7, 15)
@@ -23,7 +24,7 @@ def golden_loop(cfg: Config | None = None) -> pd.DataFrame:
     """40 NMPC steps from the plan's x0 on 15 July (default config, 10 % forecast error, seed 0)."""
     cfg = cfg or Config()
     rec = load_weather("greensboro")
-    from ghcli.weather import day_weather
+    from ghcli.weather.records import day_weather
 
     _, d = day_weather(rec, DATE, cfg.plan.dt, cfg.plan.n_steps)
     sol = planner(cfg).solve(np.asarray(cfg.plan.x0, float), d)

@@ -1,4 +1,4 @@
-"""Solvers compiled side by side (``ghcli.compiled.libraries``) with the system compiler.
+"""Solvers compiled side by side (``ghcli.solvers.compiled.libraries``) with the system compiler.
 
 The machinery is exercised with two small C sources under kinds of their own, so that the real
 compiler runs twice at once in a few hundred milliseconds (the planner and NMPC themselves are
@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from ghcli import compiled
 from ghcli.config import Config
-from ghcli.store import Store
+from ghcli.solvers import compiled
+from ghcli.store.artifacts import Store
 
 SOURCES = {"ta": "double ghcli_f(double x) { return 2.0 * x + 1.0; }\n",
            "tb": "double ghcli_f(double x) { return x * x - 3.0; }\n"}
@@ -47,8 +47,9 @@ def test_side_by_side_equals_one_at_a_time_and_is_stored(kinds, tmp_path):
 
 
 def test_a_failing_compiler_is_a_notice_per_solver_and_stores_nothing(kinds, monkeypatch, tmp_path):
-    compiled.compiler.cache_clear()
-    monkeypatch.setattr(compiled, "compiler", lambda: ("/bin/false", "false 1.0"))
+    from ghcli.toolchain import CCompiler
+
+    monkeypatch.setattr(compiled, "c_compiler", lambda: CCompiler("/bin/false", "false 1.0"))
     notes: list[str] = []
     store = Store(tmp_path / "s")
     out = compiled.libraries(kinds, store, notes.append)

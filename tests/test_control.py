@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ghcli.model import INPUT_NAMES, STATE_NAMES
+from ghcli.model.signals import INPUT_NAMES, STATE_NAMES
 from stages.plant_sim import free_port, wait_for_server
 
 pytestmark = pytest.mark.slow
@@ -40,12 +40,12 @@ def replan_toml(small_toml: Path, tmp_path_factory) -> Path:
 def _evaluated(cfg_path: Path, store_root: Path, controller: str) -> pd.DataFrame:
     """The trajectory ``evaluate`` gives for ``controller`` on DATE at 10 % (draw 0)."""
     from ghcli.config import load_config
-    from ghcli.context import RunContext
-    from ghcli.store import Store
-    from stages import evaluate
+    from ghcli.store.artifacts import Store
+    from ghcli.store.context import RunContext
+    from stages import pipeline
 
     ctx = RunContext(config=load_config(cfg_path), store=Store(store_root), quiet=True)
-    res = evaluate.run(ctx, [0.1], date=DATE, jobs=1)
+    res = pipeline.evaluation(ctx, [0.1], date=DATE, jobs=1)
     t = pd.read_parquet(res.artifacts[1])
     return t[t["controller"] == controller].sort_values("step").reset_index(drop=True)
 
@@ -164,7 +164,7 @@ def test_missing_crop_weight_and_outdoor_co2_are_estimated(stdio_nmpc):
 
 def _forecast_csv(path: Path, days: list[str], dT: float = 0.0) -> None:
     """A dated forecast file in ghcli's CSV schema, from the bundled Greensboro record (+ dT on T_out)."""
-    from ghcli.weather import load_weather, table
+    from ghcli.weather.records import load_weather, table
 
     df = table(load_weather("greensboro", 415.0, 3600.0), 3600)
     df["time"] = pd.to_datetime(df["time"])
@@ -206,15 +206,15 @@ def test_failed_plan_keeps_the_previous_plan_and_a_replaced_forecast_is_used(sma
     finally:
         proc.stdin.close()
         assert proc.wait(timeout=120) == 0
-    from ghcli.store import Store
-    from ghcli.weather import load_weather
+    from ghcli.store.artifacts import Store
+    from ghcli.weather.records import load_weather
     from stages import weather as weather_stage
 
     about = json.loads((shared_store.root / "runs" / run / "run.json").read_text())
     store = Store(shared_store.root)
     day2 = store.get("plan", about["plans"][days[1]])
     from ghcli.config import load_config
-    from ghcli.context import RunContext
+    from ghcli.store.context import RunContext
 
     ctx = RunContext(config=load_config(cfg), store=store, quiet=True)
     new = weather_stage.key(ctx, load_weather(str(fc), 415.0, 3600.0), 300)
@@ -251,7 +251,7 @@ def test_kill_then_resume_loses_at_most_the_open_chunk(small_toml, shared_store,
     q.stdin.close()
     assert q.wait(timeout=60) == 0
     assert later[0]["plan"] == first[-1]["plan"]  # the same plan after the crash
-    from ghcli.runlog import read_log
+    from ghcli.control.runlog import read_log
 
     log = read_log(shared_store.root / "runs" / f"crash-{os.getpid()}")
     steps = log["step"].tolist()

@@ -13,7 +13,8 @@ import typer
 
 from ghcli.config import load_config
 from ghcli.errors import GhcliError
-from stages.cli import OVERRIDES, app
+from stages.cli import app
+from stages.cli.common import settings_of
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -43,8 +44,8 @@ def command_lines(text: str) -> list[str]:
 def check_command(line: str, config: Path) -> None:
     """Parse ``line`` as the real CLI would (options exist, types convert) and validate its values;
     raise AssertionError naming the problem."""
-    from ghcli.weather import parse_date
-    from stages.nmpc import parse_levels
+    from ghcli.weather.records import parse_date
+    from stages.cli.common import parse_levels
     from stages.plan import parse_x0
 
     gl = config.with_name("gl.toml")  # the GreenLight plant's configuration of docs/greenlight.md
@@ -69,8 +70,9 @@ def check_command(line: str, config: Path) -> None:
     except Exception as exc:  # click's usage errors
         raise AssertionError(f"{line!r}: {exc}") from None
     try:
-        load_config(params.get("config"), {OVERRIDES[k][0]: (OVERRIDES[k][1], v) for k, v in params.items()
-                                           if k in OVERRIDES and k != "x0" and v is not None})
+        settings = settings_of(cmd.callback.__wrapped__)
+        load_config(params.get("config"), {s.key: (s.flag, v) for k, v in params.items()
+                                           if (s := settings.get(k)) is not None and k != "x0" and v is not None})
         if params.get("date"):
             parse_date(params["date"])
         if isinstance(params.get("uncertainty"), str):

@@ -8,14 +8,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from stages import evaluate
+from stages import pipeline
 
 pytestmark = pytest.mark.slow  # solves NLPs or runs closed loops
 
 
 @pytest.fixture(scope="module")
 def result(small_ctx, small_policy):
-    return evaluate.run(small_ctx, [0.01, 0.1])
+    return pipeline.evaluation(small_ctx, [0.01, 0.1])
 
 
 def test_table_and_s_equals_v_minus_l(result):
@@ -32,8 +32,11 @@ def test_table_and_s_equals_v_minus_l(result):
         u = g[["u_V", "u_C", "u_Qh", "u_Qc"]].to_numpy()
         xn = g[["T_next", "C_next", "RH_next"]].to_numpy()
         out = np.maximum(np.array(b.x_soft_min) - xn, 0) + np.maximum(xn - np.array(b.x_soft_max), 0)
-        L = (e.p_E * h * A / 1000 * (p.P_v_max * u[:, 0] + p.P_h_max / e.COP_h * u[:, 2] + p.P_c_max / e.COP_c * u[:, 3])
-             + e.p_C * u[:, 1] * p.C_max_area * A * cfg.nmpc.dt / 1000 + h * A * out @ [e.c_T, e.c_C, e.c_RH]).sum()
+        L = (
+            e.p_E * h * A / 1000 * (p.P_v_max * u[:, 0] + p.P_h_max / e.COP_h * u[:, 2] + p.P_c_max / e.COP_c * u[:, 3])
+            + e.p_C * u[:, 1] * p.C_max_area * A * cfg.nmpc.dt / 1000
+            + h * A * out @ [e.c_T, e.c_C, e.c_RH]
+        ).sum()
         V = e.p_y * e.k_B_fruit * A * (g["B_next"].iloc[-1] - g["B"].iloc[0])
         row = runs[(runs["uncertainty"] == level) & (runs["controller"] == name)].iloc[0]
         assert row["L_eur"] == pytest.approx(L, rel=1e-9) and row["V_eur"] == pytest.approx(V, rel=1e-9, abs=1e-9)
@@ -41,8 +44,16 @@ def test_table_and_s_equals_v_minus_l(result):
     for level in ("0.01", "0.1"):
         for name in ("rules", "nmpc", "network"):
             s = result.metrics[level][name]
-            assert {"S_eur", "L_eur", "V_eur", "step_ms_mean", "step_ms_sd", "hard_violation_min",
-                    "soft_violation_min", "fallbacks"} <= set(s)
+            assert {
+                "S_eur",
+                "L_eur",
+                "V_eur",
+                "step_ms_mean",
+                "step_ms_sd",
+                "hard_violation_min",
+                "soft_violation_min",
+                "fallbacks",
+            } <= set(s)
     md = open(result.artifacts[2]).read()
     assert "| 1 % | nmpc |" in md and "| 10 % | network |" in md and "| 1 % | rules |" in md
     assert set(result.metrics["0.01"]["paired_vs_rules"]) == {"nmpc", "network"}
@@ -50,7 +61,7 @@ def test_table_and_s_equals_v_minus_l(result):
 
 def test_same_seed_same_table(small_ctx, small_policy, result):
     shutil.rmtree(small_ctx.store.path("evaluate", result.key))
-    again = evaluate.run(small_ctx, [0.01, 0.1])
+    again = pipeline.evaluation(small_ctx, [0.01, 0.1])
     assert not again.cached and again.key == result.key
     a, b = pd.read_parquet(result.artifacts[0]), pd.read_parquet(again.artifacts[0])
     cols = [c for c in a.columns if "ms" not in c]
@@ -63,9 +74,13 @@ def test_actuator_minimum_for_both_controllers(small_ctx, small_policy, result):
     cols = ["u_V", "u_C", "u_Qh", "u_Qc"]
     assert small_ctx.config.evaluate.min_input == 0  # the default: raw commands
     u_min = 0.05
-    on_ctx = dataclasses.replace(small_ctx, config=dataclasses.replace(
-        small_ctx.config, evaluate=dataclasses.replace(small_ctx.config.evaluate, min_input=u_min)))
-    on = evaluate.run(on_ctx, [0.01, 0.1])
+    on_ctx = dataclasses.replace(
+        small_ctx,
+        config=dataclasses.replace(
+            small_ctx.config, evaluate=dataclasses.replace(small_ctx.config.evaluate, min_input=u_min)
+        ),
+    )
+    on = pipeline.evaluation(on_ctx, [0.01, 0.1])
     assert on.key != result.key
     tr = pd.read_parquet(on.artifacts[1])
     for name in ("rules", "nmpc", "network"):
@@ -83,24 +98,30 @@ def test_safety_layer_catches_a_nonsense_network(small_ctx, small_policy):
     import dataclasses
 
     def ctx_with(**ev):
-        return dataclasses.replace(small_ctx, config=dataclasses.replace(
-            small_ctx.config, evaluate=dataclasses.replace(small_ctx.config.evaluate, **ev)))
+        return dataclasses.replace(
+            small_ctx,
+            config=dataclasses.replace(small_ctx.config, evaluate=dataclasses.replace(small_ctx.config.evaluate, **ev)),
+        )
 
-    on = evaluate.run(ctx_with(guard=False, band=False), [0.01], date="2001-07-20", policy_override=all_heat)
-    off = evaluate.run(ctx_with(guard=False, safety=False, band=False), [0.01], date="2001-07-20",
-                       policy_override=all_heat)
+    on = pipeline.evaluation(ctx_with(guard=False, band=False), [0.01], date="2001-07-20", policy_override=all_heat)
+    off = pipeline.evaluation(
+        ctx_with(guard=False, safety=False, band=False), [0.01], date="2001-07-20", policy_override=all_heat
+    )
     net_on, net_off = on.metrics["0.01"]["network"], off.metrics["0.01"]["network"]
     assert net_on["fallbacks"] > 0 and net_off["fallbacks"] == 0
     assert net_off["hard_violation_min"] > 0 and net_on["hard_violation_min"] < net_off["hard_violation_min"]
     # the guard (on by default) hands the states the heating drives into, which training never saw, to the
     # NMPC before the safety layer has to
-    guarded = evaluate.run(ctx_with(safety=False, band=False), [0.01], date="2001-07-20", policy_override=all_heat)
+    guarded = pipeline.evaluation(
+        ctx_with(safety=False, band=False), [0.01], date="2001-07-20", policy_override=all_heat
+    )
     net_g = guarded.metrics["0.01"]["network"]
     assert net_g["guard_fallbacks"] > 0 and net_g["fallbacks"] == 0
     assert net_g["hard_violation_min"] < net_off["hard_violation_min"]
     # the band check hands the steps that would leave the soft band to the NMPC, counted apart
-    band = evaluate.run(ctx_with(guard=False, safety=False, band=True), [0.01], date="2001-07-20",
-                        policy_override=all_heat)
+    band = pipeline.evaluation(
+        ctx_with(guard=False, safety=False, band=True), [0.01], date="2001-07-20", policy_override=all_heat
+    )
     net_b = band.metrics["0.01"]["network"]
     assert net_b["band_fallbacks"] > 0 and net_b["fallbacks"] == 0 and net_b["guard_fallbacks"] == 0
     assert net_b["soft_violation_min"] < net_off["soft_violation_min"]
@@ -109,8 +130,10 @@ def test_safety_layer_catches_a_nonsense_network(small_ctx, small_policy):
 def test_cli_json(runner, small_ctx, small_policy, small_toml):
     from tests.conftest import invoke_json
 
-    out = invoke_json(runner, ["evaluate", "--uncertainty", "0.1", "--config", str(small_toml),
-                               "--cache-dir", str(small_ctx.store.root)])
+    out = invoke_json(
+        runner,
+        ["evaluate", "--uncertainty", "0.1", "--config", str(small_toml), "--cache-dir", str(small_ctx.store.root)],
+    )
     assert out["stage"] == "evaluate" and len(out["artifacts"]) == 4
     assert set(out["metrics"]["0.1"]) >= {"nmpc", "network", "paired_S_diff_eur"}
 
@@ -119,7 +142,7 @@ def test_whole_pipeline_on_a_users_epw(runner, small_toml, tmp_path):
     """--weather FILE reaches every stage: dataset, DAgger, training and evaluation all record that file's key."""
     import json
 
-    from ghcli.weather import load_weather
+    from ghcli.weather.records import load_weather
     from stages import weather as weather_stage
     from stages.cli import app
     from tests.conftest import invoke_json
@@ -130,11 +153,29 @@ def test_whole_pipeline_on_a_users_epw(runner, small_toml, tmp_path):
     data["T_out"] = data["T_out"] - 8.0  # a colder climate than the default
     epw = write_epw(data, tmp_path / "cold.epw")
     cache = tmp_path / "c"
-    out = invoke_json(runner, ["evaluate", "--weather", str(epw), "--start", "12-01", "--months", "0.1", "--days", "1",
-                               "--uncertainty", "0.1", "--config", str(small_toml), "--cache-dir", str(cache)])
+    out = invoke_json(
+        runner,
+        [
+            "evaluate",
+            "--weather",
+            str(epw),
+            "--start",
+            "12-01",
+            "--months",
+            "0.1",
+            "--days",
+            "1",
+            "--uncertainty",
+            "0.1",
+            "--config",
+            str(small_toml),
+            "--cache-dir",
+            str(cache),
+        ],
+    )
     from ghcli.config import load_config
-    from ghcli.context import RunContext
-    from ghcli.store import Store
+    from ghcli.store.artifacts import Store
+    from ghcli.store.context import RunContext
 
     ctx = RunContext(config=load_config(small_toml), store=Store(cache), quiet=True)
     user = load_weather(str(epw))
@@ -149,8 +190,26 @@ def test_whole_pipeline_on_a_users_epw(runner, small_toml, tmp_path):
             assert m["payload"]["weather_key"] == want, m["stage"]
     assert all(m["payload"]["date"].startswith("2001-12") for m in metas if m["stage"] in ("plan", "shard"))
     assert out["metrics"]["0.1"]["network"]["runs"] == 1
-    res = runner.invoke(app, ["evaluate", "--weather", str(epw), "--start", "12-01", "--months", "0.1", "--days", "1",
-                              "--uncertainty", "0.1", "--config", str(small_toml), "--cache-dir", str(cache)])
+    res = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--weather",
+            str(epw),
+            "--start",
+            "12-01",
+            "--months",
+            "0.1",
+            "--days",
+            "1",
+            "--uncertainty",
+            "0.1",
+            "--config",
+            str(small_toml),
+            "--cache-dir",
+            str(cache),
+        ],
+    )
     assert res.exit_code == 0 and "(cached)" in res.stdout and "on cold.epw" in res.stdout
 
 
@@ -159,8 +218,21 @@ def test_network_in_another_climate(runner, small_ctx, small_policy, small_toml)
     from stages.cli import app
     from tests.conftest import invoke_json
 
-    args = ["evaluate", "--model", small_policy.key[:10], "--weather", "bleiswijk", "--days", "2", "--uncertainty",
-            "0.01", "--config", str(small_toml), "--cache-dir", str(small_ctx.store.root)]
+    args = [
+        "evaluate",
+        "--model",
+        small_policy.key[:10],
+        "--weather",
+        "bleiswijk",
+        "--days",
+        "2",
+        "--uncertainty",
+        "0.01",
+        "--config",
+        str(small_toml),
+        "--cache-dir",
+        str(small_ctx.store.root),
+    ]
     out = invoke_json(runner, args)
     runs = pd.read_parquet(out["artifacts"][0])
     assert sorted(runs["date"].unique()) == ["2009-10-20", "2010-02-07"]  # spread over the whole record
@@ -180,7 +252,19 @@ def test_network_in_another_climate(runner, small_ctx, small_policy, small_toml)
 def test_model_at_home_uses_its_held_out_days(runner, small_ctx, small_policy, small_toml):
     from tests.conftest import invoke_json
 
-    out = invoke_json(runner, ["evaluate", "--model", small_policy.key, "--uncertainty", "0.01", "--config",
-                               str(small_toml), "--cache-dir", str(small_ctx.store.root)])
+    out = invoke_json(
+        runner,
+        [
+            "evaluate",
+            "--model",
+            small_policy.key,
+            "--uncertainty",
+            "0.01",
+            "--config",
+            str(small_toml),
+            "--cache-dir",
+            str(small_ctx.store.root),
+        ],
+    )
     assert out["metrics"]["dates"] == small_policy.meta["metrics"]["test_days"][:1]
     assert out["metrics"]["trained_on"] == out["metrics"]["weather"] == "greensboro"

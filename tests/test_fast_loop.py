@@ -11,16 +11,18 @@ import numpy as np
 import pytest
 import torch
 
-from ghcli.closed_loop import day_inputs, run_loop, tracking_rmse
 from ghcli.config import Config
-from ghcli.economics import score
-from ghcli.model import INPUT_NAMES, STATE_NAMES
-from ghcli.network_controller import NetworkController
-from ghcli.nmpc import TrackingNmpc
-from ghcli.ocp import DayPlanner
-from ghcli.policy import NumpyPolicy, PolicyNet, PolicyWeights
-from ghcli.simulate import plant
-from ghcli.weather import day_weather, load_weather
+from ghcli.control.day import day_inputs
+from ghcli.control.loop import run_loop, tracking_rmse
+from ghcli.control.network import NetworkController
+from ghcli.learning.fit import PolicyNet, weights_of
+from ghcli.learning.policy import NumpyPolicy
+from ghcli.model.economics import score
+from ghcli.model.signals import INPUT_NAMES, STATE_NAMES
+from ghcli.plants.factory import cvodes_plant
+from ghcli.solvers.nmpc import TrackingNmpc
+from ghcli.solvers.planner import DayPlanner
+from ghcli.weather.records import day_weather, load_weather
 
 DATE = dt.date(2001, 6, 15)
 N_PLAN, N_LOOP = 12, 60  # one hour: 12 plan steps of 300 s, 60 control steps of 60 s
@@ -47,7 +49,7 @@ def test_one_hour_plan_converges_inside_the_box(hour):
 
 def _loop(cfg, rec, sol, ctrl, level=0.1):
     refs, d_fc, d_act = day_inputs(cfg, rec, DATE, sol.x, sol.u, level, 0, N_LOOP)
-    return run_loop(cfg, plant(cfg), ctrl, refs, d_fc, d_act, sol.x[0], N_LOOP), refs
+    return run_loop(cfg, cvodes_plant(cfg, DATE, 0), ctrl, refs, d_fc, d_act, sol.x[0], N_LOOP), refs
 
 
 def test_nmpc_tracks_the_hour_and_the_loop_is_reproducible(hour):
@@ -64,28 +66,13 @@ def test_nmpc_tracks_the_hour_and_the_loop_is_reproducible(hour):
 def test_untrained_network_is_kept_in_the_box_by_its_safety_layer(hour):
     cfg, rec, sol = hour
     torch.manual_seed(0)
-    w = PolicyWeights.from_net(PolicyNet((8, 8)))
+    w = weights_of(PolicyNet((8, 8)))
     net = NetworkController(cfg, NumpyPolicy(w), NumpyPolicy(w), True, TrackingNmpc(cfg))
     res, _ = _loop(cfg, rec, sol, net)
     b = cfg.bounds
     assert np.all(np.isfinite(res.x)) and np.all((res.u >= 0) & (res.u <= 1))
     assert np.all(res.x[:, 0] >= b.x_hard_min[0] - 0.5) and np.all(res.x[:, 0] <= b.x_hard_max[0] + 0.5)
     assert res.info["fallback"].dtype == bool and len(res.info["fallback"]) == N_LOOP
-
-
-def test_replanning_forecast_carries_the_measured_error_and_lets_it_decay():
-    from ghcli.replan import corrected_forecast, error_scale, measured_error
-
-    cfg = Config()
-    f = np.tile([10.0, 415.0, 6.0, 300.0], (4, 1))
-    d_now = np.array([12.0, 430.0, 6.3, 330.0])
-    e = measured_error(cfg, d_now, f[0])
-    lead = np.array([0.0, 1800.0, 3600.0, 36000.0])
-    out = corrected_forecast(cfg, f, d_now, f[0], lead)
-    assert np.allclose(out[0], d_now)  # now: the measurement
-    decay = np.exp(-lead / cfg.weather.error_tau_s)
-    assert np.allclose(out - f, decay[:, None] * e[None, :] * error_scale(f, cfg.weather.error_T_floor))
-    assert np.allclose(corrected_forecast(cfg, f, d_now, f[0], lead, "none"), f)
 
 
 def test_a_figure_of_the_hour(hour, tmp_path):
@@ -99,14 +86,15 @@ def test_a_figure_of_the_hour(hour, tmp_path):
 
 
 def test_c_export_of_an_untrained_network_matches_numpy(tmp_path):
-    from ghcli.export import compile_c, compiler
+    from ghcli.learning.export import compile_c
+    from ghcli.toolchain import c_compiler
 
     torch.manual_seed(1)
-    w = PolicyWeights.from_net(PolicyNet((6, 6)))
+    w = weights_of(PolicyNet((6, 6)))
     from ghcli.errors import GhcliError
-    from ghcli.export import CPolicy
+    from ghcli.learning.export import CPolicy
 
-    if compiler() is None:  # without one the C export says so (CI installs gcc, so the numbers are checked)
+    if c_compiler() is None:  # without one the C export says so (CI installs gcc, so the numbers are checked)
         with pytest.raises(GhcliError, match="no C compiler"):
             compile_c(w, tmp_path)
         return
@@ -118,7 +106,7 @@ def test_c_export_of_an_untrained_network_matches_numpy(tmp_path):
 
 
 def test_plant_sim_requests_are_what_the_runtime_reads():
-    from ghcli.protocol import parse_request
+    from ghcli.control.protocol import parse_request
     from stages.plant_sim import measurement
 
     x, d = np.array([19.123456789, 612.5, 71.25, 1.0123]), np.array([11.5, 421.0, 7.25, 123.4])
@@ -127,9 +115,8 @@ def test_plant_sim_requests_are_what_the_runtime_reads():
 
 
 def test_a_runs_report_scores_its_log_as_evaluate_does(hour, tmp_path):
-    from ghcli.runlog import RunLog
-    from ghcli.store import Store
-    from stages import control
+    from ghcli.control.runlog import RunLog, report
+    from ghcli.store.artifacts import Store
 
     cfg, rec, sol = hour
     res, _ = _loop(cfg, rec, sol, TrackingNmpc(cfg))
@@ -142,7 +129,7 @@ def test_a_runs_report_scores_its_log_as_evaluate_does(hour, tmp_path):
                "source": "nmpc", "error": "", "answer_ms": 1.0}
         log.append(k, row)
     log.close()
-    rep = control.report(store, "hour", cfg)["days"][DATE.isoformat()]
+    rep = report(store, "hour", cfg)["days"][DATE.isoformat()]
     want = score(res.x[:N_LOOP], res.u[:N_LOOP - 1], cfg.nmpc.dt, cfg)
     assert rep["S_eur"] == pytest.approx(want["S_eur"]) and rep["steps"] == N_LOOP
     assert rep["sources"] == {"nmpc": N_LOOP}
@@ -150,7 +137,7 @@ def test_a_runs_report_scores_its_log_as_evaluate_does(hour, tmp_path):
 
 def test_control_refuses_a_short_token(tmp_path):
     from ghcli.errors import GhcliError
-    from stages.control_serve import read_token
+    from stages.control.serve import read_token
 
     f = tmp_path / "t"
     f.write_text("short")

@@ -14,9 +14,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ghcli.closed_loop import W_NAMES
-from ghcli.store import Store
-from stages import generate
+from ghcli.model.signals import W_NAMES
+from ghcli.store.artifacts import Store
+from stages import generate, pipeline
 
 pytestmark = pytest.mark.slow  # solves NLPs or runs closed loops
 
@@ -88,7 +88,7 @@ def test_corrupt_shard_is_detected_and_recomputed(tmp_path, small_ctx, small_dat
     victim = sorted((root / "shard").glob("*/data.parquet"))[1]
     victim.write_bytes(victim.read_bytes()[:-200])
     ctx = dataclasses.replace(small_ctx, store=store)
-    res = generate.run(ctx, jobs=1)
+    res = pipeline.dataset(ctx, jobs=1)
     assert res.metrics["shards_computed"] == 1 and res.key == small_dataset
     assert res.metrics["rows_sha256"] == generate.rows_digest(small_ctx.store, small_dataset)
     pd.testing.assert_frame_equal(_rows(store, res.key), _rows(small_ctx.store, small_dataset))
@@ -103,7 +103,7 @@ def test_dask_cluster_on_loopback(tmp_path, small_ctx, small_dataset):
                       dashboard_address=None) as cluster:
         assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
         ctx = dataclasses.replace(small_ctx, store=Store(tmp_path / "dask"))
-        res = generate.run(ctx, backend="dask", address=cluster.scheduler_address)
+        res = pipeline.dataset(ctx, backend="dask", address=cluster.scheduler_address)
     assert res.metrics["shards_computed"] == 3 and res.key == small_dataset
     pd.testing.assert_frame_equal(_rows(ctx.store, res.key), _rows(small_ctx.store, small_dataset))
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from ghcli.config import Config
-from ghcli.greenlight import GreenLightPlant, export, plant_mods
+from ghcli.plants.greenlight import GreenLightPlant, export, plant_mods
 
 PYTHON = os.environ.get("GHCLI_GREENLIGHT_PYTHON", "")
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(
@@ -83,7 +83,10 @@ def test_the_rebuild_reproduces_greenlights_own_solver(tmp_path):
     sys.path.insert(0, str(BENCH))
     from greenlight_plant_check import rebuild_day
 
-    ref = {(v["record"], v["day"]): v for v in json.loads((BENCH / "results/greenlight_reference.json").read_text()).values()}
+    ref = {
+        (v["record"], v["day"]): v
+        for v in json.loads((BENCH / "results/greenlight_reference.json").read_text()).values()
+    }
     got = rebuild_day(str(Path(PYTHON).expanduser()), "greensboro", dt.date(2001, 6, 15), tmp_path, tmp_path)
     r = ref[("greensboro", "2001-06-15")]
     assert np.max(np.abs(np.asarray(got["tAir"]) - np.asarray(r["series"]["tAir"]))) < 0.05
@@ -92,21 +95,21 @@ def test_the_rebuild_reproduces_greenlights_own_solver(tmp_path):
 
 
 def test_a_closed_loop_on_greenlight_starts_from_its_spun_up_state(exported, gl_cfg):
-    from ghcli.economics import score
-    from ghcli.rules import RulesController
-    from ghcli.simulate import simulate_day
-    from ghcli.weather import load_weather
+    from ghcli.control.day import simulate_day
+    from ghcli.control.rules import RulesController
+    from ghcli.model.economics import score
+    from ghcli.weather.records import load_weather
 
     rec = load_weather("greensboro")
     date = dt.date(2001, 4, 15)
     plant = GreenLightPlant(exported, gl_cfg.nmpc.dt, gl_cfg.model)
     plan_x = np.tile([20.0, 600.0, 75.0, 1.0], (289, 1))  # references the rules do not read
     plan_u = np.zeros((288, 4))
-    day = simulate_day(gl_cfg, rec, date, plan_x, plan_u, RulesController(gl_cfg), 0.01, 0, 240, plant_=plant)
+    day = simulate_day(gl_cfg, rec, date, plan_x, plan_u, RulesController(gl_cfg), 0.01, 0, 240, plant=plant)
     x = day.result.x
     assert np.all(np.isfinite(x)) and x[0, 3] == 1.0
     assert not np.allclose(x[0, :3], plan_x[0, :3])  # GreenLight's own midnight state, not the plan's start
-    again = simulate_day(gl_cfg, rec, date, plan_x, plan_u, RulesController(gl_cfg), 0.01, 0, 240, plant_=plant)
+    again = simulate_day(gl_cfg, rec, date, plan_x, plan_u, RulesController(gl_cfg), 0.01, 0, 240, plant=plant)
     assert np.array_equal(again.result.x, x)  # the same spun-up state for every controller and draw
     m = score(x, day.result.u, gl_cfg.nmpc.dt, gl_cfg)
     assert np.isfinite(m["S_eur"]) and m["V_eur"] != 0.0

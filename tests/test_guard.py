@@ -8,10 +8,11 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from ghcli.closed_loop import W_NAMES
-from ghcli.export import CPolicy, ExtensionPolicy, compile_c, compile_extension, to_c, to_onnx
-from ghcli.guard import Guard
-from stages import generate, train
+from ghcli.learning.export import CPolicy, ExtensionPolicy, compile_c, compile_extension, to_c, to_onnx
+from ghcli.learning.fit import split_days
+from ghcli.learning.guard import Guard
+from ghcli.model.signals import W_NAMES
+from stages import generate
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,8 @@ def test_guard_flags_far_inputs_and_passes_the_training_rows(rows):
     n = len(rows[1::2])
     floor = 1 - (1 - 0.999) - 0.01 - 1 / n
     assert g.known(rows[::2]).mean() >= floor
-    val = rows[1::2]  # each test leaves out of these its share: d2 1 - q, the box its budget (unless even min-max cannot)
+    val = rows[1::2]  # each test leaves out of these its share: d2 1 - q, the box its budget
+    # (unless even min-max cannot)
     assert np.mean(g.d2(val) > g.d2_max) <= 1 - 0.999 + 1 / n
     assert np.mean(~g.in_box(val)) <= 0.01 or g.box_level == 1.0
     assert not np.any(g.known(far_rows(rows)))
@@ -49,7 +51,7 @@ def test_trained_network_carries_its_guard(weights, small_policy, small_ctx, sma
     assert m["guard_d2_max"] == g.d2_max and m["guard_bytes"] == 740 and m["guard_box_level"] == g.box_level
     df = generate.load_rows(small_ctx.store, small_dataset)
     df = df[df["success"].astype(bool)]
-    _, val, test = train.split_days(df["day"].to_numpy(), small_ctx.config.seed, small_ctx.config.train.val_fraction)
+    _, val, test = split_days(df["day"].to_numpy(), small_ctx.config.seed, small_ctx.config.train.val_fraction)
     for name, days in (("val", val), ("test", test)):  # the reported shares are the guard's on those rows
         x = df[df["day"].isin(days)][list(W_NAMES)].to_numpy()
         assert m[f"guard_outside_{name}"] == pytest.approx(float(np.mean(~g.known(x))))
@@ -67,7 +69,7 @@ def test_guard_fit_threshold_is_the_validation_quantile():
 
 
 def test_guard_box_is_the_narrowest_within_the_budget():
-    from ghcli.guard import BOX_LEVELS, BOX_MARGIN
+    from ghcli.learning.guard import BOX_LEVELS, BOX_MARGIN
 
     rng = np.random.default_rng(4)
     x = rng.normal(size=(40000, 16))
@@ -76,7 +78,10 @@ def test_guard_box_is_the_narrowest_within_the_budget():
     assert out <= 0.01 and g.box_level in BOX_LEVELS
     i = BOX_LEVELS.index(g.box_level)
     if i > 0:  # the next narrower box leaves more than the budget out
-        lo, hi = np.quantile(x[:30000], 1 - BOX_LEVELS[i - 1], axis=0), np.quantile(x[:30000], BOX_LEVELS[i - 1], axis=0)
+        lo, hi = (
+            np.quantile(x[:30000], 1 - BOX_LEVELS[i - 1], axis=0),
+            np.quantile(x[:30000], BOX_LEVELS[i - 1], axis=0),
+        )
         lo, hi = lo - BOX_MARGIN * (hi - lo), hi + BOX_MARGIN * (hi - lo)
         assert np.mean(np.any((x[30000:] < lo) | (x[30000:] > hi), axis=1)) > 0.01
     w = x[30000].copy()
@@ -131,20 +136,28 @@ def test_guard_file_is_checked(weights, tmp_path):
 def test_guarded_steps_are_the_nmpc_and_counted(small_cfg, shared_store, weights, rows):
     """With a threshold no input meets, every network step is the NMPC's and counted as a guard
     fallback, not as a safety fallback; with the trained threshold the training-like steps stay the network's."""
-    from ghcli.network_controller import NetworkController
-    from ghcli.policy import NumpyPolicy
-    from ghcli.simulate import controller
+    from ghcli.control.network import NetworkController
+    from ghcli.learning.policy import NumpyPolicy
+    from ghcli.solvers.factories import tracking_nmpc
 
-    nmpc, ref = controller(small_cfg, shared_store), NumpyPolicy(weights)
+    nmpc, ref = tracking_nmpc(small_cfg, shared_store), NumpyPolicy(weights)
     trained = Guard.fit(rows[::2], rows[1::2], 0.999)
     nothing = dataclasses.replace(trained, d2_max=1e-30)
-    x, xref, uref, d = rows[5, :4], np.tile(rows[5, 4:8], (6, 1)), np.tile(rows[5, 8:12], (5, 1)), np.tile(rows[5, 12:], (5, 1))
-    net = NetworkController(small_cfg, ref, ref, safety=True, fallback=controller(small_cfg, shared_store), guard=nothing)
+    x, xref, uref, d = (
+        rows[5, :4],
+        np.tile(rows[5, 4:8], (6, 1)),
+        np.tile(rows[5, 8:12], (5, 1)),
+        np.tile(rows[5, 12:], (5, 1)),
+    )
+    net = NetworkController(
+        small_cfg, ref, ref, safety=True, fallback=tracking_nmpc(small_cfg, shared_store), guard=nothing
+    )
     step = net.step(x, xref, uref, d)
     want = nmpc.step(x, xref, uref, d)
     assert step.guarded and not step.fallback and np.allclose(step.u, want.u, atol=1e-9)
-    net = NetworkController(small_cfg, ref, ref, safety=True, fallback=controller(small_cfg, shared_store),
-                            guard=trained)
+    net = NetworkController(
+        small_cfg, ref, ref, safety=True, fallback=tracking_nmpc(small_cfg, shared_store), guard=trained
+    )
     step = net.step(x, xref, uref, d)
     assert trained.known(rows[5]) == (not step.guarded)
     if not step.guarded:
@@ -155,9 +168,9 @@ def test_band_steps_are_the_nmpc_and_counted(small_cfg, shared_store, weights, r
     """With ``evaluate.band`` a network step whose one-step prediction leaves the soft band (full heating at
     the band's upper edge of T, still inside the hard box) is the NMPC's u, counted as a band fallback apart
     from safety and guard fallbacks; without it, the network's u is applied."""
-    from ghcli.network_controller import NetworkController
-    from ghcli.policy import NumpyPolicy
-    from ghcli.simulate import controller
+    from ghcli.control.network import NetworkController
+    from ghcli.learning.policy import NumpyPolicy
+    from ghcli.solvers.factories import tracking_nmpc
 
     def all_heat(w):
         return np.array([0.0, 0.0, 1.0, 0.0])
@@ -166,14 +179,15 @@ def test_band_steps_are_the_nmpc_and_counted(small_cfg, shared_store, weights, r
     x = rows[5, :4].copy()
     x[0] = b.x_soft_max[0] - 0.05
     xref, uref, d = np.tile(x, (6, 1)), np.tile(rows[5, 8:12], (5, 1)), np.tile(rows[5, 12:], (5, 1))
-    ref, nmpc = NumpyPolicy(weights), controller(small_cfg, shared_store)
-    plain = NetworkController(small_cfg, all_heat, ref, safety=True, fallback=controller(small_cfg, shared_store))
+    ref, nmpc = NumpyPolicy(weights), tracking_nmpc(small_cfg, shared_store)
+    plain = NetworkController(small_cfg, all_heat, ref, safety=True, fallback=tracking_nmpc(small_cfg, shared_store))
     x_next = np.asarray(plain.F(x, np.array([0.0, 0.0, 1.0, 0.0]), d[0])).ravel()
     assert b.x_soft_max[0] < x_next[0] < b.x_hard_max[0]  # the case: out of the soft band, inside the hard box
     step = plain.step(x, xref, uref, d)
     assert not step.banded and not step.fallback and np.allclose(step.u, [0, 0, 1, 0])
-    banded = NetworkController(small_cfg, all_heat, ref, safety=True, fallback=controller(small_cfg, shared_store),
-                               band=True)
+    banded = NetworkController(
+        small_cfg, all_heat, ref, safety=True, fallback=tracking_nmpc(small_cfg, shared_store), band=True
+    )
     step = banded.step(x, xref, uref, d)
     want = nmpc.step(x, xref, uref, d)
     assert step.banded and not step.fallback and not step.guarded and np.allclose(step.u, want.u, atol=1e-9)
@@ -181,12 +195,16 @@ def test_band_steps_are_the_nmpc_and_counted(small_cfg, shared_store, weights, r
 
 def test_the_band_checks_fallback_nmpc_weighs_the_soft_band(small_cfg):
     """With the band check on, the fallback NMPC is built with ``nmpc.c_soft = evaluate.band_c_soft``
-    (``stages.evaluate.band_fallback_config``); with it off, the NMPC's own configuration."""
-    from stages.evaluate import band_fallback_config
+    (``ghcli.control.assembly.band_fallback_config``); with it off, the NMPC's own configuration."""
+    from ghcli.control.assembly import band_fallback_config
 
     def with_eval(**ev):
         return dataclasses.replace(small_cfg, evaluate=dataclasses.replace(small_cfg.evaluate, **ev))
 
-    assert band_fallback_config(with_eval(band=True, band_c_soft=(250.0, 25.0, 35.0))).nmpc.c_soft == (250.0, 25.0, 35.0)
+    assert band_fallback_config(with_eval(band=True, band_c_soft=(250.0, 25.0, 35.0))).nmpc.c_soft == (
+        250.0,
+        25.0,
+        35.0,
+    )
     assert band_fallback_config(with_eval(band=False, band_c_soft=(250.0, 25.0, 35.0))).nmpc == small_cfg.nmpc
     assert band_fallback_config(with_eval(band=True, band_c_soft=(0.0, 0.0, 0.0))).nmpc.c_soft == (0.0, 0.0, 0.0)

@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ghcli.store import Store
+from ghcli.store.artifacts import Store
 from stages.cli import app
 
 # ---------------------------------------------------------------- helpers
@@ -361,7 +361,7 @@ def test_bad_weather_file(runner, cache, tmp_path, kind, words):
 
 def test_short_nan_gap_is_interpolated(tmp_path):
     """A 30-minute gap in 5-minute data is filled (the path pandas 3 made read-only)."""
-    from ghcli.weather import load_weather
+    from ghcli.weather.records import load_weather
 
     df = _five_minute(tmp_path)
     df["T_out"] = np.linspace(10, 20, len(df))
@@ -374,7 +374,7 @@ def test_short_nan_gap_is_interpolated(tmp_path):
 
 def test_time_zone_offsets_become_standard_time(tmp_path):
     """A file in CET/CEST across the October change: one standard-time axis, no repeated hour."""
-    from ghcli.weather import load_weather
+    from ghcli.weather.records import load_weather
 
     utc = pd.date_range("2020-10-24T00:00Z", periods=96, freq="h")
     local = utc.tz_convert("Europe/Amsterdam")
@@ -387,7 +387,7 @@ def test_time_zone_offsets_become_standard_time(tmp_path):
 
 
 def test_co2_setting_applies_where_the_record_has_none():
-    from ghcli.weather import load_weather
+    from ghcli.weather.records import load_weather
 
     assert load_weather("greensboro", co2_ppm=800).data["C_out"].eq(800).all()
     nl = load_weather("bleiswijk", co2_ppm=800).data["C_out"]
@@ -500,7 +500,8 @@ def test_stage_versions_cover_every_stage_in_the_store(tmp_path):
     from stages import STAGE_VERSIONS
 
     store = Store(tmp_path / "c")
-    old = store.put("shard", "c" * 64, {"version": STAGE_VERSIONS["shard"] - 1}, tables={"a.parquet": pa.table({"v": [1]})})
+    old = store.put("shard", "c" * 64, {"version": STAGE_VERSIONS["shard"] - 1},
+                    tables={"a.parquet": pa.table({"v": [1]})})
     removed = store.gc(STAGE_VERSIONS)
     assert [r["reason"] for r in removed] == ["outdated stage version"] and not old.path.exists()
 
@@ -511,7 +512,7 @@ def test_stage_versions_cover_every_stage_in_the_store(tmp_path):
 def _forge(small_policy, tmp_path, mutate) -> Path:
     """A copy of the small store whose policy file is replaced by ``mutate`` and re-hashed, so only the
     content checks can catch it."""
-    from ghcli.store import _meta_digest, file_sha256
+    from ghcli.store.artifacts import _meta_digest, file_sha256
     from stages import train
 
     root = tmp_path / "forged"
@@ -521,12 +522,14 @@ def _forge(small_policy, tmp_path, mutate) -> Path:
 
     blob = (art / train.POLICY_FILE).read_bytes()
     n = int.from_bytes(blob[:8], "little")
-    meta = json.loads(blob[8:8 + n])["__metadata__"]
+    meta = json.loads(blob[8 : 8 + n])["__metadata__"]
     tensors, meta = mutate(dict(load(blob)), dict(meta))
     (art / train.POLICY_FILE).write_bytes(save(tensors, metadata=meta))
     doc = json.loads((art / "meta.json").read_text())
-    doc["files"][train.POLICY_FILE] = {"sha256": file_sha256(art / train.POLICY_FILE),
-                                       "bytes": (art / train.POLICY_FILE).stat().st_size}
+    doc["files"][train.POLICY_FILE] = {
+        "sha256": file_sha256(art / train.POLICY_FILE),
+        "bytes": (art / train.POLICY_FILE).stat().st_size,
+    }
     doc["meta_sha256"] = _meta_digest(doc)
     (art / "meta.json").write_text(json.dumps(doc))
     return root
@@ -547,8 +550,12 @@ def test_forged_weights_are_refused_before_export(runner, small_policy, tmp_path
     mutate, words = FORGERIES[forgery]
     root = _forge(small_policy, tmp_path, mutate)
     out = tmp_path / "out"
-    refuse(runner, ["export", "--format", "c", "--model", small_policy.key, "--out", str(out), "--cache-dir", str(root)],
-           root, words)
+    refuse(
+        runner,
+        ["export", "--format", "c", "--model", small_policy.key, "--out", str(out), "--cache-dir", str(root)],
+        root,
+        words,
+    )
     assert not out.exists()
 
 
@@ -565,7 +572,9 @@ def test_tampered_weights_are_reported_kept_and_retrained(small_ctx, small_polic
     f.write_bytes(bytes(blob))
     notices: list[str] = []
     ctx = dataclasses.replace(small_ctx, store=Store(root, notice=notices.append))
-    art, cached = train.get(ctx, small_policy.meta["payload"]["dataset"])
+    from stages import pipeline
+
+    art, cached = pipeline.network(ctx, small_policy.meta["payload"]["dataset"])
     assert not cached and art.key == small_policy.key  # retrained visibly, under the same key
     assert len(notices) == 1 and "policy.safetensors does not match its recorded hash" in notices[0]
     kept = list((root / ".trash").iterdir())
@@ -576,8 +585,12 @@ def test_tampered_weights_are_reported_kept_and_retrained(small_ctx, small_polic
 
 
 def _interrupt_when(args: list[str], marker: str, cache: Path, delay: float) -> subprocess.CompletedProcess:
-    proc = subprocess.Popen([sys.executable, "-m", "stages.cli", *args, "--cache-dir", str(cache)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "stages.cli", *args, "--cache-dir", str(cache)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     seen = []
     deadline = time.time() + 240
     while time.time() < deadline:
@@ -603,8 +616,11 @@ def test_ctrl_c_during_a_plan_stores_nothing(tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_during_the_nmpc_loop_exits_130(tmp_path):
     cache = tmp_path / "c"
-    subprocess.run([sys.executable, "-m", "stages.cli", "plan", "--date", "2001-07-15", "--cache-dir", str(cache)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "stages.cli", "plan", "--date", "2001-07-15", "--cache-dir", str(cache)],
+        check=True,
+        capture_output=True,
+    )
     res = _interrupt_when(["nmpc", "--date", "2001-07-15", "--uncertainty", "0.1"], "closed loop of", cache, 1.0)
     assert res.returncode == 130, res.stderr
     assert "interrupted" in res.stderr and "Traceback" not in res.stderr and "RuntimeError" not in res.stderr

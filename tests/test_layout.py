@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from ghcli.config import Config
-from ghcli.layout import Layout
-from ghcli.model import ND, NU, NX
-from ghcli.nmpc import TrackingNmpc
-from ghcli.ocp import X_SCALE, DayPlanner, coarse_config
+from ghcli.model.signals import ND, NU, NX
+from ghcli.solvers.coarse import coarse_config
+from ghcli.solvers.layout import Layout
+from ghcli.solvers.nmpc import TrackingNmpc
+from ghcli.solvers.planner import X_SCALE, DayPlanner
 
 CFG = Config()
 
@@ -78,7 +79,12 @@ def test_the_nmpcs_layouts_are_its_vectors_and_its_former_offsets():
     assert (nm.nlp["x"].numel(), nm.nlp["p"].numel(), nm.nlp["g"].numel()) == (nm.w_layout.size, nm.p_layout.size,
                                                                               nm.g_layout.size)
     rng = np.random.default_rng(1)
-    x, xref, uref, d = rng.uniform(0, 1, 4), rng.uniform(0, 1, (N + 1, 4)), rng.uniform(0, 1, (N, 4)), rng.uniform(0, 1, (N, 4))
+    x, xref, uref, d = (
+        rng.uniform(0, 1, 4),
+        rng.uniform(0, 1, (N + 1, 4)),
+        rng.uniform(0, 1, (N, 4)),
+        rng.uniform(0, 1, (N, 4)),
+    )
     p = nm.p_layout.pack(x0=x, Xref=xref, Uref=uref, D=d)
     assert np.array_equal(p, np.concatenate([x, xref.ravel(), uref.ravel(), d.ravel()]))
     cold = nm._shifted(x, uref)

@@ -13,7 +13,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from ghcli.config import GreenhouseParams
-from ghcli.model import (
+from ghcli.model.greenhouse import (
     build_rhs,
     canopy_photosynthesis,
     greenhouse_fluxes,
@@ -117,7 +117,7 @@ def test_flag_resolutions():
 def test_cooler_total_heat_is_its_capacity_and_is_priced():
     """Sensible + latent heat removed by the cooler equals u_Qc P_c_max, and that total is what L_cool prices."""
     from ghcli.config import Config
-    from ghcli.economics import cost_parts
+    from ghcli.model.economics import cost_parts
 
     cfg = Config()
     rng = np.random.default_rng(3)
@@ -147,7 +147,7 @@ def test_heat_pump_adds_no_vapour_and_gas_heater_adds_vapour_and_co2_and_pays_ga
     import dataclasses
 
     from ghcli.config import Config
-    from ghcli.economics import cost_parts
+    from ghcli.model.economics import cost_parts
 
     hp = greenhouse_fluxes(X, [0, 0, 1, 0], D, P)
     assert P.heater == "heat_pump"
@@ -161,8 +161,11 @@ def test_heat_pump_adds_no_vapour_and_gas_heater_adds_vapour_and_co2_and_pays_ga
     gas_cfg = dataclasses.replace(cfg, model=gas_p)
     u = np.array([0.0, 0.0, 1.0, 0.0])
     kwh = P.P_h_max * P.k_A_gh / 1000  # one hour of full heat [kWh]
-    assert float(cost_parts(np.array(X), u, 3600.0, cfg)["L_heat"]) == pytest.approx(kwh * cfg.economics.p_E / cfg.economics.COP_h)
-    assert float(cost_parts(np.array(X), u, 3600.0, gas_cfg)["L_heat"]) == pytest.approx(kwh * cfg.economics.p_gas / P.eta_gas)
+    e = cfg.economics
+    assert float(cost_parts(np.array(X), u, 3600.0, cfg)["L_heat"]) == pytest.approx(kwh * e.p_E / e.COP_h)
+    assert float(cost_parts(np.array(X), u, 3600.0, gas_cfg)["L_heat"]) == pytest.approx(
+        kwh * cfg.economics.p_gas / P.eta_gas
+    )
 
 
 def _sunny_day(total_MJ: float, daylength_h: float, C: float) -> tuple[float, float]:
@@ -225,7 +228,7 @@ def test_full_heat_response_within_the_effective_capacity_range():
     """Full heat from 18 degC with 5 degC outside, no sun, vents shut: the 10-minute rise must lie between what
     Vanthoor's (2011) capacities give without the floor (air, top air, canopy, cover, pipes: 3.3e4 J m-2 K-1)
     and with the 2 cm floor layer (7.4e4); the air-only 3e4 of the paper's model reference gave 2.8 K."""
-    from ghcli.model import build_rk4
+    from ghcli.model.greenhouse import build_rk4
 
     x0 = np.array([18.0, 600.0, 75.0, 1.0])
     d = np.array([5.0, 415.0, 0.8 * float(h_sat_exact(5.0)), 0.0])

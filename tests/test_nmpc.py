@@ -10,12 +10,13 @@ import pandas as pd
 import pytest
 from numpy.testing import assert_allclose
 
-from ghcli.closed_loop import day_inputs, run_loop
 from ghcli.config import Config
-from ghcli.nmpc import TrackingNmpc
-from ghcli.plant import Plant
-from ghcli.simulate import planner
-from ghcli.weather import load_weather
+from ghcli.control.day import day_inputs
+from ghcli.control.loop import run_loop
+from ghcli.plants.cvodes import CvodesPlant
+from ghcli.solvers.factories import planner
+from ghcli.solvers.nmpc import TrackingNmpc
+from ghcli.weather.records import load_weather
 from tests.regen_golden import DATE, GOLDEN, golden_loop
 
 pytestmark = pytest.mark.slow  # solves NLPs or runs closed loops
@@ -33,7 +34,7 @@ def test_golden_closed_loop():
 def day():
     cfg = Config()
     rec = load_weather("greensboro")
-    from ghcli.weather import day_weather
+    from ghcli.weather.records import day_weather
 
     _, d = day_weather(rec, DATE, cfg.plan.dt, cfg.plan.n_steps)
     sol = planner(cfg).solve(np.asarray(cfg.plan.x0, float), d)
@@ -45,7 +46,7 @@ def test_forced_failure_takes_fallback(day):
     refs, d_fc, d_act = day_inputs(cfg, rec, DATE, sol.x, sol.u, 0.0, 0, 20)
     d_fc = d_fc.copy()
     d_fc[8] = np.nan  # a broken forecast sample inside the horizon of steps 4..7 (step 8 measures d)
-    res = run_loop(cfg, Plant(cfg.model, 60), TrackingNmpc(cfg), refs, d_fc, d_act, sol.x[0], 20)
+    res = run_loop(cfg, CvodesPlant(cfg.model, 60), TrackingNmpc(cfg), refs, d_fc, d_act, sol.x[0], 20)
     failed = ~res.info["success"]
     assert failed[4:8].all() and not failed[:4].any() and not failed[8:].any()
     assert res.info["fallback"][4:8].all() and not res.info["fallback"][8:].any()
@@ -53,41 +54,41 @@ def test_forced_failure_takes_fallback(day):
 
 
 @pytest.fixture(scope="module")
-def nmpc_library(tmp_path_factory):
-    from ghcli.simulate import controller_library
-    from ghcli.store import Store
+def compiled_nmpc(tmp_path_factory):
+    from ghcli.solvers.factories import nmpc_library
+    from ghcli.store.artifacts import Store
 
-    return controller_library(Config(), Store(tmp_path_factory.mktemp("store")))
+    return nmpc_library(Config(), Store(tmp_path_factory.mktemp("store")))
 
 
 @pytest.mark.parametrize("max_iter", [50, 2])
-def test_compiled_nmpc_applies_the_interpreted_inputs(day, nmpc_library, max_iter):
-    """The sqpmethod compiled to C (ghcli.compiled) takes the interpreted solver's iterates: the same inputs
+def test_compiled_nmpc_applies_the_interpreted_inputs(day, compiled_nmpc, max_iter):
+    """The sqpmethod compiled to C (ghcli.solvers.compiled) takes the interpreted solver's iterates: the same inputs
     and the same success flags, also when solves fail (an iteration limit of 2 makes many fail)."""
     cfg, rec, sol = day
     cfg = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, max_iter=max_iter))
-    from ghcli.simulate import controller_library
-    from ghcli.store import Store
+    from ghcli.solvers.factories import nmpc_library
+    from ghcli.store.artifacts import Store
 
-    lib = nmpc_library if max_iter == 50 else controller_library(cfg, Store(nmpc_library.parents[2]))
+    lib = compiled_nmpc if max_iter == 50 else nmpc_library(cfg, Store(compiled_nmpc.parents[2]))
     assert lib is not None
     refs, d_fc, d_act = day_inputs(cfg, rec, DATE, sol.x, sol.u, 0.2, 0, 60)
-    a = run_loop(cfg, Plant(cfg.model, 60), TrackingNmpc(cfg), refs, d_fc, d_act, sol.x[0], 60)
-    b = run_loop(cfg, Plant(cfg.model, 60), TrackingNmpc(cfg, library=lib), refs, d_fc, d_act, sol.x[0], 60)
+    a = run_loop(cfg, CvodesPlant(cfg.model, 60), TrackingNmpc(cfg), refs, d_fc, d_act, sol.x[0], 60)
+    b = run_loop(cfg, CvodesPlant(cfg.model, 60), TrackingNmpc(cfg, library=lib), refs, d_fc, d_act, sol.x[0], 60)
     assert_allclose(b.u, a.u, rtol=0, atol=1e-8)
     assert np.array_equal(a.info["success"], b.info["success"])
     assert (~a.info["success"]).any() == (max_iter == 2)  # the iteration limit does make solves fail
 
 
 def test_nmpc_without_a_compiler_runs_in_process_with_a_notice(monkeypatch, tmp_path):
-    from ghcli import compiled
-    from ghcli.simulate import controller
-    from ghcli.store import Store
+    from ghcli.solvers import compiled
+    from ghcli.solvers.factories import tracking_nmpc
+    from ghcli.store.artifacts import Store
 
     monkeypatch.setattr(compiled, "compiler", lambda: None)
     notes: list[str] = []
     cfg = dataclasses.replace(Config(), nmpc=dataclasses.replace(Config().nmpc, q=99.0))  # a fresh cache entry
-    ctrl = controller(cfg, Store(tmp_path / "s"), notes.append)
+    ctrl = tracking_nmpc(cfg, Store(tmp_path / "s"), notes.append)
     assert not ctrl.compiled and len(notes) == 1 and "no C compiler" in notes[0]
     assert not (tmp_path / "s" / "solver").exists()
 
@@ -98,7 +99,7 @@ def test_ipopt_and_sqp_agree(day):
     runs = {}
     for solver in ("sqp", "ipopt"):
         c = dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, solver=solver))
-        runs[solver] = run_loop(c, Plant(c.model, 60), TrackingNmpc(c), refs, d_fc, d_act, sol.x[0], 15)
+        runs[solver] = run_loop(c, CvodesPlant(c.model, 60), TrackingNmpc(c), refs, d_fc, d_act, sol.x[0], 15)
     assert_allclose(runs["sqp"].u, runs["ipopt"].u, atol=2e-3)
 
 
@@ -111,28 +112,52 @@ def test_nmpc_stage_tracks_and_is_reproducible(runner, tmp_path):
     a = invoke_json(runner, [*args, "--cache-dir", str(tmp_path / "a")])
     # a second store with only the compiled solvers of the first (compiling them again costs 30 s):
     # weather, plan and closed loop computed afresh
-    shutil.copytree(tmp_path / "a", tmp_path / "b", ignore=lambda d, names: [n for n in names if n in ("weather", "plan", "nmpc")])
+    shutil.copytree(
+        tmp_path / "a", tmp_path / "b", ignore=lambda d, names: [n for n in names if n in ("weather", "plan", "nmpc")]
+    )
     assert not (tmp_path / "b" / "plan").exists() and (tmp_path / "b" / "solver").is_dir()
     b = invoke_json(runner, [*args, "--cache-dir", str(tmp_path / "b")])
     assert not b["cached"]
     m = a["metrics"]
     assert m["steps"] == 180 and m["failures"] == 0
     assert m["rmse_T"] < 0.5 and m["rmse_C"] < 30 and m["rmse_RH"] < 3
-    assert {"solve_ms_mean", "solve_ms_sd", "solve_ms_median", "solve_ms_p95", "S_eur", "L_eur", "V_eur",
-            "hard_violation_min"} <= set(m)
+    assert {
+        "solve_ms_mean",
+        "solve_ms_sd",
+        "solve_ms_median",
+        "solve_ms_p95",
+        "S_eur",
+        "L_eur",
+        "V_eur",
+        "hard_violation_min",
+    } <= set(m)
     assert a["key"] == b["key"]
     ta, tb = pd.read_parquet(a["artifacts"][0]), pd.read_parquet(b["artifacts"][0])
     cols = [c for c in ta.columns if c not in ("solver_ms", "wall_ms")]
     pd.testing.assert_frame_equal(ta[cols], tb[cols])
-    c = invoke_json(runner, ["nmpc", "--date", "2001-07-15", "--uncertainty", "0.2", "--seed", "3",
-                             "--config", str(toml), "--cache-dir", str(tmp_path / "a")])
+    c = invoke_json(
+        runner,
+        [
+            "nmpc",
+            "--date",
+            "2001-07-15",
+            "--uncertainty",
+            "0.2",
+            "--seed",
+            "3",
+            "--config",
+            str(toml),
+            "--cache-dir",
+            str(tmp_path / "a"),
+        ],
+    )
     assert c["key"] != a["key"]
 
 
 def test_soft_band_weight_drives_a_state_back_into_the_band(day):
     """``nmpc.c_soft`` (the band check's fallback NMPC): handed a state 1.5 K above the soft band, a heavier
     weight predicts less time above it over the horizon; at 0 (the paper's NMPC) no soft slacks are built."""
-    from ghcli.closed_loop import day_inputs
+    from ghcli.control.day import day_inputs
 
     cfg, rec, sol = day
     refs, d_fc, _ = day_inputs(cfg, rec, DATE, sol.x, sol.u, 0.0, 0, 700)
@@ -142,7 +167,7 @@ def test_soft_band_weight_drives_a_state_back_into_the_band(day):
     excess, sizes = [], []
     for c_soft in ((0.0,) * 3, (100.0,) * 3, (1e3,) * 3):
         n = TrackingNmpc(dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, c_soft=c_soft)))
-        step = n.step(x, refs.x_ref[k:k + N + 1], refs.u_ref[k:k + N], d_fc[k:k + N])
+        step = n.step(x, refs.x_ref[k : k + N + 1], refs.u_ref[k : k + N], d_fc[k : k + N])
         assert step.success
         T = n.w_layout.view(n._w, "X")[1:, 0] * cfg.nmpc.x_scale[0]
         excess.append(float(np.sum(np.maximum(T - hi, 0.0))))

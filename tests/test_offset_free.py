@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 from ghcli.config import Config
-from ghcli.model import NU, build_rhs, build_rk4
-from ghcli.nmpc import DisturbanceEstimator, InputTarget, TrackingNmpc
-from ghcli.plant import Plant
+from ghcli.model.greenhouse import build_rhs, build_rk4
+from ghcli.model.signals import NU
+from ghcli.plants.cvodes import CvodesPlant
+from ghcli.solvers.nmpc import TrackingNmpc
+from ghcli.solvers.offset_free import DisturbanceEstimator, InputTarget
 
 CFG = Config()
 D = np.array([5.0, 415.0, 5.0, 0.0])  # a cold, dark, constant night
@@ -32,7 +34,7 @@ def test_the_estimator_converges_to_a_constant_disturbance_within_three_time_con
     assert np.allclose(value[:3], bias[:3], rtol=0.05) and value[3] == 0.0
 
 
-def _steady_offset(cfg: Config, plant: Plant, steps: int = 360) -> np.ndarray:
+def _steady_offset(cfg: Config, plant: CvodesPlant, steps: int = 360) -> np.ndarray:
     """|x - x_ref| of T, C, RH after ``steps`` minutes of tracking the model's own steady state under a
     constant input (a consistent reference) on ``plant``."""
     nm = TrackingNmpc(cfg)
@@ -58,13 +60,14 @@ def test_offset_free_nmpc_removes_the_steady_offset_the_plain_nmpc_keeps():
     reference input against the state (R against Q), as the plant needs more heat than the reference input;
     the target calculation moves the reference input and removes more than half of that rest too."""
     p = CFG.model
-    biased = Plant(dataclasses.replace(p, k_U=p.k_U * 1.4, k_u_vent=p.k_u_vent * 1.3), CFG.nmpc.dt)
+    biased = CvodesPlant(dataclasses.replace(p, k_U=p.k_U * 1.4, k_u_vent=p.k_u_vent * 1.3), CFG.nmpc.dt)
     plain = _steady_offset(CFG, biased)
     of_cfg = dataclasses.replace(CFG, nmpc=dataclasses.replace(CFG.nmpc, disturbance="estimated"))
     assert of_cfg.nmpc.disturbance_target == "input"  # the default
     offset_free = _steady_offset(of_cfg, biased)
-    no_target = _steady_offset(dataclasses.replace(of_cfg, nmpc=dataclasses.replace(of_cfg.nmpc, disturbance_target="none")),
-                               biased)
+    no_target = _steady_offset(
+        dataclasses.replace(of_cfg, nmpc=dataclasses.replace(of_cfg.nmpc, disturbance_target="none")), biased
+    )
     assert plain[0] > 0.1 and plain[1] > 1.0 and plain[2] > 0.05, plain
     assert np.all(no_target < 0.5 * plain), (plain, no_target)
     assert np.all(offset_free < 0.5 * no_target), (no_target, offset_free)
@@ -78,8 +81,12 @@ def test_the_target_calculation_solves_the_damped_least_squares_problem():
     x, u, d = np.array([22.0, 700.0, 75.0, 0.3]), np.array([0.3, 0.4, 0.2, 0.1]), np.array([28.0, 410.0, 12.0, 500.0])
     dist = np.array([3e-4, 0.02, 2e-3, 0.0])
     h = 1e-6
-    B = np.column_stack([(np.asarray(f(x, u + h * e, d)).ravel() - np.asarray(f(x, u - h * e, d)).ravel())[:3] / (2 * h)
-                         for e in np.eye(NU)])
+    B = np.column_stack(
+        [
+            (np.asarray(f(x, u + h * e, d)).ravel() - np.asarray(f(x, u - h * e, d)).ravel())[:3] / (2 * h)
+            for e in np.eye(NU)
+        ]
+    )
     w = 3600.0 / np.asarray(CFG.nmpc.x_scale[:3])
     Bs, r = B * w[:, None], -dist[:3] * w
     expect = np.linalg.solve(Bs.T @ Bs + InputTarget.LAMBDA * np.eye(NU), Bs.T @ r)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from ghcli.config import Config
-from ghcli.economics import score
-from ghcli.simulate import planner
+from ghcli.model.economics import score
+from ghcli.solvers.factories import planner
 from tests.conftest import invoke_json
 
 pytestmark = pytest.mark.slow  # solves NLPs or runs closed loops
@@ -45,7 +45,7 @@ def solve_cold():
 ])
 def test_plans_succeed_on_sample_days(solve, source, dates):
     """A sample of days of both records (benchmarks/bench_plan.py plans every day)."""
-    from ghcli.weather import day_weather, load_weather
+    from ghcli.weather.records import day_weather, load_weather
 
     rec = load_weather(source)
     for d in dates:
@@ -117,7 +117,7 @@ def test_score_matches_planner_objective(solve, mode):
     (epigraph slacks, the default) or the paper's smoothed max (``plan.soft_penalty = "smooth"``)."""
     import dataclasses
 
-    from ghcli.economics import cost_parts, terminal_value
+    from ghcli.model.economics import cost_parts, terminal_value
 
     d = _forecast(T_out=10.0, Q_peak=400.0)
     cfg = dataclasses.replace(CFG, plan=dataclasses.replace(CFG.plan, soft_penalty=mode))
@@ -151,7 +151,7 @@ def _solved_with(p, d: np.ndarray, **ipopt):
 def test_mumps_workspace_margin_is_memory_only():
     """The planner's MUMPS workspace margin (ocp.MUMPS_MEM_PERCENT, chosen against fresh memory at every
     factorisation) changes no number: IPOPT's default margin gives the same plan, iterate for iterate."""
-    from ghcli.ocp import MUMPS_MEM_PERCENT
+    from ghcli.solvers.planner import MUMPS_MEM_PERCENT
 
     p = planner(COLD)
     assert p._opts["ipopt"]["mumps_mem_percent"] == MUMPS_MEM_PERCENT < 1000  # two different settings compared
@@ -165,7 +165,7 @@ def test_mumps_workspace_margin_is_memory_only():
 def test_mumps_ordering_changes_the_speed_not_the_plan(solve_cold):
     """plan.ordering (MUMPS's pivot order, default qamd) reaches IPOPT; MUMPS's own choice (auto, the order
     before the field) reaches the same optimum from the same start (its pivots, and so its path, may differ)."""
-    from ghcli.ocp import MUMPS_ORDERING
+    from ghcli.solvers.planner import MUMPS_ORDERING
 
     p = planner(COLD)
     assert p._opts["ipopt"]["mumps_pivot_order"] == MUMPS_ORDERING[CFG.plan.ordering] != MUMPS_ORDERING["auto"]
@@ -180,16 +180,16 @@ def test_mumps_ordering_changes_the_speed_not_the_plan(solve_cold):
 def test_compiled_planner_is_stored_once_and_agrees_with_the_in_process_one(solve_cold, tmp_path):
     """The NLP compiled to C with the system compiler gives the in-process (SX) plan; the library is an
     artifact of the store, so a second planner (a new process) loads it instead of compiling."""
-    from ghcli import compiled
-    from ghcli.ocp import DayPlanner
-    from ghcli.simulate import planner_library
-    from ghcli.store import Store
+    from ghcli.solvers import compiled
+    from ghcli.solvers.factories import compile_solvers
+    from ghcli.solvers.planner import DayPlanner
+    from ghcli.store.artifacts import Store
 
     store = Store(tmp_path / "cache")
-    lib = planner_library(COLD, store)
+    lib = compile_solvers(COLD, store, ("plan",))["plan"]
     assert lib is not None and lib.stat().st_size > 100_000
     assert [e["stage"] for e in store.entries()] == [compiled.STAGE]
-    assert planner_library(COLD, store) == lib  # found, not compiled again
+    assert compile_solvers(COLD, store, ("plan",))["plan"] == lib  # found, not compiled again
     d = _forecast(T_out=8.0, Q_peak=350.0)
     a, b = solve_cold(d), DayPlanner(COLD, library=lib).solve(np.asarray(CFG.plan.x0, float), d)
     assert a.success and b.success and b.iterations > 0
@@ -202,8 +202,9 @@ def test_coarse_start_depends_on_the_day_alone_and_is_no_worse_than_cold(solve_c
     steps of 10 min (plan.mid_factor) and that solution onto the full grid, so its plan is the same whatever
     was solved before; it ends Solve_Succeeded at an optimum no worse than the cold start's (0.01 EUR); if the
     coarse route fails, the day is solved cold and says so."""
-    from ghcli.ocp import DayPlanner, coarse_config
-    from ghcli.weather import day_weather, load_weather
+    from ghcli.solvers.coarse import coarse_config
+    from ghcli.solvers.planner import DayPlanner
+    from ghcli.weather.records import day_weather, load_weather
 
     cfg = CFG
     assert cfg.plan.start == "coarse"  # the default

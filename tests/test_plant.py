@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from ghcli.config import Config
-from ghcli.model import build_collocation_step, build_rhs, build_rk4
-from ghcli.plant import Plant
-from ghcli.weather import day_weather, load_weather
+from ghcli.model.greenhouse import build_collocation_step, build_rhs, build_rk4
+from ghcli.plants.cvodes import CvodesPlant
+from ghcli.weather.records import day_weather, load_weather
 
 
 def _inputs(n: int, dt_s: float) -> np.ndarray:
@@ -31,7 +31,7 @@ def day():
     d60 = np.repeat(d300, 5, axis=0)  # inputs and weather held over 300 s blocks, so that every
     u60 = np.repeat(_inputs(288, 300), 5, axis=0)  # discretisation sees exactly what the plant sees
     x0 = np.array([20.0, 600.0, 75.0, 1.0])
-    truth = Plant(cfg.model, 60).simulate(x0, u60, d60)
+    truth = CvodesPlant(cfg.model, 60).simulate(x0, u60, d60)
     return cfg, d60, u60, x0, truth
 
 
@@ -75,5 +75,5 @@ def test_explicit_euler_at_300s_is_unusable(day):
 
 def test_plant_is_deterministic(day):
     cfg, d60, u60, x0, truth = day
-    again = Plant(cfg.model, 60).simulate(x0, u60[:100], d60[:100])
+    again = CvodesPlant(cfg.model, 60).simulate(x0, u60[:100], d60[:100])
     np.testing.assert_allclose(again, truth[:101], rtol=0, atol=0)

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from ghcli.config import Config, load_config
-from ghcli.nmpc import TrackingNmpc
-from ghcli.plant import UNCERTAIN, Plant, plant_params
+from ghcli.plants.cvodes import CvodesPlant
+from ghcli.plants.drawn import UNCERTAIN, plant_params
+from ghcli.solvers.nmpc import TrackingNmpc
 
 DAY = dt.date(2001, 6, 15)
 X = np.array([22.0, 700.0, 75.0, 1.0])
@@ -30,7 +31,7 @@ def test_overrides_reach_the_plant_alone(tmp_path):
     assert over.model == base.model  # the controllers' model is untouched
     p = plant_params(over, DAY, 0)
     assert (p.k_U, p.k_C_gh) == (9.0, 1.2e5) and p.k_LAI == base.model.k_LAI
-    nominal, plant = Plant(base.model, 60.0).step(X, U, D), Plant(p, 60.0).step(X, U, D)
+    nominal, plant = CvodesPlant(base.model, 60.0).step(X, U, D), CvodesPlant(p, 60.0).step(X, U, D)
     assert not np.allclose(nominal[:3], plant[:3])
     # the NMPC's command, on the same measurement and references, is the nominal one
     a, b = TrackingNmpc(base), TrackingNmpc(over)
@@ -59,9 +60,15 @@ def test_a_drawn_plant_depends_on_seed_day_and_draw_alone(tmp_path):
     assert np.all(np.abs(factors - 1) <= 0.2 * 2 * max(UNCERTAIN.values()) + 1e-12)
 
 
-@pytest.mark.parametrize("text,words", [("[plant]\nk_U = -1\n", "plant.k_U"), ("[plant]\nnot_a_parameter = 1\n", "plant.not_a_parameter"),
-                                        ("[plant]\nerror = 0.9\n", "plant.error"),
-                                        ('[plant]\nmodel = "greenlight"\nk_U = 7.0\n', "plant.model = ghcli")])
+@pytest.mark.parametrize(
+    "text,words",
+    [
+        ("[plant]\nk_U = -1\n", "plant.k_U"),
+        ("[plant]\nnot_a_parameter = 1\n", "plant.not_a_parameter"),
+        ("[plant]\nerror = 0.9\n", "plant.error"),
+        ('[plant]\nmodel = "greenlight"\nk_U = 7.0\n', "plant.model = ghcli"),
+    ],
+)
 def test_bad_plant_settings_are_refused(tmp_path, text, words):
     from ghcli.errors import GhcliError
 

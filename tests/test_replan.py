@@ -8,14 +8,15 @@ import datetime as dt
 import numpy as np
 import pytest
 
-from ghcli import replan as rp_mod
 from ghcli.config import Config, apply_overrides
-from ghcli.context import RunContext
+from ghcli.control import replan as rp_mod
+from ghcli.control.day import simulate_day
 from ghcli.errors import GhcliError
-from ghcli.model import INPUT_NAMES
-from ghcli.replan import corrected_forecast
-from ghcli.simulate import controller, planner, record, replanner, simulate_day
-from ghcli.weather import day_weather
+from ghcli.model.signals import INPUT_NAMES
+from ghcli.solvers.factories import planner, replanner, tracking_nmpc
+from ghcli.store.context import RunContext
+from ghcli.weather.forecast_error import corrected_forecast, error_scale, measured_error
+from ghcli.weather.records import cached_record, day_weather
 from tests.conftest import replace
 
 pytestmark = pytest.mark.slow  # solves NLPs or runs closed loops
@@ -27,11 +28,11 @@ DAY = dt.date(2001, 7, 10)
 def setup(small_cfg, shared_store):
     # the static plan started cold, as the shrinking planner's own first solve is: the two must then agree
     cfg = replace(replace(small_cfg, "replan", every_s=600.0), "plan", start="cold")
-    rec = record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
+    rec = cached_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     _, d = day_weather(rec, DAY, cfg.plan.dt, cfg.plan.n_steps)
     sol = planner(cfg, shared_store).solve(np.array(cfg.plan.x0), d)
     assert sol.success
-    return cfg, rec, d, sol, replanner(cfg, shared_store), controller(cfg, shared_store)
+    return cfg, rec, d, sol, replanner(cfg, shared_store), tracking_nmpc(cfg, shared_store)
 
 
 def test_shrinking_planner_over_the_whole_day_is_the_static_plan(setup):
@@ -58,8 +59,8 @@ def test_replan_from_the_plans_own_state_returns_its_tail(setup):
 
 def test_a_disturbance_in_the_replans_model_changes_the_plan_it_makes(setup):
     """A re-plan whose model gains heat (the offset-free NMPC's estimate of dT/dt > 0, a summer afternoon)
-    vents and cools more than the nominal one from the same state; the plan it returns is the model's with that disturbance, and a zero
-    disturbance is the nominal re-plan exactly."""
+    vents and cools more than the nominal one from the same state; the plan it returns is the model's with that
+    disturbance, and a zero disturbance is the nominal re-plan exactly."""
     cfg, _, d, sol, R, _ = setup
     j = 150
     R.solve(np.array(cfg.plan.x0), d)
@@ -72,7 +73,7 @@ def test_a_disturbance_in_the_replans_model_changes_the_plan_it_makes(setup):
     assert nominal.success and lossy.success
     cool = [INPUT_NAMES.index("u_V"), INPUT_NAMES.index("u_Qc")]
     assert lossy.u[:, cool].sum() > nominal.u[:, cool].sum() + 1.0
-    from ghcli.model import build_collocation_step
+    from ghcli.model.greenhouse import build_collocation_step
 
     Phi = build_collocation_step(cfg.model, cfg.plan.dt, cfg.plan.collocation_degree)
     k = 10  # over one interval the disturbed model drifts from the nominal by about dt * dist (less by the
@@ -87,19 +88,27 @@ def test_solve_rest_needs_the_shrinking_planner(setup, shared_store):
 
 
 def test_corrected_forecast_persists_the_measured_error():
-    cfg = Config()
+    w = Config().weather
     f = np.tile([10.0, 400.0, 8.0, 300.0], (13, 1))
     d_now = np.array([12.0, 420.0, 7.0, 240.0])
     lead = np.arange(13) * 300.0
-    c = corrected_forecast(cfg, f, d_now, f[0], lead)
+    c = corrected_forecast(f, d_now, f[0], lead, w.error_T_floor, w.error_model, w.error_tau_s)
     assert np.allclose(c[0], d_now)  # now: what is measured
-    rho = np.exp(-lead / cfg.weather.error_tau_s)
+    rho = np.exp(-lead / w.error_tau_s)
     assert np.allclose(c[:, 3] - f[:, 3], rho * (240.0 - 300.0))  # then the error decays with the correlation time
-    ind = corrected_forecast(replace(cfg, "weather", error_model="independent"), f, d_now, f[0], lead)
+    e = measured_error(d_now, f[0], w.error_T_floor)
+    assert np.allclose(c - f, rho[:, None] * e[None, :] * error_scale(f, w.error_T_floor))
+    ind = corrected_forecast(f, d_now, f[0], lead, w.error_T_floor, "independent", w.error_tau_s)
     assert np.allclose(ind[0], d_now) and np.allclose(ind[1:], f[1:])  # white noise: nothing persists
-    assert np.allclose(corrected_forecast(cfg, f, d_now, f[0], lead, mode="none"), f)
-    night = corrected_forecast(cfg, np.zeros((3, 4)) + [5, 400, 5, 0], np.array([5, 400, 5, 0.0]),
-                               np.array([5, 400, 5, 0.0]), lead[:3])
+    night = corrected_forecast(
+        np.zeros((3, 4)) + [5, 400, 5, 0],
+        np.array([5, 400, 5, 0.0]),
+        np.array([5, 400, 5, 0.0]),
+        lead[:3],
+        w.error_T_floor,
+        w.error_model,
+        w.error_tau_s,
+    )
     assert np.all(np.isfinite(night)) and np.all(night[:, 3] == 0)
 
 
@@ -128,11 +137,11 @@ def test_replanning_off_is_the_static_loop(setup):
 
 
 def test_evaluate_runs_static_and_replanned_side_by_side(small_ctx, small_policy):
-    from stages import evaluate
+    from stages import pipeline
 
     on = RunContext(config=replace(small_ctx.config, "replan", every_s=900.0), store=small_ctx.store, quiet=True)
-    a = evaluate.run(small_ctx, [0.3], date="2001-07-10", jobs=1)
-    b = evaluate.run(on, [0.3], date="2001-07-10", jobs=1)
+    a = pipeline.evaluation(small_ctx, [0.3], date="2001-07-10", jobs=1)
+    b = pipeline.evaluation(on, [0.3], date="2001-07-10", jobs=1)
     assert a.key != b.key
     ra = evaluate_rows(a)
     rb = evaluate_rows(b)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ghcli.config import Config
-from ghcli.rules import RulesController, RuleSettings, rules
+from ghcli.control.rules import RulesController, RuleSettings, rules
 
 CFG = Config()
 S = RuleSettings.inside_band(CFG)

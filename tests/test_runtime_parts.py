@@ -12,11 +12,11 @@ import pytest
 from rich.console import Console
 
 from ghcli.config import Config
+from ghcli.control.protocol import SCHEMA, ProtocolError, answer, parse_request
+from ghcli.control.session import ControlSession
 from ghcli.errors import GhcliError
-from ghcli.model import h_sat_exact
-from ghcli.progress import PlainProgress
-from ghcli.protocol import SCHEMA, ProtocolError, answer, parse_request
-from ghcli.session import ControlSession
+from ghcli.model.greenhouse import h_sat_exact
+from ghcli.store.progress import PlainProgress
 
 REQ = {"time": "2001-06-15T00:01:00", "x": {"T": 18.2, "C": 610.0, "RH": 71.0, "B": 1.0},
        "d": {"T_out": 12.1, "C_out": 415.0, "RH_out": 80.0, "Q_rad": -3.0}}
@@ -58,7 +58,7 @@ def test_schema_names_the_fields_the_parser_requires():
     req = schema["$defs"]["request"]
     assert req["required"] == ["time", "x", "d"]
     assert set(req["properties"]["x"]["properties"]) == {"T", "C", "RH", "B"}
-    from ghcli.protocol import SOURCES
+    from ghcli.control.protocol import SOURCES
 
     assert schema["$defs"]["answer"]["properties"]["source"]["enum"] == list(SOURCES)  # answer() refuses others
 
@@ -99,8 +99,8 @@ def test_session_horizon_and_adoption():
 
 
 def test_log_chunks_survive_and_read_back(tmp_path):
-    from ghcli.runlog import CHUNK_STEPS, RunLog, read_log
-    from ghcli.store import Store
+    from ghcli.control.runlog import CHUNK_STEPS, RunLog, read_log
+    from ghcli.store.artifacts import Store
 
     store = Store(tmp_path / "cache")
     log = RunLog.create(store, "r1", {"controller": "nmpc"})

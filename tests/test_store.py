@@ -6,8 +6,8 @@ import dataclasses
 import json
 
 from ghcli.config import Config
-from ghcli.context import RunContext
-from ghcli.store import Store, make_key
+from ghcli.store.artifacts import Store, make_key
+from ghcli.store.context import RunContext
 from stages import weather as weather_stage
 from tests.conftest import invoke_json
 

@@ -8,9 +8,11 @@ import pytest
 import torch
 
 from ghcli.errors import GhcliError
-from ghcli.export import CPolicy, ExtensionPolicy, compile_c, compile_extension, to_c, to_onnx
-from ghcli.policy import NumpyPolicy, PolicyWeights, param_count
-from stages import generate, train
+from ghcli.learning import fit as learning_fit
+from ghcli.learning.export import CPolicy, ExtensionPolicy, compile_c, compile_extension, to_c, to_onnx
+from ghcli.learning.fit import net_of
+from ghcli.learning.policy import NumpyPolicy, PolicyWeights, param_count
+from stages import generate, pipeline, train
 
 
 def test_memory_budget():
@@ -21,7 +23,7 @@ def test_memory_budget():
 @pytest.fixture(scope="module")
 def inputs(small_ctx, small_dataset):
     df = generate.load_rows(small_ctx.store, small_dataset)
-    from ghcli.closed_loop import W_NAMES
+    from ghcli.model.signals import W_NAMES
 
     w = df[list(W_NAMES)].to_numpy()
     rng = np.random.default_rng(0)
@@ -30,7 +32,7 @@ def inputs(small_ctx, small_dataset):
 
 def _torch(weights, w):
     with torch.no_grad():
-        return weights.to_net()(torch.from_numpy(w)).clamp(0, 1).numpy()
+        return net_of(weights)(torch.from_numpy(w)).clamp(0, 1).numpy()
 
 
 # Agreement in float32: torch's own float32 output lies up to ~4e-5 from the float64 reference on these
@@ -61,7 +63,8 @@ def test_policy_file_bytes_do_not_depend_on_header_order(weights, tmp_path):
     the stored file is canonical, so equal weights give equal bytes and SHA-256."""
     import json
 
-    from ghcli.policy import PolicyWeights, canonical_header
+    from ghcli.learning.policy import PolicyWeights
+    from ghcli.learning.tensors import canonical_header
 
     blob = weights.to_bytes()
     n = int.from_bytes(blob[:8], "little")
@@ -93,28 +96,30 @@ def test_reload_is_identical_and_tamper_is_rejected(small_policy, weights, input
 def test_applied_loss_is_the_error_of_the_clipped_input():
     y = torch.tensor([[0.0, 1.0, 0.4, 0.0]])
     below = torch.tensor([[-0.3, 1.2, 0.4, -2.0]], requires_grad=True)  # beyond the labels' bounds
-    assert train.applied_loss(below, y).item() == 0.0  # clip() applies exactly the label
+    assert learning_fit.applied_loss(below, y).item() == 0.0  # clip() applies exactly the label
     above = torch.tensor([[0.1, 0.8, 0.6, 0.0]], requires_grad=True)
-    loss = train.applied_loss(above, y)
+    loss = learning_fit.applied_loss(above, y)
     assert loss.item() == pytest.approx((0.01 + 0.04 + 0.04) / 4)
     loss.backward()
     assert torch.all(above.grad[0, :3] != 0)  # gradients flow wherever the applied input is wrong
     inner = torch.tensor([[0.5, 0.5, -0.1, 0.5]])  # an interior label is plain MSE on both sides
-    assert float(train.applied_loss(inner, torch.full((1, 4), 0.5))) == pytest.approx(0.36 / 4)
+    assert float(learning_fit.applied_loss(inner, torch.full((1, 4), 0.5))) == pytest.approx(0.36 / 4)
 
 
 def test_applied_loss_power_is_free_beyond_the_bound_and_weights_small_errors_more():
     y = torch.tensor([[0.0, 1.0, 0.4, 0.0]])
     below = torch.tensor([[-0.3, 1.2, 0.4, -2.0]])
-    assert train.applied_loss(below, y, 1.5).item() == 0.0  # the free side stays free at any power
+    assert learning_fit.applied_loss(below, y, 1.5).item() == 0.0  # the free side stays free at any power
     above = torch.tensor([[0.1, 0.8, 0.6, 0.0]])
-    assert train.applied_loss(above, y, 1.5).item() == pytest.approx((0.1 ** 1.5 + 2 * 0.2 ** 1.5) / 4)
-    assert train.applied_loss(above, y, 2.0).item() == train.applied_loss(above, y).item()
+    assert learning_fit.applied_loss(above, y, 1.5).item() == pytest.approx((0.1 ** 1.5 + 2 * 0.2 ** 1.5) / 4)
+    assert learning_fit.applied_loss(above, y, 2.0).item() == learning_fit.applied_loss(above, y).item()
     small = torch.tensor([[0.01, 1.0, 0.4, 0.0]])  # one heater at 1 % where the NMPC's is off
-    assert train.applied_loss(small, y, 1.5).item() / train.applied_loss(small, y).item() == pytest.approx(10.0)
+    assert learning_fit.applied_loss(small, y, 1.5).item() / learning_fit.applied_loss(
+        small, y
+    ).item() == pytest.approx(10.0)
     # the validation criterion: the error of the clipped output, squared exactly at p = 2
-    assert torch.equal(train.applied_error(above, y, 2.0), (above.clamp(0, 1) - y) ** 2)
-    assert train.applied_error(below, y, 1.5).sum().item() == 0.0
+    assert torch.equal(learning_fit.applied_error(above, y, 2.0), (above.clamp(0, 1) - y) ** 2)
+    assert learning_fit.applied_error(below, y, 1.5).sum().item() == 0.0
 
 
 def test_dagger_days_are_a_seeded_share_new_each_round():
@@ -129,39 +134,48 @@ def test_dagger_days_are_a_seeded_share_new_each_round():
 
 def test_training_is_deterministic(small_ctx, small_dataset):
     df = generate.load_rows(small_ctx.store, small_dataset)
-    from ghcli.closed_loop import W_NAMES
+    from ghcli.model.signals import W_NAMES
 
     x, y = df[list(W_NAMES)].to_numpy(), df[["u_V", "u_C", "u_Qh", "u_Qc"]].to_numpy()
     tc = small_ctx.config.train
     import dataclasses
 
     tc = dataclasses.replace(tc, max_epochs=5)
-    a, _ = train.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")
-    b, _ = train.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")
-    c, _ = train.fit(x[:120], y[:120], x[120:], y[120:], tc, 1, (26,) * 5, "relu")
+    a, _ = learning_fit.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")
+    b, _ = learning_fit.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")
+    c, _ = learning_fit.fit(x[:120], y[:120], x[120:], y[120:], tc, 1, (26,) * 5, "relu")
     for (ka, va), (_, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert torch.equal(va, vb), ka
     assert any(not torch.equal(va, vc) for va, vc in zip(a.state_dict().values(), c.state_dict().values(), strict=True))
     # the DAgger refit continues from a network: its normalisation is kept (not refitted to the new rows)
     # and, at a vanishing learning rate, its weights barely move
-    d, _ = train.fit(x[60:], y[60:], x[:60], y[:60], dataclasses.replace(tc, max_epochs=1, lr=1e-12), 0,
-                     (26,) * 5, "relu", init=a)
+    d, _ = learning_fit.fit(
+        x[60:], y[60:], x[:60], y[:60], dataclasses.replace(tc, max_epochs=1, lr=1e-12), 0, (26,) * 5, "relu", init=a
+    )
     assert torch.equal(d.mean, a.mean) and torch.equal(d.std, a.std)
     assert not torch.equal(d.mean, torch.from_numpy(x[60:].mean(0).astype(np.float32)))
     for (k, va), vd in zip(a.state_dict().items(), d.state_dict().values(), strict=True):
         assert torch.allclose(va, vd, atol=1e-6), k
     # train.loss_power: another loss and criterion, another network; the history keeps the true MSE
     assert tc.loss_power == 1.5
-    sq, hist_sq = train.fit(x[:120], y[:120], x[120:], y[120:], dataclasses.replace(tc, loss_power=2.0), 0,
-                            (26,) * 5, "relu")
+    sq, hist_sq = learning_fit.fit(
+        x[:120], y[:120], x[120:], y[120:], dataclasses.replace(tc, loss_power=2.0), 0, (26,) * 5, "relu"
+    )
     assert all(h["val_loss"] == h["val_mse"] for h in hist_sq)  # squared: the criterion is the MSE
-    assert any(not torch.equal(va, vs) for va, vs in zip(a.state_dict().values(), sq.state_dict().values(), strict=True))
-    e, hist = b, train.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")[1]
+    assert any(
+        not torch.equal(va, vs) for va, vs in zip(a.state_dict().values(), sq.state_dict().values(), strict=True)
+    )
+    e, hist = b, learning_fit.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")[1]
     Xv, Yv = (torch.from_numpy(v.astype(np.float32)) for v in (x[120:], y[120:]))
     best = min(hist, key=lambda h: h["val_loss"])
-    crit, mse = train.validation_errors(e, Xv, Yv, 1.5)
+    crit, mse = learning_fit.validation_errors(e, Xv, Yv, 1.5)
     assert best["val_loss"] == pytest.approx(crit, rel=1e-6)
-    assert train.best_val_mse(hist) == best["val_mse"] == pytest.approx(mse, rel=1e-6) == train.evaluate_mse(e, Xv, Yv)
+    assert (
+        learning_fit.best_val_mse(hist)
+        == best["val_mse"]
+        == pytest.approx(mse, rel=1e-6)
+        == learning_fit.evaluate_mse(e, Xv, Yv)
+    )
     assert best["val_loss"] != best["val_mse"]
 
 
@@ -191,8 +205,22 @@ def test_export_cli(runner, small_ctx, small_policy, small_toml, tmp_path):
     from stages.cli import app
 
     for fmt, names in (("onnx", {"ghcli_policy.onnx"}), ("c", {"ghcli_policy.c", "ghcli_policy.h"})):
-        res = runner.invoke(app, ["export", "--format", fmt, "--out", str(tmp_path / fmt), "--model", small_policy.key,
-                                  "--cache-dir", str(small_ctx.store.root), "--config", str(small_toml)])
+        res = runner.invoke(
+            app,
+            [
+                "export",
+                "--format",
+                fmt,
+                "--out",
+                str(tmp_path / fmt),
+                "--model",
+                small_policy.key,
+                "--cache-dir",
+                str(small_ctx.store.root),
+                "--config",
+                str(small_toml),
+            ],
+        )
         assert res.exit_code == 0, res.output
         assert {p.name for p in (tmp_path / fmt).iterdir()} == names
     res = runner.invoke(app, ["export", "--format", "tflite", "--cache-dir", str(tmp_path)])
@@ -227,8 +255,7 @@ def test_replanned_dagger_round_labels_replanned_references(small_ctx, small_pol
     static day's before it), each labelled by the NMPC at the visited state."""
     import dataclasses
 
-    from ghcli.closed_loop import W_NAMES
-    from ghcli.model import INPUT_NAMES
+    from ghcli.model.signals import INPUT_NAMES, W_NAMES
     from stages.dagger import relabel_day
 
     cfg = small_ctx.config
@@ -236,8 +263,8 @@ def test_replanned_dagger_round_labels_replanned_references(small_ctx, small_pol
     weights = train.load_weights(small_policy)
     day = "2001-07-10"  # the small dataset's first day
     root = str(small_ctx.store.root)
-    static = relabel_day(cfg, root, day, weights, 0)
-    replanned = relabel_day(cfg, root, day, weights, 0, replan_every_s=1800.0)
+    static = relabel_day(cfg, root, day, weights, 0, pipeline.plan)
+    replanned = relabel_day(cfg, root, day, weights, 0, pipeline.plan, replan_every_s=1800.0)
     refs = [f"{n}_ref" for n in ("T", "C", "RH")]
     k = int(1800 // cfg.nmpc.dt)
     assert len(static) == len(replanned) == cfg.dataset.steps_per_day
@@ -251,13 +278,13 @@ def test_replanned_dagger_round_labels_replanned_references(small_ctx, small_pol
 def test_mismatched_dagger_round_runs_on_a_drawn_plant(small_ctx, small_policy):
     """With ``train.dagger_plant_error`` a DAgger day runs on the random plant of its (day, round): the same
     start and plan as the nominal day, other visited states from the first step on, NMPC labels at each."""
-    from ghcli.model import INPUT_NAMES, STATE_NAMES
+    from ghcli.model.signals import INPUT_NAMES, STATE_NAMES
     from stages.dagger import relabel_day
 
     cfg, weights = small_ctx.config, train.load_weights(small_policy)
     day, root = "2001-07-10", str(small_ctx.store.root)
-    nominal = relabel_day(cfg, root, day, weights, 0)
-    mismatched = relabel_day(cfg, root, day, weights, 0, plant_error=0.3)
+    nominal = relabel_day(cfg, root, day, weights, 0, pipeline.plan)
+    mismatched = relabel_day(cfg, root, day, weights, 0, pipeline.plan, plant_error=0.3)
     refs = [f"{n}_ref" for n in ("T", "C", "RH")]
     x = list(STATE_NAMES)
     assert set(mismatched["origin"]) == {"dagger0_mismatch"}

@@ -9,8 +9,8 @@ import pandas as pd
 import pytest
 
 from ghcli.errors import GhcliError
-from ghcli.uncertainty import actual_weather, noise
-from ghcli.weather import day_weather, load_weather, resolve_day, table
+from ghcli.weather.forecast_error import actual_weather, noise
+from ghcli.weather.records import day_weather, load_weather, resolve_day, table
 from tests.conftest import invoke_json
 from tests.epw import write_epw
 
@@ -81,7 +81,7 @@ def test_forecast_error_model():
     assert not np.array_equal(e1, noise(1, 5, 0, 1440, 60, 3600))
     a = actual_weather(fc, 0.1, e1)
     assert np.all(a[:, 3] >= 0) and np.all(a[:, 2] >= 0)
-    from ghcli.model import h_sat_exact
+    from ghcli.model.greenhouse import h_sat_exact
 
     assert np.all(a[:, 2] <= h_sat_exact(a[:, 0]) + 1e-12)  # RH <= 100 %
     rel = (a[:, 1] - fc[:, 1]) / fc[:, 1]

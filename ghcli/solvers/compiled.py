@@ -1,0 +1,153 @@
+"""Solvers compiled once with the system C compiler and kept in the store.
+
+Building the day planner's expanded SX graph costs ~7 s in every process.  Instead, the
+planner's NLP (an MX graph with mapped collocation, built in ~0.3 s) is written out as C by
+CasADi (``generate_dependencies``), compiled once into a shared library, and stored as the
+artifact ``solver/<key>/``; every later process loads it in milliseconds (``nlpsol`` from a
+``.so``).  The key covers everything the generated code depends on: the configuration the
+NLP is built from, the CasADi version, the compiler and its flags.
+
+Without a C compiler (or if compiling fails) the caller falls back to the in-process SX
+solver, with a one-line notice.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import casadi as ca
+
+from ghcli.config import Config
+from ghcli.store.artifacts import Store
+from ghcli.store.keys import stage_key
+from ghcli.toolchain import c_compiler
+
+STAGE = "solver"
+VERSION = 1
+REVISION = {"replan": 2}  # a kind's generated problem changed (replan 2: the disturbance parameter)
+READS = ("model", "economics", "bounds", "plan")  # what the planner's NLP is built from
+NMPC_READS = ("model", "bounds", "nmpc")  # what the tracking NMPC is built from
+MAX_INSTANCES = 64  # solver memories in one library: CasADi's generated code holds 1 unless told otherwise
+CFLAGS = {"plan": ("-O1", "-fPIC", "-shared"),  # -O1: 11 s to compile its 10 MB of C; -O2 took 3x longer
+          "replan": ("-O1", "-fPIC", "-shared"),  # the planner with a remaining-horizon mask (re-planning)
+          "plan_coarse": ("-O1", "-fPIC", "-shared"),  # the planner on a coarser grid (plan.start = "coarse")
+          "plan_mid": ("-O1", "-fPIC", "-shared"),  # the planner on the intermediate grid (plan.mid_factor)
+          "nmpc": ("-O2", "-fPIC", "-shared", f"-DCASADI_MAX_NUM_THREADS={MAX_INSTANCES}")}  # 1.5 MB, 20 s
+LIBRARY = {"plan": "plan_nlp.so", "replan": "replan_nlp.so", "plan_coarse": "plan_coarse_nlp.so",
+           "plan_mid": "plan_mid_nlp.so", "nmpc": "nmpc.so"}
+
+
+def key(cfg: Config, cc_version: str, kind: str = "plan") -> str:
+    reads = NMPC_READS if kind == "nmpc" else READS
+    return stage_key(STAGE, VERSION, cfg, reads, {"casadi": ca.__version__, "compiler": cc_version,
+                                                 "cflags": list(CFLAGS[kind]), "kind": kind,
+                                                 **({"revision": REVISION[kind]} if kind in REVISION else {})})
+
+
+_FALLBACK = {"plan": "the planner is built in-process (~7 s per process)",
+             "replan": "the re-planner is built in-process (~7 s per process)",
+             "plan_coarse": "the coarse planner is built in-process (~1 s per process)",
+             "plan_mid": "the intermediate planner is built in-process (~3-5 s per process)",
+             "nmpc": "the NMPC runs in CasADi's virtual machine (about 2-3x slower per step)"}
+
+
+def libraries(requests: list[tuple[str, Config, Callable[[Path], None]]], store: Store,
+              notice: Callable[[str], None] | None = None) -> dict[str, Path | None]:
+    """The compiled solvers (kind, cfg, generate) of ``requests``, kind "plan", "replan" or "nmpc", from
+    the store: each missing one's C is generated in turn and handed to the compiler at once, so that
+    the compilers run side by side (planner and NMPC: 14 s on two cores against 25 s one after the
+    other; the same source, compiler and flags give the same libraries).  A kind maps to None without
+    a compiler or if compiling it fails (the caller then builds that solver in-process), with a notice."""
+    cc = c_compiler()
+    if cc is None:
+        if notice:
+            for kind, _, _ in requests:
+                notice(f"no C compiler found (cc, gcc, clang): {_FALLBACK[kind]}")
+        return {kind: None for kind, _, _ in requests}
+    out: dict[str, Path | None] = {}
+    keys = {kind: key(cfg, cc.version, kind) for kind, cfg, _ in requests}
+    if any(store.get(STAGE, k) is None for k in keys.values()):
+        store.ensure_store()  # a store that cannot be made is refused before minutes of compiling
+    with tempfile.TemporaryDirectory(prefix="ghcli-cc-") as tmp:
+        running: dict[str, subprocess.Popen] = {}
+        try:
+            for kind, _, generate in requests:
+                art = store.get(STAGE, keys[kind])
+                if art is not None:
+                    out[kind] = art.file(LIBRARY[kind])
+                    continue
+                src = Path(tmp) / f"{kind}.c"
+                generate(src)
+                try:
+                    running[kind] = subprocess.Popen(
+                        [cc.path, *CFLAGS[kind], str(src), "-o", str(Path(tmp) / LIBRARY[kind]), "-lm"],
+                        stdout=subprocess.DEVNULL,
+                        stderr=subprocess.PIPE,
+                        text=True,
+                    )
+                except OSError as exc:
+                    _failed(kind, str(exc), notice)
+                    out[kind] = None
+            for kind, proc in running.items():
+                try:
+                    _, err = proc.communicate(timeout=1800)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    _, err = proc.communicate()
+                    err = (err or "") + "\ntimed out after 1800 s"
+                lib = Path(tmp) / LIBRARY[kind]
+                if proc.returncode != 0 or not lib.exists():
+                    _failed(kind, err or f"exit code {proc.returncode}", notice)
+                    out[kind] = None
+                    continue
+                art = store.put(
+                    STAGE,
+                    keys[kind],
+                    {"version": VERSION, "kind": kind, "casadi": ca.__version__, "compiler": cc.version},
+                    files={LIBRARY[kind]: lib.read_bytes()},
+                    metrics={"bytes": lib.stat().st_size},
+                )
+                out[kind] = art.file(LIBRARY[kind])
+        finally:
+            for proc in running.values():  # interrupted: no compiler left running
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+    return out
+
+
+def _failed(kind: str, detail: str, notice: Callable[[str], None] | None) -> None:
+    if notice:
+        lines = detail.strip().splitlines()
+        notice(f"compiling the {kind} solver failed ({lines[-1] if lines else 'no message'}); {_FALLBACK[kind]}")
+
+
+_CONVERGED = re.compile(r"if \(iter_count >= 0 && pr_inf < ([0-9.eE+-]+) && du_inf < ([0-9.eE+-]+)\) break;")
+
+
+def sqp_source_with_status(source: str, name: str) -> str:
+    """CasADi's generated ``sqpmethod`` returns 0 whether or not it converged; make the entry point
+    ``name`` return 0 only if the iterate met the convergence test (primal and dual infeasibility
+    below tolerance), 1 otherwise (iteration limit, search direction too small), as the in-process
+    solver's ``success``.  Raises if the generated code does not have the expected shape."""
+    start = source.find("static int casadi_f0(const casadi_real** arg")
+    if start < 0 or len(_CONVERGED.findall(source)) != 1:
+        raise RuntimeError("unexpected shape of the generated sqpmethod code")
+    body_start = source.index("{", start) + 1
+    end = source.index("\n  return 0;\n}", start)
+    head, body, tail = source[:body_start], source[body_start:end], source[end:]
+    body = "\n  int ghcli_converged = 0;" + _CONVERGED.sub(
+        lambda m: (
+            f"if (iter_count >= 0 && pr_inf < {m.group(1)} && du_inf < {m.group(2)}) {{ ghcli_converged = 1; break; }}"
+        ),
+        body,
+    )
+    tail = tail.replace("\n  return 0;\n}", "\n  return ghcli_converged ? 0 : 1;\n}", 1)
+    out = head + body + tail
+    if f"int {name}(" not in out:
+        raise RuntimeError(f"generated code has no entry point {name}")
+    return out

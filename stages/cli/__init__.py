@@ -1,0 +1,73 @@
+"""The ``ghcli`` command line: thin commands, one module per group (``stages_cmd``: the pipeline's stages;
+``evaluate_cmd``; ``control_cmd``: the service and the simulated greenhouse; ``tools_cmd``: configuration, store,
+benchmark), sharing ``common``'s option types and error handling.  It lives beside the stages, so the library
+``ghcli/`` never imports it.
+
+Every stage command accepts ``--config`` (TOML overrides), ``--cache-dir`` (or the GHCLI_CACHE_DIR environment
+variable) and ``--json`` (one JSON object on stdout, nothing else there).  Bad input prints one line
+``ghcli: error: ...`` on stderr and exits with 2.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from stages.cli import control_cmd, evaluate_cmd, stages_cmd, tools_cmd
+from stages.cli.common import Group, echo
+
+app = typer.Typer(
+    cls=Group,
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    pretty_exceptions_enable=False,
+    help="Two-level optimal greenhouse control (economic day plan -> tracking NMPC -> imitating network).",
+)
+cache_app = typer.Typer(
+    cls=Group, no_args_is_help=True, rich_markup_mode=None, help="Inspect and tidy the artifact store."
+)
+config_app = typer.Typer(cls=Group, no_args_is_help=True, rich_markup_mode=None, help="The effective configuration.")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from ghcli import __version__
+
+        echo(f"ghcli {__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", is_eager=True, callback=_print_version, help="Print the version and exit.")
+    ] = False,
+) -> None:
+    """Two-level optimal greenhouse control (economic day plan -> tracking NMPC -> imitating network)."""
+
+
+for name, fn in (
+    ("weather", stages_cmd.weather_command),
+    ("plan", stages_cmd.plan),
+    ("nmpc", stages_cmd.nmpc),
+    ("generate", stages_cmd.generate),
+    ("train", stages_cmd.train),
+    ("export", stages_cmd.export),
+    ("evaluate", evaluate_cmd.evaluate),
+    ("control", control_cmd.control),
+    ("plant-sim", control_cmd.plant_sim),
+    ("bench", tools_cmd.bench),
+):
+    app.command(name)(fn)
+app.add_typer(cache_app, name="cache")
+app.add_typer(config_app, name="config")
+config_app.command("show")(tools_cmd.config_show)
+for name, fn in (("ls", tools_cmd.cache_ls), ("verify", tools_cmd.cache_verify), ("gc", tools_cmd.cache_gc)):
+    cache_app.command(name)(fn)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
