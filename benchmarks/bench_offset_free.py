@@ -50,14 +50,10 @@ def main() -> None:
         day = simulate_day(c, rec, date, plan.x, plan.u, nmpc, args.uncertainty, 0, 1440)
         ms = day.result.info["wall_ms"]
         est = day.result.info["estimator_us"]
-        out[name] = {
-            "compiled": nmpc.compiled,
-            "solve_ms_median": float(np.median(ms)),
-            "solve_ms_p95": float(np.percentile(ms, 95)),
-            "estimator_us_mean": float(np.mean(est)),
-            "estimator_us_p95": float(np.percentile(est, 95)),
-            "failures": int(np.sum(~day.result.info["success"])),
-        }
+        out[name] = {"compiled": nmpc.compiled, "solve_ms_median": float(np.median(ms)),
+                     "solve_ms_p95": float(np.percentile(ms, 95)), "estimator_us_mean": float(np.mean(est)),
+                     "estimator_us_p95": float(np.percentile(est, 95)),
+                     "failures": int(np.sum(~day.result.info["success"]))}
     print(json.dumps(out, indent=1))
 
 

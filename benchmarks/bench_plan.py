@@ -67,29 +67,17 @@ def _solve(source: str, dates: list[str], library: dict[str, str | None], warm: 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("record", nargs="?", default="all")
-    ap.add_argument(
-        "--jobs",
-        type=int,
-        default=2,
-        help="worker processes (1 = solve times without a second solve on the other core)",
-    )
+    ap.add_argument("--jobs", type=int, default=2,
+                    help="worker processes (1 = solve times without a second solve on the other core)")
     ap.add_argument("--out", help="write the per-day rows and summaries as JSON to this file")
-    ap.add_argument(
-        "--warm",
-        action="store_true",
-        help="also solve each day from the previous day's solution "
-        "(consecutive days per worker) and report how far the warm and cold optima lie apart",
-    )
-    ap.add_argument(
-        "--in-process", action="store_true", help="the SX solver built in each process, not the compiled one"
-    )
+    ap.add_argument("--warm", action="store_true",
+                    help="also solve each day from the previous day's solution "
+                    "(consecutive days per worker) and report how far the warm and cold optima lie apart")
+    ap.add_argument("--in-process", action="store_true",
+                    help="the SX solver built in each process, not the compiled one")
     ap.add_argument("--start", choices=("cold", "coarse"), default="cold", help="plan.start: the starting point")
-    ap.add_argument(
-        "--mid-factor",
-        type=int,
-        default=Config().plan.mid_factor,
-        help="plan.mid_factor with --start coarse (1: coarse grid refined straight onto the full grid)",
-    )
+    ap.add_argument("--mid-factor", type=int, default=Config().plan.mid_factor,
+                    help="plan.mid_factor with --start coarse (1: coarse grid refined straight onto the full grid)")
     ap.add_argument("--compare-cold", action="store_true", help="with --start coarse, also solve every day cold")
     args = ap.parse_args()
     library: dict[str, str | None] = {}
@@ -119,71 +107,50 @@ def main() -> None:
         else:
             chunks = [days[i::n_chunks] for i in range(n_chunks)]
         t0 = time.perf_counter()
-        rows = [
-            r
-            for part in Parallel(n_jobs=args.jobs)(
-                delayed(_solve)(source, c, library, args.warm, args.start, args.compare_cold, args.mid_factor)
-                for c in chunks
-            )
-            for r in part
-        ]
+        rows = [r
+                for part in Parallel(n_jobs=args.jobs)(
+                    delayed(_solve)(source, c, library, args.warm, args.start, args.compare_cold, args.mid_factor)
+                    for c in chunks
+                )
+                for r in part]
         wall = time.perf_counter() - t0
         s = np.array([r["solve_s"] for r in rows])
-        summary = {
-            "record": source,
-            "days": len(rows),
-            "status": dict(collections.Counter(r["status"] for r in rows)),
-            "failed": [r["date"] for r in rows if not r["success"]],
-            "solve_s_median": float(np.median(s)),
-            "solve_s_p95": float(np.percentile(s, 95)),
-            "solve_s_max": float(s.max()),
-            "iterations_median": float(np.median([r["iterations"] for r in rows])),
-            "iterations_max": int(max(r["iterations"] for r in rows)),
-            "jobs": args.jobs,
-            "days_with_hard_slack": sum(r["max_slack"] > 1e-4 for r in rows),
-            "wall_s": wall,
-            "compiled": library.get("plan") is not None,
-            "start": args.start,
-            "starts": dict(collections.Counter(r["start"] for r in rows)),
-        }
+        summary = {"record": source, "days": len(rows), "status": dict(collections.Counter(r["status"] for r in rows)),
+                   "failed": [r["date"] for r in rows if not r["success"]], "solve_s_median": float(np.median(s)),
+                   "solve_s_p95": float(np.percentile(s, 95)), "solve_s_max": float(s.max()),
+                   "iterations_median": float(np.median([r["iterations"] for r in rows])),
+                   "iterations_max": int(max(r["iterations"] for r in rows)), "jobs": args.jobs,
+                   "days_with_hard_slack": sum(r["max_slack"] > 1e-4 for r in rows), "wall_s": wall,
+                   "compiled": library.get("plan") is not None, "start": args.start,
+                   "starts": dict(collections.Counter(r["start"] for r in rows))}
         cold = [r for r in rows if "cold_status" in r]
         if cold:
             cs = np.array([r["cold_solve_s"] for r in cold])
             gain = np.array([r["cold_minus_objective"] for r in cold])
             summary.update(
-                {
-                    "cold_solve_s_median": float(np.median(cs)),
-                    "cold_solve_s_p95": float(np.percentile(cs, 95)),
-                    "cold_solve_s_max": float(cs.max()),
-                    "cold_iterations_median": float(np.median([r["cold_iterations"] for r in cold])),
-                    "cold_status": dict(collections.Counter(r["cold_status"] for r in cold)),
-                    "cold_minus_objective_min": float(gain.min()),
-                    "cold_minus_objective_median": float(np.median(gain)),
-                    "cold_minus_objective_max": float(gain.max()),
-                    "days_within_0.01_eur": int((np.abs(gain) <= 0.01).sum()),
-                    "days_start_better_by_0.01_eur": int((gain > 0.01).sum()),
-                    "days_cold_better_by_0.01_eur": int((gain < -0.01).sum()),
-                    "cold_du_max": float(max(r["cold_du_max"] for r in cold)),
-                }
+                {"cold_solve_s_median": float(np.median(cs)), "cold_solve_s_p95": float(np.percentile(cs, 95)),
+                 "cold_solve_s_max": float(cs.max()),
+                 "cold_iterations_median": float(np.median([r["cold_iterations"] for r in cold])),
+                 "cold_status": dict(collections.Counter(r["cold_status"] for r in cold)),
+                 "cold_minus_objective_min": float(gain.min()), "cold_minus_objective_median": float(np.median(gain)),
+                 "cold_minus_objective_max": float(gain.max()),
+                 "days_within_0.01_eur": int((np.abs(gain) <= 0.01).sum()),
+                 "days_start_better_by_0.01_eur": int((gain > 0.01).sum()),
+                 "days_cold_better_by_0.01_eur": int((gain < -0.01).sum()),
+                 "cold_du_max": float(max(r["cold_du_max"] for r in cold))}
             )
         warm = [r for r in rows if "warm_status" in r]
         if warm:
             ws = np.array([r["warm_solve_s"] for r in warm])
             rel = np.array([r["warm_rel_objective"] for r in warm])
-            summary.update(
-                {
-                    "warm_days": len(warm),
-                    "warm_solve_s_median": float(np.median(ws)),
-                    "warm_solve_s_p95": float(np.percentile(ws, 95)),
-                    "warm_solve_s_max": float(ws.max()),
-                    "warm_iterations_median": float(np.median([r["warm_iterations"] for r in warm])),
-                    "warm_status": dict(collections.Counter(r["warm_status"] for r in warm)),
-                    "warm_vs_cold_rel_objective_median": float(np.median(rel)),
-                    "warm_vs_cold_rel_objective_max": float(rel.max()),
-                    "warm_vs_cold_days_within_1e-4": int((rel <= 1e-4).sum()),
-                    "warm_vs_cold_du_max": float(max(r["warm_du_max"] for r in warm)),
-                }
-            )
+            summary.update({"warm_days": len(warm), "warm_solve_s_median": float(np.median(ws)),
+                            "warm_solve_s_p95": float(np.percentile(ws, 95)), "warm_solve_s_max": float(ws.max()),
+                            "warm_iterations_median": float(np.median([r["warm_iterations"] for r in warm])),
+                            "warm_status": dict(collections.Counter(r["warm_status"] for r in warm)),
+                            "warm_vs_cold_rel_objective_median": float(np.median(rel)),
+                            "warm_vs_cold_rel_objective_max": float(rel.max()),
+                            "warm_vs_cold_days_within_1e-4": int((rel <= 1e-4).sum()),
+                            "warm_vs_cold_du_max": float(max(r["warm_du_max"] for r in warm))})
         print(json.dumps(summary), flush=True)
         report.append({"summary": summary, "days": sorted(rows, key=lambda r: r["date"])})
     if args.out:

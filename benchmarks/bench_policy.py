@@ -63,23 +63,10 @@ def main() -> None:
     for flags in (["-O2"], list(CFLAGS), ["-O3", "-march=native", "-ffast-math"]):
         for guard in (False, True):
             extra = ["-DWITH_GUARD"] if guard else []
-            subprocess.run(
-                [
-                    c_compiler().path,
-                    *flags,
-                    *extra,
-                    "-o",
-                    str(d / "bench"),
-                    str(d / "main.c"),
-                    str(d / "ghcli_policy.c"),
-                    "-lm",
-                ],
-                check=True,
-            )
-            runs = [
-                float(subprocess.run([str(d / "bench")], capture_output=True, text=True, check=True).stdout)
-                for _ in range(5)
-            ]
+            subprocess.run([c_compiler().path, *flags, *extra, "-o", str(d / "bench"), str(d / "main.c"),
+                            str(d / "ghcli_policy.c"), "-lm"], check=True)
+            runs = [float(subprocess.run([str(d / "bench")], capture_output=True, text=True, check=True).stdout)
+                    for _ in range(5)]
             out[f"c_loop {' '.join(flags)}{' +guard' if guard else ''}"] = {
                 "us_per_call_median": float(np.median(runs)),
                 "runs": runs,

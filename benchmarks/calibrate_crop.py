@@ -36,14 +36,11 @@ from compare_greenlight import DAY_SETS, DM_CONTENT, ghcli_day
 BASE = {"R_d25": 1.1, "Q10_d": math.exp(13.6e-6 * 66405), "k_tot": 0.7, "R_m25": 0.132, "k_B_CO2": 7.5e-6,
         "n_co2_sides": 1.0, "k_U": 4.8}
 # one candidate at a time on BASE, each with its source (docs/validation.md, Calibration)
-CANDIDATES = {
-    "leaf respiration as TOMSIM leaf maintenance": {"R_d25": 0.435, "Q10_d": 2.0},
-    "maintenance on Vanthoor's coefficients": {"R_m25": 0.105},
-    "conversion 0.78 (Vanthoor c_G 0.28)": {"k_B_CO2": 8.18e-6},
-    "CO2 through both leaf sides": {"n_co2_sides": 2.0},
-    "cover U 6.0 (single glass)": {"k_U": 6.0},
-    "cover PAR transmittance as GreenLight's (not adopted)": {"k_tot": 0.75},
-}
+CANDIDATES = {"leaf respiration as TOMSIM leaf maintenance": {"R_d25": 0.435, "Q10_d": 2.0},
+              "maintenance on Vanthoor's coefficients": {"R_m25": 0.105},
+              "conversion 0.78 (Vanthoor c_G 0.28)": {"k_B_CO2": 8.18e-6},
+              "CO2 through both leaf sides": {"n_co2_sides": 2.0}, "cover U 6.0 (single glass)": {"k_U": 6.0},
+              "cover PAR transmittance as GreenLight's (not adopted)": {"k_tot": 0.75}}
 
 
 def config(changes: dict | None) -> Config:
@@ -96,17 +93,10 @@ def main() -> None:
             ref = refs[(rec, d)]
             g = ghcli_day(cfg, records[rec], dt.date.fromisoformat(d))
             rows.append(
-                {
-                    "record": rec,
-                    "day": d,
-                    "growth": g["growth_gDM_m2"],
-                    "heat": g["heat_kWh_m2"],
-                    "transpiration": g["transpiration_kg_m2"],
-                    "growth_on_gl_climate": crop_on_greenlight_climate(cfg, ref),
-                    "gl_growth": ref["growth_gDM_m2"],
-                    "gl_heat": ref["heat_kWh_m2"],
-                    "gl_transpiration": ref["transpiration_kg_m2"],
-                }
+                {"record": rec, "day": d, "growth": g["growth_gDM_m2"], "heat": g["heat_kWh_m2"],
+                 "transpiration": g["transpiration_kg_m2"],
+                 "growth_on_gl_climate": crop_on_greenlight_climate(cfg, ref), "gl_growth": ref["growth_gDM_m2"],
+                 "gl_heat": ref["heat_kWh_m2"], "gl_transpiration": ref["transpiration_kg_m2"]}
             )
         bright = [r for r in rows if r["gl_growth"] > 5]
         gm = math.exp(np.mean([math.log(max(r["growth"], 1e-3) / r["gl_growth"]) for r in bright]))
@@ -115,12 +105,9 @@ def main() -> None:
         bands = ratio_ranges(rows)
         out[name].update(bands)
         cells = " ".join(f"{r['growth'] / r['gl_growth']:5.2f}" for r in rows)
-        print(
-            f"{name:54s} bright-day growth ratio {gm:.2f} (crop on GreenLight's climate {gm_c:.2f}); ranges: "
-            + ", ".join(f"{k} {lo:.2f}-{hi:.2f}" for k, (lo, hi) in bands.items())
-            + f" | {cells}",
-            flush=True,
-        )
+        print(f"{name:54s} bright-day growth ratio {gm:.2f} (crop on GreenLight's climate {gm_c:.2f}); ranges: "
+              + ", ".join(f"{k} {lo:.2f}-{hi:.2f}" for k, (lo, hi) in bands.items())
+              + f" | {cells}", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"set": args.set, "variants": out}, indent=1))
 

@@ -51,16 +51,10 @@ from ghcli.weather.records import WeatherRecord, load_weather, sample
 # Two sets of days, both covering the seasons of both records, with hot and dull days: the crop is
 # calibrated on CALIBRATION (the ten days first compared) and reported on REPORT (chosen before
 # either model was run on them).
-DAY_SETS = {
-    "calibration": {
-        "bleiswijk": ["2009-10-25", "2009-11-15", "2009-12-10", "2010-01-10", "2010-02-01"],
-        "greensboro": ["2001-01-15", "2001-04-15", "2001-06-15", "2001-08-01", "2001-10-15"],
-    },
-    "report": {
-        "bleiswijk": ["2009-10-30", "2009-11-28", "2009-12-22", "2010-01-22", "2010-02-05"],
-        "greensboro": ["2001-02-20", "2001-05-15", "2001-07-10", "2001-09-15", "2001-11-25"],
-    },
-}
+DAY_SETS = {"calibration": {"bleiswijk": ["2009-10-25", "2009-11-15", "2009-12-10", "2010-01-10", "2010-02-01"],
+                            "greensboro": ["2001-01-15", "2001-04-15", "2001-06-15", "2001-08-01", "2001-10-15"]},
+            "report": {"bleiswijk": ["2009-10-30", "2009-11-28", "2009-12-22", "2010-01-22", "2010-02-05"],
+                       "greensboro": ["2001-02-20", "2001-05-15", "2001-07-10", "2001-09-15", "2001-11-25"]}}
 SERIES = ["tAir", "tCan", "co2InPpm", "rhIn", "iGlob", "tOut"]  # kept per 300 s for the compared day
 DRIVER = Path(__file__).with_name("greenlight_driver.py")
 DM_CONTENT = 0.065  # dry-matter content of fresh biomass behind k_B_CO2 [-]
@@ -164,9 +158,8 @@ def run_greenlight(python: str, weather: Path, mods: list[dict], out: Path) -> p
     return read_greenlight(out)
 
 
-def greenlight_day(
-    python: str, rec: WeatherRecord, day: dt.date, work: Path, gl_file: Path | None, cache: dict
-) -> dict:
+def greenlight_day(python: str, rec: WeatherRecord, day: dt.date, work: Path, gl_file: Path | None,
+                   cache: dict) -> dict:
     """GreenLight's figures for one day, from ``cache`` when its inputs (weather file, modifications) are unchanged."""
     weather = work / f"w_{rec.name}_{day}.csv"
     greenlight_weather(rec, day, weather, gl_file)
@@ -195,16 +188,9 @@ def _greenlight_run_day(python: str, rec: WeatherRecord, day: dt.date, work: Pat
     t_mid = float(f.loc[f["Time"] == 86400, "tAir"].iloc[0])
     t_1h = float(f.loc[f["Time"] == 86400 + 3600, "tAir"].iloc[0])
     t_out = float(f.loc[f["Time"] == 86400, "tOut"].iloc[0])
-    return {
-        "heat_kWh_m2": heat,
-        "transpiration_kg_m2": trans,
-        "growth_gDM_m2": growth,
-        "free_cooling_K_h": t_mid - t_1h,
-        "T_minus_Tout_K": t_mid - t_out,
-        "T_max": float(s["tAir"].max()),
-        "crop": crop,
-        "series": series,
-    }
+    return {"heat_kWh_m2": heat, "transpiration_kg_m2": trans, "growth_gDM_m2": growth,
+            "free_cooling_K_h": t_mid - t_1h, "T_minus_Tout_K": t_mid - t_out, "T_max": float(s["tAir"].max()),
+            "crop": crop, "series": series}
 
 
 def greenlight_resources(python: str) -> Path:
@@ -212,13 +198,9 @@ def greenlight_resources(python: str) -> Path:
     return Path(subprocess.run([python, "-c", code], check=True, capture_output=True, text=True).stdout.strip())
 
 
-METRICS = [
-    ("heat_kWh_m2", "heating [kWh m-2 d-1]"),
-    ("transpiration_kg_m2", "transpiration [kg m-2 d-1]"),
-    ("growth_gDM_m2", "growth [g DM m-2 d-1]"),
-    ("free_cooling_K_h", "free cooling [K h-1]"),
-    ("T_max", "max air T [degC]"),
-]
+METRICS = [("heat_kWh_m2", "heating [kWh m-2 d-1]"), ("transpiration_kg_m2", "transpiration [kg m-2 d-1]"),
+           ("growth_gDM_m2", "growth [g DM m-2 d-1]"), ("free_cooling_K_h", "free cooling [K h-1]"),
+           ("T_max", "max air T [degC]")]
 
 
 # the calibration bands (issue: growth within 1.5x where GreenLight grows more than 5 g DM m-2 d-1,
@@ -252,12 +234,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--greenlight-python", default=sys.executable, help="interpreter with greenlight 2.0.5 installed")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/greenlight.json"))
-    ap.add_argument(
-        "--reference",
-        type=Path,
-        default=Path("benchmarks/results/greenlight_reference.json"),
-        help="cache of GreenLight's figures, keyed by a hash of its inputs (reused when they match)",
-    )
+    ap.add_argument("--reference", type=Path, default=Path("benchmarks/results/greenlight_reference.json"),
+                    help="cache of GreenLight's figures, keyed by a hash of its inputs (reused when they match)")
     ap.add_argument("--sets", default="calibration,report", help=f"day sets, of {sorted(DAY_SETS)}")
     ap.add_argument("--records", default="bleiswijk,greensboro")
     args = ap.parse_args()
@@ -273,17 +251,14 @@ def main() -> None:
                 for text in DAY_SETS[set_name][name]:
                     day = dt.date.fromisoformat(text)
                     g = ghcli_day(cfg, rec, day)
-                    gl = greenlight_day(
-                        args.greenlight_python, rec, day, Path(tmp), gl_blw if name == "bleiswijk" else None, cache
-                    )
+                    gl = greenlight_day(args.greenlight_python, rec, day, Path(tmp),
+                                        gl_blw if name == "bleiswijk" else None, cache)
                     args.reference.parent.mkdir(parents=True, exist_ok=True)
                     args.reference.write_text(json.dumps(cache, indent=0))
                     gl = {k: v for k, v in gl.items() if k not in ("record", "day", "series")}
                     rows.append({"set": set_name, "record": name, "day": text, "ghcli": g, "greenlight": gl})
-                    print(
-                        f"{set_name} {name} {text}: " + ", ".join(f"{k} {g[k]:.2f}/{gl[k]:.2f}" for k, _ in METRICS),
-                        flush=True,
-                    )
+                    print(f"{set_name} {name} {text}: " + ", ".join(f"{k} {g[k]:.2f}/{gl[k]:.2f}" for k, _ in METRICS),
+                          flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"rows": rows, "ghcli_config": cfg.section("model")}, indent=1, default=str))
     for set_name in args.sets.split(","):

@@ -195,16 +195,10 @@ def main() -> None:
     rows = generate.load_rows(store, art.meta["payload"]["dataset"])
     rows = rows[rows["success"].astype(bool)]
     split = dict(
-        zip(
-            ("train", "val", "test"),
-            split_days(rows["day"].to_numpy(), cfg.seed, cfg.train.val_fraction),
-            strict=True,
-        )
+        zip(("train", "val", "test"), split_days(rows["day"].to_numpy(), cfg.seed, cfg.train.val_fraction), strict=True)
     )
-    xy = {
-        n: (rows[rows.day.isin(s)][list(W_NAMES)].to_numpy(), rows[rows.day.isin(s)][list(INPUT_NAMES)].to_numpy())
-        for n, s in split.items()
-    }
+    xy = {n: (rows[rows.day.isin(s)][list(W_NAMES)].to_numpy(), rows[rows.day.isin(s)][list(INPUT_NAMES)].to_numpy())
+          for n, s in split.items()}
     Xt, Yt = (torch.from_numpy(a.astype(np.float32)) for a in xy["test"])
     nets, facts = {}, {}
     for v in variants:
@@ -228,11 +222,9 @@ def main() -> None:
     )
     for v in variants:
         gap = s[v.name] - s["nmpc"]
-        print(
-            f"{v.name:>16}: gap {gap.mean():+.2f} ± {gap.std(ddof=1) / np.sqrt(len(gap)):.2f} EUR/day "
-            f"({100 * gap.mean() / abs(ref):+.1f} % of |S|), test MSE {facts[v.name]['test_mse']:.3e}, "
-            f"soft-band minutes {soft[v.name]:.0f}"
-        )
+        print(f"{v.name:>16}: gap {gap.mean():+.2f} ± {gap.std(ddof=1) / np.sqrt(len(gap)):.2f} EUR/day "
+              f"({100 * gap.mean() / abs(ref):+.1f} % of |S|), test MSE {facts[v.name]['test_mse']:.3e}, "
+              f"soft-band minutes {soft[v.name]:.0f}")
 
 
 if __name__ == "__main__":

@@ -78,12 +78,8 @@ SETTINGS = {  # name: environment (GHCLI_NATIVE_KERNELS=1: ghcli pins nothing, t
     "PyTorch default kernels": {"GHCLI_NATIVE_KERNELS": "1", "ATEN_CPU_CAPABILITY": "default"},
     "MKL's AVX2 path": {"GHCLI_NATIVE_KERNELS": "1", "MKL_CBWR": "AVX2"},
     "MKL's compatible path": {"GHCLI_NATIVE_KERNELS": "1", "MKL_CBWR": "COMPATIBLE"},
-    "NumPy without AVX2 kernels, 1 BLAS thread": {
-        "GHCLI_NATIVE_KERNELS": "1",
-        "NPY_DISABLE_CPU_FEATURES": "X86_V3",
-        "OPENBLAS_NUM_THREADS": "1",
-        "OMP_NUM_THREADS": "1",
-    },
+    "NumPy without AVX2 kernels, 1 BLAS thread": {"GHCLI_NATIVE_KERNELS": "1", "NPY_DISABLE_CPU_FEATURES": "X86_V3",
+                                                  "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
 }
 
 
@@ -95,26 +91,13 @@ def main() -> None:
     args = ap.parse_args()
     results = {}
     for name, env in SETTINGS.items():
-        clean = {
-            k: v
-            for k, v in os.environ.items()
-            if k
-            not in (
-                "ATEN_CPU_CAPABILITY",
-                "MKL_CBWR",
-                "NPY_DISABLE_CPU_FEATURES",
-                "OPENBLAS_NUM_THREADS",
-                "OMP_NUM_THREADS",
-                "GHCLI_NATIVE_KERNELS",
-            )
-        }
-        proc = subprocess.run(
-            [sys.executable, "-c", WORK, args.cache_dir, args.dataset],
-            env={**clean, **env},
-            capture_output=True,
-            text=True,
-            check=True,
-        )
+        clean = {k: v
+                 for k, v in os.environ.items()
+                 if k
+                 not in ("ATEN_CPU_CAPABILITY", "MKL_CBWR", "NPY_DISABLE_CPU_FEATURES", "OPENBLAS_NUM_THREADS",
+                         "OMP_NUM_THREADS", "GHCLI_NATIVE_KERNELS")}
+        proc = subprocess.run([sys.executable, "-c", WORK, args.cache_dir, args.dataset], env={**clean, **env},
+                              capture_output=True, text=True, check=True)
         results[name] = json.loads(proc.stdout.strip().splitlines()[-1])
         r = results[name]
         print(

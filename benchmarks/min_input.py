@@ -91,11 +91,9 @@ def main() -> None:
     s = df.pivot_table(index=["level", "u_min", "date"], columns="controller", values="S_eur")
     s["diff"] = s["network"] - s["nmpc"]
     g = s.groupby(level=["level", "u_min"])
-    out = (
-        g.mean()
-        .rename(columns=lambda c: f"{c}_mean")
-        .join(g["diff"].agg(lambda v: 1.96 * np.std(v, ddof=1) / np.sqrt(len(v))).rename("diff_ci95"))
-    )
+    out = (g.mean()
+           .rename(columns=lambda c: f"{c}_mean")
+           .join(g["diff"].agg(lambda v: 1.96 * np.std(v, ddof=1) / np.sqrt(len(v))).rename("diff_ci95")))
     print(f"{len(days)} validation days: {', '.join(d.isoformat() for d in days)}")
     print(out.round(3).to_string())
     soft = df.pivot_table(index=["level", "u_min"], columns="controller", values="soft_violation_min")

@@ -51,12 +51,9 @@ def nmpc_config(cfg: Config, spec: str) -> Config:
     if spec == "nmpc" or spec.startswith("net:"):
         return cfg
     _, target, tau = spec.split(":")[:3]
-    return dataclasses.replace(
-        cfg,
-        nmpc=dataclasses.replace(
-            cfg.nmpc, disturbance="estimated", disturbance_target=target, disturbance_tau_s=float(tau)
-        ),
-    )
+    return dataclasses.replace(cfg,
+                               nmpc=dataclasses.replace(cfg.nmpc, disturbance="estimated", disturbance_target=target,
+                                                        disturbance_tau_s=float(tau)))
 
 
 def _with_lambda(ctrl: object, spec: str) -> object:
@@ -95,17 +92,8 @@ def build(cfg: Config, store: Store, spec: str, nets: dict[str, tuple]) -> objec
     return _with_lambda(tracking_nmpc(nmpc_config(cfg, spec), store), spec)
 
 
-def one_day(
-    cfg: Config,
-    root: str,
-    date: dt.date,
-    plan_x: np.ndarray,
-    plan_u: np.ndarray,
-    level: float,
-    draws: int,
-    specs: list[str],
-    nets: dict[str, tuple],
-) -> list[dict]:
+def one_day(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray, level: float, draws: int,
+            specs: list[str], nets: dict[str, tuple]) -> list[dict]:
     store = Store(root)
     rec = cached_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     rp = replanner(cfg, store) if cfg.replan.every_s > 0 else None
@@ -114,37 +102,16 @@ def one_day(
         sim = evaluation_plant(cfg, store, date, draw)
         for spec in specs:
             c = nmpc_config(cfg, spec)
-            day = simulate_day(
-                c,
-                rec,
-                date,
-                plan_x,
-                plan_u,
-                build(cfg, store, spec, nets),
-                level,
-                draw,
-                cfg.dataset.steps_per_day,
-                plant=sim,
-                replanner=rp,
-            )
+            day = simulate_day(c, rec, date, plan_x, plan_u, build(cfg, store, spec, nets), level, draw,
+                               cfg.dataset.steps_per_day, plant=sim, replanner=rp)
             m = score(day.result.x, day.result.u, cfg.nmpc.dt, cfg)
             m.update(tracking_rmse(day.result.x, day.refs.x_ref))
             info = day.result.info
-            rows.append(
-                {
-                    "date": date.isoformat(),
-                    "draw": draw,
-                    "controller": spec,
-                    "S": m["S_eur"],
-                    "L": m["L_eur"],
-                    "hard": m["hard_violation_min"],
-                    "rmse_T": m["rmse_T"],
-                    "rmse_RH": m["rmse_RH"],
-                    "failures": int(np.sum(~info["success"].astype(bool))),
-                    "guard_fallbacks": int(np.sum(info.get("guarded", np.zeros(0)))),
-                    "band_fallbacks": int(np.sum(info.get("banded", np.zeros(0)))),
-                }
-            )
+            rows.append({"date": date.isoformat(), "draw": draw, "controller": spec, "S": m["S_eur"], "L": m["L_eur"],
+                         "hard": m["hard_violation_min"], "rmse_T": m["rmse_T"], "rmse_RH": m["rmse_RH"],
+                         "failures": int(np.sum(~info["success"].astype(bool))),
+                         "guard_fallbacks": int(np.sum(info.get("guarded", np.zeros(0)))),
+                         "band_fallbacks": int(np.sum(info.get("banded", np.zeros(0))))})
     return rows
 
 
@@ -161,11 +128,8 @@ def main() -> None:
     ap.add_argument("--reuse-nmpc", help="take the plain NMPC's runs from this earlier output of the same settings")
     args = ap.parse_args()
     base = Config()
-    cfg = dataclasses.replace(
-        base,
-        plant=dataclasses.replace(base.plant, error=args.plant_error),
-        replan=dataclasses.replace(base.replan, every_s=args.replan_every, min_error=0.0),
-    )
+    cfg = dataclasses.replace(base, plant=dataclasses.replace(base.plant, error=args.plant_error),
+                              replan=dataclasses.replace(base.replan, every_s=args.replan_every, min_error=0.0))
     store = Store(args.cache_dir)
     ctx = RunContext(config=cfg, store=store, quiet=True)
     rec, season = pipeline.season(ctx)
@@ -176,13 +140,8 @@ def main() -> None:
     if args.reuse_nmpc:
         with open(args.reuse_nmpc) as f:
             prev = json.load(f)
-        same = {
-            "plant_error": args.plant_error,
-            "uncertainty": args.uncertainty,
-            "replan_every_s": args.replan_every,
-            "days": [d.isoformat() for d in dates],
-            "draws": args.draws,
-        }
+        same = {"plant_error": args.plant_error, "uncertainty": args.uncertainty, "replan_every_s": args.replan_every,
+                "days": [d.isoformat() for d in dates], "draws": args.draws}
         if any(prev.get(k) != v for k, v in same.items()):
             raise SystemExit(f"--reuse-nmpc: {args.reuse_nmpc} was run with other settings")
         reused = [r for r in prev["runs"] if r["controller"] == "nmpc"]
@@ -197,9 +156,8 @@ def main() -> None:
     compile_solvers(cfg, store, ("nmpc", "replan") if args.replan_every > 0 else ("nmpc",))
     plans = {d: pipeline.plan(ctx, rec, d)[0] for d in dates}
     out = Parallel(n_jobs=args.jobs)(
-        delayed(one_day)(
-            cfg, str(store.root.resolve()), d, plans[d].x, plans[d].u, args.uncertainty, args.draws, specs, nets
-        )
+        delayed(one_day)(cfg, str(store.root.resolve()), d, plans[d].x, plans[d].u, args.uncertainty, args.draws, specs,
+                         nets)
         for d in dates
     )
     rows = reused + [r for day in out for r in day]
@@ -209,16 +167,9 @@ def main() -> None:
     specs = ["nmpc", *args.controllers.split(",")]
     runs = {(r["date"], r["draw"], r["controller"]): r for r in rows}
     pairs = sorted({(r["date"], r["draw"]) for r in rows})
-    report = {
-        "machine": machine(),
-        "plant_error": args.plant_error,
-        "uncertainty": args.uncertainty,
-        "replan_every_s": args.replan_every,
-        "days": [d.isoformat() for d in dates],
-        "draws": args.draws,
-        "controllers": {},
-        "runs": rows,
-    }
+    report = {"machine": machine(), "plant_error": args.plant_error, "uncertainty": args.uncertainty,
+              "replan_every_s": args.replan_every, "days": [d.isoformat() for d in dates], "draws": args.draws,
+              "controllers": {}, "runs": rows}
     plain = [runs[(d, k, "nmpc")] for d, k in pairs]
     L_nmpc = float(np.mean([r["L"] for r in plain]))
     for spec in specs:

@@ -23,13 +23,10 @@ OUT = Path(__file__).resolve().parents[1] / "ghcli" / "data" / "weather"
 def convert_bleiswijk(path: Path) -> pd.DataFrame:
     raw = pd.read_csv(path, skiprows=[1, 2], encoding="latin-1")
     T = raw["tOut"].to_numpy(np.float64)
-    return pd.DataFrame({
-        "time": pd.Timestamp("2009-10-20") + pd.to_timedelta(raw["Time"], unit="s"),
-        "T_out": T,
-        "C_out": ppm_from_mgm3(raw["co2Out"].to_numpy(np.float64), T),
-        "H_out": h_from_vp(raw["vpOut"].to_numpy(np.float64), T),
-        "Q_rad": raw["iGlob"].to_numpy(np.float64),
-    })
+    return pd.DataFrame({"time": pd.Timestamp("2009-10-20") + pd.to_timedelta(raw["Time"], unit="s"), "T_out": T,
+                         "C_out": ppm_from_mgm3(raw["co2Out"].to_numpy(np.float64), T),
+                         "H_out": h_from_vp(raw["vpOut"].to_numpy(np.float64), T),
+                         "Q_rad": raw["iGlob"].to_numpy(np.float64)})
 
 
 def main(src: Path) -> None:

@@ -42,15 +42,9 @@ def step(ms: float) -> str:
     return f"{ms:.2f} ms" if ms >= 0.1 else f"{ms * 1e3:.2f} us"
 
 
-LABEL = {
-    "rules": "rules",
-    "nmpc": "NMPC",
-    "nmpc_of": "offset-free NMPC",
-    "network": "network",
-    "nmpc_replan": "re-planned NMPC",
-    "nmpc_of_replan": "re-planned offset-free NMPC",
-    "network_replan": "re-planned network",
-}
+LABEL = {"rules": "rules", "nmpc": "NMPC", "nmpc_of": "offset-free NMPC", "network": "network",
+         "nmpc_replan": "re-planned NMPC", "nmpc_of_replan": "re-planned offset-free NMPC",
+         "network_replan": "re-planned network"}
 
 
 def fallbacks(s: pd.DataFrame, name: str) -> str:
@@ -62,23 +56,18 @@ def fallbacks(s: pd.DataFrame, name: str) -> str:
 
 
 def main_table(df: pd.DataFrame) -> str:
-    out = [
-        "| uncertainty | controller | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft viol. [min] | hard viol. [min] "
-        "| fallbacks (safety, guard) | step mean (SD) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+    out = ["| uncertainty | controller | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft viol. [min] | hard viol. [min] "
+           "| fallbacks (safety, guard) | step mean (SD) |", "|---|---|---|---|---|---|---|---|---|"]
     for level, g in df.groupby("uncertainty"):
         for name, label in LABEL.items():
             s = g[g["controller"] == name]
             if s.empty:
                 continue
             fb = fallbacks(s, name)
-            out.append(
-                f"| {level * 100:g} % | {label} | {s['S_eur'].mean():.2f} ± {ci95(s['S_eur'].to_numpy()):.2f} | "
-                f"{s['L_eur'].mean():.2f} | {s['V_eur'].mean():.2f} | {s['soft_violation_min'].mean():.1f} | "
-                f"{s['hard_violation_min'].mean():.1f} | {fb} | "
-                f"{step(s['step_ms_mean'].mean())} ({step(s['step_ms_sd'].mean())}) |"
-            )
+            out.append(f"| {level * 100:g} % | {label} | {s['S_eur'].mean():.2f} ± {ci95(s['S_eur'].to_numpy()):.2f} | "
+                       f"{s['L_eur'].mean():.2f} | {s['V_eur'].mean():.2f} | {s['soft_violation_min'].mean():.1f} | "
+                       f"{s['hard_violation_min'].mean():.1f} | {fb} | "
+                       f"{step(s['step_ms_mean'].mean())} ({step(s['step_ms_sd'].mean())}) |")
     return "\n".join(out)
 
 
@@ -106,19 +95,14 @@ def l_over_v(df: pd.DataFrame) -> str:
     out = ["| uncertainty | " + " | ".join(PART_NAMES) + " | L | V | L/V |", "|" + "---|" * (len(PART_NAMES) + 4)]
     for level, g in df[df["controller"] == "nmpc"].groupby("uncertainty"):
         cells = [f"{g[p].mean():.2f}" for p in PART_NAMES]
-        out.append(
-            f"| {level * 100:g} % | " + " | ".join(cells) + f" | {g['L_eur'].mean():.2f} | "
-            f"{g['V_eur'].mean():.2f} | {g['L_eur'].mean() / g['V_eur'].mean():.2f} |"
-        )
+        out.append(f"| {level * 100:g} % | " + " | ".join(cells) + f" | {g['L_eur'].mean():.2f} | "
+                   f"{g['V_eur'].mean():.2f} | {g['L_eur'].mean() / g['V_eur'].mean():.2f} |")
     return "\n".join(out)
 
 
 def models_table(cor: pd.DataFrame, ind: pd.DataFrame) -> str:
-    out = [
-        "| uncertainty | NMPC S, correlated | network S, correlated | NMPC S, independent | network S, independent "
-        "| paper NMPC S | paper DNN S |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    out = ["| uncertainty | NMPC S, correlated | network S, correlated | NMPC S, independent | network S, independent "
+           "| paper NMPC S | paper DNN S |", "|---|---|---|---|---|---|---|"]
     for i, (level, g) in enumerate(cor.groupby("uncertainty")):
         h = ind[ind["uncertainty"] == level]
         cells = []
@@ -126,10 +110,8 @@ def models_table(cor: pd.DataFrame, ind: pd.DataFrame) -> str:
             for name in ("nmpc", "network"):
                 s = frame[frame["controller"] == name]["S_eur"].to_numpy()
                 cells.append(f"{s.mean():.2f} ± {ci95(s):.2f}" if len(s) else "-")
-        out.append(
-            f"| {level * 100:g} % | " + " | ".join(cells) + f" | {PAPER_S['nmpc'][i]:.2f} | "
-            f"{PAPER_S['network'][i]:.2f} |"
-        )
+        out.append(f"| {level * 100:g} % | " + " | ".join(cells) + f" | {PAPER_S['nmpc'][i]:.2f} | "
+                   f"{PAPER_S['network'][i]:.2f} |")
     return "\n".join(out)
 
 
@@ -165,11 +147,9 @@ def replan_table(df: pd.DataFrame) -> str:
             out.append(
                 f"| {level * 100:g} % | network - NMPC, re-planned | | | {d.mean():+.2f} ± {ci95(d):.2f} | | | | |"
             )
-    gaps = [
-        f"{level * 100:g} %: {gap_text(g, 'nmpc_replan', 'network_replan')}"
-        for level, g in df.groupby("uncertainty")
-        if (g["controller"] == "nmpc_replan").any()
-    ]
+    gaps = [f"{level * 100:g} %: {gap_text(g, 'nmpc_replan', 'network_replan')}"
+            for level, g in df.groupby("uncertainty")
+            if (g["controller"] == "nmpc_replan").any()]
     return "\n".join(out) + "\n\nRe-planned network's shortfall against the re-planned NMPC: " + "; ".join(gaps) + "."
 
 
@@ -180,15 +160,11 @@ def replan_models_table(cor: pd.DataFrame, ind: pd.DataFrame) -> str:
     out = [f"| uncertainty | {head} | paper NMPC | paper DNN |", "|---|" + "---|" * 10]
     for i, (level, g) in enumerate(cor.groupby("uncertainty")):
         h = ind[ind["uncertainty"] == level]
-        cells = [
-            f"{f[f['controller'] == n]['S_eur'].mean():.1f}" if (f["controller"] == n).any() else "-"
-            for f in (g, h)
-            for n in names
-        ]
-        out.append(
-            f"| {level * 100:g} % | " + " | ".join(cells) + f" | {PAPER_S['nmpc'][i]:.2f} | "
-            f"{PAPER_S['network'][i]:.2f} |"
-        )
+        cells = [f"{f[f['controller'] == n]['S_eur'].mean():.1f}" if (f["controller"] == n).any() else "-"
+                 for f in (g, h)
+                 for n in names]
+        out.append(f"| {level * 100:g} % | " + " | ".join(cells) + f" | {PAPER_S['nmpc'][i]:.2f} | "
+                   f"{PAPER_S['network'][i]:.2f} |")
     return "\n".join(out)
 
 
@@ -196,11 +172,9 @@ def vs_rules(df: pd.DataFrame) -> str:
     """Each model-based controller's S less the rules', paired by day and draw."""
     parts = []
     for level, g in df.groupby("uncertainty"):
-        cells = [
-            f"{LABEL[n]} {_pair(g, 'rules', n, 'S_eur').mean():+.2f} ± {ci95(_pair(g, 'rules', n, 'S_eur')):.2f}"
-            for n in ("nmpc", "nmpc_of", "network")
-            if (g["controller"] == n).any()
-        ]
+        cells = [f"{LABEL[n]} {_pair(g, 'rules', n, 'S_eur').mean():+.2f} ± {ci95(_pair(g, 'rules', n, 'S_eur')):.2f}"
+                 for n in ("nmpc", "nmpc_of", "network")
+                 if (g["controller"] == n).any()]
         parts.append(f"{level * 100:g} %: " + ", ".join(cells))
     return "Paired S - rules' S [EUR]: " + "; ".join(parts) + "."
 
@@ -212,43 +186,18 @@ def decomposition(df: pd.DataFrame, level: float = 0.01) -> str:
     A = p.k_A_gh
     g = df[(df["uncertainty"] == level) & (df["controller"] == "nmpc")].mean(numeric_only=True)
     eur_per_kg = e.p_y * e.k_B_fruit * p.k_A_s_frac
-    rows = [
-        (
-            "V: crop",
-            f"{g['biomass_kg_m2']:.3f} kg fresh m-2 ({g['biomass_kg_m2'] * 65:.1f} g DM m-2)",
-            f"{eur_per_kg:.3f} EUR per kg fresh (p_y {e.p_y} x fruit {e.k_B_fruit})",
-            g["V_eur"],
-        ),
-        (
-            "L: heating",
-            f"{g['heat_kWh'] / A:.3f} kWh heat m-2",
-            f"p_E / COP_h = {e.p_E / e.COP_h:.4f} EUR kWh-1",
-            g["L_heat"],
-        ),
-        (
-            "L: cooling",
-            f"{g['cool_kWh'] / A:.3f} kWh heat m-2 ({g['cool_kWh'] / A / e.COP_c:.3f} kWh el.)",
-            f"p_E / COP_c = {e.p_E / e.COP_c:.4f} EUR kWh-1",
-            g["L_cool"],
-        ),
-        ("L: CO2", f"{g['co2_kg'] / A * 1000:.0f} g CO2 m-2", f"p_C = {e.p_C} EUR kg-1", g["L_co2"]),
-        (
-            "L: ventilation",
-            f"{g['L_vent'] / (e.p_E * A) * 1000:.2f} Wh el. m-2",
-            f"p_E = {e.p_E} EUR kWh-1",
-            g["L_vent"],
-        ),
-        (
-            "L: soft-band penalties",
-            f"{g['soft_violation_min']:.0f} min outside the band",
-            "c_T, c_C, c_RH per unit and hour",
-            g["L_penalty"],
-        ),
-    ]
-    out = [
-        f"| part ({level * 100:g} %, NMPC) | per m2 and day | price | EUR per day ({A:.0f} m2) |",
-        "|---|---|---|---|",
-    ]
+    rows = [("V: crop", f"{g['biomass_kg_m2']:.3f} kg fresh m-2 ({g['biomass_kg_m2'] * 65:.1f} g DM m-2)",
+             f"{eur_per_kg:.3f} EUR per kg fresh (p_y {e.p_y} x fruit {e.k_B_fruit})", g["V_eur"]),
+            ("L: heating", f"{g['heat_kWh'] / A:.3f} kWh heat m-2", f"p_E / COP_h = {e.p_E / e.COP_h:.4f} EUR kWh-1",
+             g["L_heat"]),
+            ("L: cooling", f"{g['cool_kWh'] / A:.3f} kWh heat m-2 ({g['cool_kWh'] / A / e.COP_c:.3f} kWh el.)",
+             f"p_E / COP_c = {e.p_E / e.COP_c:.4f} EUR kWh-1", g["L_cool"]),
+            ("L: CO2", f"{g['co2_kg'] / A * 1000:.0f} g CO2 m-2", f"p_C = {e.p_C} EUR kg-1", g["L_co2"]),
+            ("L: ventilation", f"{g['L_vent'] / (e.p_E * A) * 1000:.2f} Wh el. m-2", f"p_E = {e.p_E} EUR kWh-1",
+             g["L_vent"]), ("L: soft-band penalties", f"{g['soft_violation_min']:.0f} min outside the band",
+                            "c_T, c_C, c_RH per unit and hour", g["L_penalty"])]
+    out = [f"| part ({level * 100:g} %, NMPC) | per m2 and day | price | EUR per day ({A:.0f} m2) |",
+           "|---|---|---|---|"]
     out += [f"| {a} | {b} | {c} | {d:.2f} |" for a, b, c, d in rows]
     out.append(f"| **S = V - L** | | | **{g['S_eur']:.2f}** (L {g['L_eur']:.2f}) |")
     return "\n".join(out)
@@ -281,11 +230,9 @@ def plant_error_table(frames: list[pd.DataFrame]) -> str:
                     + (f"{vs_r.mean():+.1f} ± {ci95(vs_r):.1f}" if vs_r is not None else "")
                     + " | "
                     f"{s['rmse_T'].mean():.3f} | {s['rmse_RH'].mean():.2f} | "
-                    + (
-                        f"{rm[0].mean():+.3f} ± {ci95(rm[0]):.3f}, {rm[1].mean():+.2f} ± {ci95(rm[1]):.2f}"
-                        if rm
-                        else ""
-                    )
+                    + (f"{rm[0].mean():+.3f} ± {ci95(rm[0]):.3f}, {rm[1].mean():+.2f} ± {ci95(rm[1]):.2f}"
+                       if rm
+                       else "")
                     + f" | {s['soft_violation_min'].mean():.0f} | {s['hard_violation_min'].mean():.1f} | "
                     f"{fallbacks(s, name)} |"
                 )
@@ -309,23 +256,18 @@ def _plant_error(df: pd.DataFrame) -> float:
 
 def greenlight_table(gl: pd.DataFrame, own: pd.DataFrame) -> str:
     """The same controllers, days and draws on GreenLight's greenhouse and on ghcli's own plant."""
-    out = [
-        "| forecast error | controller | plant | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft [min] | hard [min] "
-        "| fallbacks (network: safety, guard) | wall [s per day] |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    out = ["| forecast error | controller | plant | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft [min] | hard [min] "
+           "| fallbacks (network: safety, guard) | wall [s per day] |", "|---|---|---|---|---|---|---|---|---|---|"]
     for level in sorted(gl["uncertainty"].unique()):
         for name in ("rules", "nmpc", "nmpc_of", "network"):
             for plant, df in (("GreenLight", gl), ("ghcli", own)):
                 s = df[(df["uncertainty"] == level) & (df["controller"] == name)]
                 if s.empty:
                     continue
-                out.append(
-                    f"| {level * 100:g} % | {LABEL[name]} | {plant} | {s['S_eur'].mean():.1f} ± "
-                    f"{ci95(s['S_eur'].to_numpy()):.1f} | {s['L_eur'].mean():.1f} | {s['V_eur'].mean():.1f} | "
-                    f"{s['soft_violation_min'].mean():.0f} | {s['hard_violation_min'].mean():.1f} | "
-                    f"{fallbacks(s, name)} | {s['wall_s'].mean():.1f} |"
-                )
+                out.append(f"| {level * 100:g} % | {LABEL[name]} | {plant} | {s['S_eur'].mean():.1f} ± "
+                           f"{ci95(s['S_eur'].to_numpy()):.1f} | {s['L_eur'].mean():.1f} | {s['V_eur'].mean():.1f} | "
+                           f"{s['soft_violation_min'].mean():.0f} | {s['hard_violation_min'].mean():.1f} | "
+                           f"{fallbacks(s, name)} | {s['wall_s'].mean():.1f} |")
     return "\n".join(out)
 
 

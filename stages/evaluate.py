@@ -86,38 +86,18 @@ def evaluate(ctx: RunContext, rec: WeatherRecord, plans: dict[dt.date, Plan], le
     summary = summarise(runs_df, cfg.model.k_A_gh)
     summary["policy_path"] = path
     summary["min_input"] = cfg.evaluate.min_input
-    payload = {
-        "version": VERSION,
-        "levels": levels,
-        "dates": [d.isoformat() for d in dates],
-        "seeds": seeds,
-        "weather": rec.name,
-        "weather_key": record_key,
-        "trained_on": train_art.meta["payload"].get("weather"),
-        "trained_on_key": train_art.meta["payload"].get("weather_key"),
-        "replan_every_s": cfg.replan.every_s,
-    }
-    tables = {
-        "runs.parquet": pa.Table.from_pandas(runs_df, preserve_index=False),
-        "trajectories.parquet": pa.Table.from_pandas(pd.concat(trajs, ignore_index=True), preserve_index=False),
-    }
-    files = {
-        "results.md": markdown(summary, runs_df).encode(),
-        "results.json": json.dumps(summary, indent=1, default=float).encode(),
-    }
+    payload = {"version": VERSION, "levels": levels, "dates": [d.isoformat() for d in dates], "seeds": seeds,
+               "weather": rec.name, "weather_key": record_key, "trained_on": train_art.meta["payload"].get("weather"),
+               "trained_on_key": train_art.meta["payload"].get("weather_key"), "replan_every_s": cfg.replan.every_s}
+    tables = {"runs.parquet": pa.Table.from_pandas(runs_df, preserve_index=False),
+              "trajectories.parquet": pa.Table.from_pandas(pd.concat(trajs, ignore_index=True), preserve_index=False)}
+    files = {"results.md": markdown(summary, runs_df).encode(),
+             "results.json": json.dumps(summary, indent=1, default=float).encode()}
     return ctx.store.put(STAGE, k, payload, tables=tables, files=files, metrics=summary)
 
 
-def _run_days(
-    ctx: RunContext,
-    cfg: Any,
-    plans: dict[dt.date, Plan],
-    levels: list[float],
-    weights: PolicyWeights,
-    ext: str | None,
-    policy_override: Any,
-    jobs: int,
-) -> dict[dt.date, tuple[list[dict], list[pd.DataFrame]]]:
+def _run_days(ctx: RunContext, cfg: Any, plans: dict[dt.date, Plan], levels: list[float], weights: PolicyWeights,
+              ext: str | None, policy_override: Any, jobs: int) -> dict[dt.date, tuple[list[dict], list[pd.DataFrame]]]:
     """``eval_date`` of every day: in this process (one job, one day, or a policy that cannot be pickled),
     else one worker process per day."""
     from joblib import Parallel, delayed, parallel_config
@@ -126,48 +106,25 @@ def _run_days(
     seeds = cfg.evaluate.seeds
     out: dict[dt.date, tuple[list[dict], list[pd.DataFrame]]] = {}
     with stage_progress(ctx.console, "evaluate", disable=ctx.quiet) as prog, interruptible() as flag:
-        task = prog.add_task(
-            f"closed loops ({len(plans)} days x {len(levels)} levels x {seeds} draws)", total=len(plans), unit="days"
-        )
+        task = prog.add_task(f"closed loops ({len(plans)} days x {len(levels)} levels x {seeds} draws)",
+                             total=len(plans), unit="days")
         if jobs <= 1 or len(plans) == 1 or policy_override is not None:
             for d, p in plans.items():
-                out[d] = eval_date(
-                    cfg,
-                    root,
-                    d,
-                    p.x,
-                    p.u,
-                    levels,
-                    seeds,
-                    weights,
-                    ext,
-                    policy_override,
-                    on_step=lambda _k: flag.check(),
-                )
+                out[d] = eval_date(cfg, root, d, p.x, p.u, levels, seeds, weights, ext, policy_override,
+                                   on_step=lambda _k: flag.check())
                 prog.advance(task)
         else:
             with parallel_config(backend="loky", n_jobs=min(jobs, len(plans))):
                 par = Parallel(return_as="generator_unordered")
-                for d, res in par(
-                    delayed(_eval_date_job)(cfg, root, d, p.x, p.u, levels, seeds, weights, ext)
-                    for d, p in plans.items()
-                ):
+                for d, res in par(delayed(_eval_date_job)(cfg, root, d, p.x, p.u, levels, seeds, weights, ext)
+                                  for d, p in plans.items()):
                     out[d] = res
                     prog.advance(task)
     return out
 
 
-def _eval_date_job(
-    cfg: Any,
-    root: str,
-    date: dt.date,
-    plan_x: np.ndarray,
-    plan_u: np.ndarray,
-    levels: list[float],
-    seeds: int,
-    weights: PolicyWeights,
-    ext: str | None,
-) -> tuple[dt.date, Any]:
+def _eval_date_job(cfg: Any, root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray, levels: list[float],
+                   seeds: int, weights: PolicyWeights, ext: str | None) -> tuple[dt.date, Any]:
     return date, eval_date(cfg, root, date, plan_x, plan_u, levels, seeds, weights, ext, None)
 
 

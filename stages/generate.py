@@ -90,9 +90,8 @@ def dataset_key(ctx: RunContext, shard_keys: list[str]) -> str:
     return stage_key(STAGE, VERSION, ctx.config, READS, {}, {"shards": ",".join(shard_keys)})
 
 
-def label_day(
-    cfg: Config, store_root: str, date_iso: str, key: str, plan_of: PlanOf, record_key: str
-) -> dict[str, Any]:
+def label_day(cfg: Config, store_root: str, date_iso: str, key: str, plan_of: PlanOf,
+              record_key: str) -> dict[str, Any]:
     """Worker: the day's plan (``plan_of``), its NMPC closed loop, stored as shard ``key``; the shard's summary."""
     ctx = RunContext(config=cfg, store=Store(store_root), quiet=True)
     art = ctx.store.get(SHARD_STAGE, key)
@@ -111,43 +110,19 @@ def label_day(
     df["origin"] = origins(cfg, pert.kicks, n)
     df["uncertainty"] = pert.level
     df["seed"] = cfg.seed
-    metrics = {
-        "date": date_iso,
-        "rows": n,
-        "failed_solves": int((~res.info["success"]).sum()),
-        "uncertainty": pert.level,
-        "plan_status": plan.metrics["status"],
-        "wall_s": time.perf_counter() - t_start,
-    }
-    payload = {
-        "version": SHARD_VERSION,
-        "date": date_iso,
-        "seed": cfg.seed,
-        "weather": rec.name,
-        "weather_key": record_key,
-    }
-    ctx.store.put(
-        SHARD_STAGE,
-        key,
-        payload,
-        tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
-        metrics=metrics,
-    )
+    metrics = {"date": date_iso, "rows": n, "failed_solves": int((~res.info["success"]).sum()),
+               "uncertainty": pert.level, "plan_status": plan.metrics["status"],
+               "wall_s": time.perf_counter() - t_start}
+    payload = {"version": SHARD_VERSION, "date": date_iso, "seed": cfg.seed, "weather": rec.name,
+               "weather_key": record_key}
+    ctx.store.put(SHARD_STAGE, key, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
+                  metrics=metrics)
     return {**metrics, "cached": False}
 
 
-def run(
-    ctx: RunContext,
-    rec: WeatherRecord,
-    todo_days: list[dt.date],
-    weather_key: str,
-    record_key: str,
-    plan_of: PlanOf,
-    jobs: int = 1,
-    backend: str = "loky",
-    address: str | None = None,
-    digest: bool = False,
-) -> StageResult:
+def run(ctx: RunContext, rec: WeatherRecord, todo_days: list[dt.date], weather_key: str, record_key: str,
+        plan_of: PlanOf, jobs: int = 1, backend: str = "loky", address: str | None = None,
+        digest: bool = False) -> StageResult:
     """Label ``todo_days`` of ``rec`` with ``jobs`` worker processes (``backend``: loky or dask at ``address``);
     the dataset artifact, a manifest of the days' shards."""
     check_args(jobs, backend, address)
@@ -162,37 +137,23 @@ def run(
     if any(a is None for a in arts):
         raise GhcliError("some shards are missing after the run; rerun to resume")
     manifest = pd.DataFrame(
-        {
-            "day": [d.isoformat() for d in todo_days],
-            "shard": keys,
-            "rows": [a.meta["metrics"]["rows"] for a in arts],
-            "failed_solves": [a.meta["metrics"]["failed_solves"] for a in arts],
-            "uncertainty": [a.meta["metrics"]["uncertainty"] for a in arts],
-        }
+        {"day": [d.isoformat() for d in todo_days], "shard": keys, "rows": [a.meta["metrics"]["rows"] for a in arts],
+         "failed_solves": [a.meta["metrics"]["failed_solves"] for a in arts],
+         "uncertainty": [a.meta["metrics"]["uncertainty"] for a in arts]}
     )
     art = ctx.store.get(STAGE, dkey)
     cached = art is not None and not results
     if art is None:
-        payload = {
-            "version": VERSION,
-            "weather": rec.name,
-            "weather_source": cfg.weather.source,
-            "weather_digest": rec.digest,
-            "weather_key": record_key,
-            "start": cfg.dataset.start,
-            "months": cfg.dataset.months,
-        }
+        payload = {"version": VERSION, "weather": rec.name, "weather_source": cfg.weather.source,
+                   "weather_digest": rec.digest, "weather_key": record_key, "start": cfg.dataset.start,
+                   "months": cfg.dataset.months}
         art = ctx.store.put(
             STAGE,
             dkey,
             payload,
             tables={"manifest.parquet": pa.Table.from_pandas(manifest, preserve_index=False)},
-            metrics={
-                "days": len(todo_days),
-                "rows": int(manifest["rows"].sum()),
-                "failed_solves": int(manifest["failed_solves"].sum()),
-                "rows_sha256": _digest(arts),
-            },
+            metrics={"days": len(todo_days), "rows": int(manifest["rows"].sum()),
+                     "failed_solves": int(manifest["failed_solves"].sum()), "rows_sha256": _digest(arts)},
         )
     computed = sum(1 for r in results if not r.get("cached"))
     metrics = {
@@ -210,16 +171,8 @@ def run(
     return StageResult(STAGE, dkey, cached, [str(art.file("manifest.parquet"))], metrics)
 
 
-def _label(
-    ctx: RunContext,
-    cfg: Config,
-    missing: list[tuple[dt.date, str]],
-    plan_of: PlanOf,
-    record_key: str,
-    jobs: int,
-    backend: str,
-    address: str | None,
-) -> list[dict[str, Any]]:
+def _label(ctx: RunContext, cfg: Config, missing: list[tuple[dt.date, str]], plan_of: PlanOf, record_key: str,
+           jobs: int, backend: str, address: str | None) -> list[dict[str, Any]]:
     """Label the ``missing`` (day, shard key) pairs in parallel, with a progress bar; their summaries."""
     from joblib import delayed
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -227,23 +180,14 @@ def _label(
     ctx.log("ghcli: generate: loading or compiling the planner and the NMPC (compiled once per store)")
     compile_solvers(cfg, ctx.store, ("plan", "nmpc"), ctx.store.notice)  # once here, side by side, not in every worker
     steps = cfg.dataset.steps_per_day
-    columns = [
-        TextColumn("[bold]labelling"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("days"),
-        TextColumn("{task.fields[steps]:,} steps"),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-    ]
+    columns = [TextColumn("[bold]labelling"), BarColumn(), MofNCompleteColumn(), TextColumn("days"),
+               TextColumn("{task.fields[steps]:,} steps"), TimeElapsedColumn(), TextColumn("ETA"),
+               TimeRemainingColumn()]
     ctx.store.ensure_store()
     root = str(ctx.store.root.resolve())
     results: list[dict[str, Any]] = []
-    with (
-        stage_progress(ctx.console, "generate", *columns, transient=False, disable=ctx.quiet) as prog,
-        workers(jobs, backend, address) as par,
-    ):
+    with (stage_progress(ctx.console, "generate", *columns, transient=False, disable=ctx.quiet) as prog,
+          workers(jobs, backend, address) as par):
         task = prog.add_task("labelling", total=len(missing), unit="days", steps=0)
         for out in par(delayed(label_day)(cfg, root, d.isoformat(), k, plan_of, record_key) for d, k in missing):
             results.append(out)

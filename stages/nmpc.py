@@ -26,19 +26,9 @@ from stages.plan import Plan
 
 STAGE = "nmpc"
 VERSION = STAGE_VERSIONS[STAGE]
-READS = (
-    "model",
-    "bounds",
-    "nmpc",
-    "weather.error_model",
-    "weather.error_tau_s",
-    "weather.error_T_floor",
-    "seed",
-    "dataset.steps_per_day",
-    "replan",
-    "plant.error",
-    "plant.overrides",
-)  # the re-planner reads what the plan's key covers
+READS = ("model", "bounds", "nmpc", "weather.error_model", "weather.error_tau_s", "weather.error_T_floor", "seed",
+         "dataset.steps_per_day", "replan", "plant.error",
+         "plant.overrides")  # the re-planner reads what the plan's key covers
 UPSTREAM = ("plan",)
 
 
@@ -58,9 +48,8 @@ def key(ctx: RunContext, plan_key: str, date: dt.date, level: float) -> str:
     return stage_key(STAGE, VERSION, ctx.config, READS, {"date": date.isoformat(), "level": level}, {"plan": plan_key})
 
 
-def simulate(
-    ctx: RunContext, rec: WeatherRecord, date: dt.date, level: float, plan: Plan, k: str, record_key: str
-) -> Artifact:
+def simulate(ctx: RunContext, rec: WeatherRecord, date: dt.date, level: float, plan: Plan, k: str,
+             record_key: str) -> Artifact:
     """The 1440-step closed loop of ``date`` at forecast-error ``level`` tracking ``plan`` (re-planning every
     ``replan.every_s`` if that is set), stored under ``k``."""
     cfg = ctx.config
@@ -74,19 +63,8 @@ def simulate(
             prog.advance(task)
 
         rp = replanner(cfg, ctx.store, ctx.store.notice) if cfg.replan.every_s > 0 else None
-        day = simulate_day(
-            cfg,
-            rec,
-            date,
-            plan.x,
-            plan.u,
-            tracking_nmpc(cfg, ctx.store, ctx.store.notice),
-            level,
-            0,
-            n,
-            on_step=on_step,
-            replanner=rp,
-        )
+        day = simulate_day(cfg, rec, date, plan.x, plan.u, tracking_nmpc(cfg, ctx.store, ctx.store.notice), level, 0, n,
+                           on_step=on_step, replanner=rp)
     res, refs = day.result, day.refs
     times = resolve_day(rec, date) + (np.arange(n) * cfg.nmpc.dt).astype("timedelta64[s]")
     df = pd.DataFrame(loop_table(res, refs, times))
@@ -94,17 +72,10 @@ def simulate(
     m.update(timing_stats(res.info["solver_ms"], "solver_ms"))
     m.update({"date": date.isoformat(), "uncertainty": level, "fallbacks": int(res.info["fallback"].sum())})
     m.update(day.replan)
-    payload = {
-        "version": VERSION,
-        "date": date.isoformat(),
-        "level": level,
-        "seed": cfg.seed,
-        "weather": rec.name,
-        "weather_key": record_key,
-    }
-    return ctx.store.put(
-        STAGE, k, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)}, metrics=m
-    )
+    payload = {"version": VERSION, "date": date.isoformat(), "level": level, "seed": cfg.seed, "weather": rec.name,
+               "weather_key": record_key}
+    return ctx.store.put(STAGE, k, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
+                         metrics=m)
 
 
 def figure(ctx: RunContext, art: Artifact, plan: Plan, date: dt.date, level: float, path: Path) -> Path:
@@ -120,13 +91,6 @@ def figure(ctx: RunContext, art: Artifact, plan: Plan, date: dt.date, level: flo
     runs = {"NMPC": (x, u)}
     if cfg.replan.every_s > 0:  # the reference each step tracked: the newest plan's
         runs["re-planned reference"] = (df[[f"{n}_ref" for n in STATE_NAMES]].to_numpy(), np.full((0, 4), np.nan))
-    return plot_day(
-        path,
-        cfg,
-        hours,
-        runs,
-        plan.x,
-        hp,
-        f"NMPC {date}, uncertainty {level:g}"
-        + (f", re-planned every {cfg.replan.every_s / 3600:g} h" if cfg.replan.every_s > 0 else ""),
-    )
+    return plot_day(path, cfg, hours, runs, plan.x, hp,
+                    f"NMPC {date}, uncertainty {level:g}"
+                    + (f", re-planned every {cfg.replan.every_s / 3600:g} h" if cfg.replan.every_s > 0 else ""))

@@ -97,14 +97,12 @@ def season(ctx: RunContext) -> tuple[WeatherRecord, list[dt.date]]:
     return rec, generate_stage.days(rec, ctx.config.dataset.start, ctx.config.dataset.months)
 
 
-def dataset(
-    ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | None = None, digest: bool = False
-) -> StageResult:
+def dataset(ctx: RunContext, jobs: int = 1, backend: str = "loky", address: str | None = None,
+            digest: bool = False) -> StageResult:
     """``ghcli generate``: the configured dataset, its missing days labelled now (resumable)."""
     rec, days = season(ctx)
-    return generate_stage.run(
-        ctx, rec, days, weather_key(ctx, rec), record_key(ctx, rec), plan, jobs, backend, address, digest
-    )
+    return generate_stage.run(ctx, rec, days, weather_key(ctx, rec), record_key(ctx, rec), plan, jobs, backend, address,
+                              digest)
 
 
 def rows(ctx: RunContext, dataset_key: str) -> pd.DataFrame:
@@ -173,16 +171,8 @@ def export(ctx: RunContext, fmt: str, out: Path, model: str | None = None) -> St
 
 
 # ---------------------------------------------------------------- the evaluation
-def evaluation(
-    ctx: RunContext,
-    levels: list[float],
-    date: str | None = None,
-    plot: Path | None = None,
-    jobs: int = 1,
-    model: str | None = None,
-    window: bool = False,
-    policy_override: Any = None,
-) -> StageResult:
+def evaluation(ctx: RunContext, levels: list[float], date: str | None = None, plot: Path | None = None, jobs: int = 1,
+               model: str | None = None, window: bool = False, policy_override: Any = None) -> StageResult:
     """``ghcli evaluate``: every controller on ``evaluate.days`` days (or ``date``) x ``evaluate.seeds`` draws.
 
     Without ``model``: the configured pipeline (dataset and network on ``weather.source``, generated and trained if
@@ -202,40 +192,21 @@ def evaluation(
     cached = art is not None
     if art is None:
         plans = {d: plan(ctx, rec, d)[0] for d in dates}
-        art = evaluate_stage.evaluate(
-            ctx,
-            rec,
-            plans,
-            levels,
-            train_stage.load_weights(train_art),
-            train_art,
-            k,
-            record_key(ctx, rec),
-            policy_override,
-            jobs,
-        )
+        art = evaluate_stage.evaluate(ctx, rec, plans, levels, train_stage.load_weights(train_art), train_art, k,
+                                      record_key(ctx, rec), policy_override, jobs)
     artifacts = [str(art.file(n)) for n in ("runs.parquet", "trajectories.parquet", "results.md", "results.json")]
     if plot is not None:
         artifacts += evaluate_stage.figures(ctx, art, plot)
     p = art.meta["payload"]
-    about = {
-        "weather": p.get("weather"),
-        "trained_on": p.get("trained_on"),
-        "dates": p.get("dates"),
-        "seeds": p.get("seeds"),
-    }
-    metrics = {
-        **art.meta["metrics"],
-        "weather": about["weather"],
-        "trained_on": about["trained_on"],
-        "dates": about["dates"],
-    }
+    about = {"weather": p.get("weather"), "trained_on": p.get("trained_on"), "dates": p.get("dates"),
+             "seeds": p.get("seeds")}
+    metrics = {**art.meta["metrics"], "weather": about["weather"], "trained_on": about["trained_on"],
+               "dates": about["dates"]}
     return StageResult(evaluate_stage.STAGE, k, cached, artifacts, metrics, {"about": about})
 
 
-def _evaluation_days(
-    ctx: RunContext, model: str | None, window: bool, date: str | None, jobs: int
-) -> tuple[WeatherRecord, Artifact, list[dt.date]]:
+def _evaluation_days(ctx: RunContext, model: str | None, window: bool, date: str | None,
+                     jobs: int) -> tuple[WeatherRecord, Artifact, list[dt.date]]:
     """The record, the network and the days an evaluation runs on (``evaluation``'s rules)."""
     cfg = ctx.config
     if model is not None:
@@ -260,9 +231,8 @@ def _evaluation_days(
             )
         train_art, _ = default_network(nominal, jobs)
         if dates is None:
-            dates = evaluate_stage.spread(
-                [dt.date.fromisoformat(d) for d in train_art.meta["metrics"]["test_days"]], cfg.evaluate.days
-            )
+            dates = evaluate_stage.spread([dt.date.fromisoformat(d) for d in train_art.meta["metrics"]["test_days"]],
+                                          cfg.evaluate.days)
     if dates is None:
         dates = evaluate_stage.spread(days, cfg.evaluate.days)
     return rec, train_art, dates

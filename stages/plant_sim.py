@@ -185,9 +185,5 @@ def write(df: pd.DataFrame, out: Path) -> None:
 
 def latency(df: pd.DataFrame) -> dict[str, float]:
     ms = df["latency_ms"].to_numpy()
-    return {
-        "steps": int(len(ms)),
-        "latency_ms_median": float(np.median(ms)),
-        "latency_ms_p99": float(np.percentile(ms, 99)),
-        "latency_ms_max": float(ms.max()),
-    }
+    return {"steps": int(len(ms)), "latency_ms_median": float(np.median(ms)),
+            "latency_ms_p99": float(np.percentile(ms, 99)), "latency_ms_max": float(ms.max())}

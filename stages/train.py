@@ -64,33 +64,23 @@ def train(ctx: RunContext, rows: pd.DataFrame, dataset: Artifact, search: int, k
     ok = rows["success"].astype(bool).to_numpy()
     rows = rows[ok]
     days = split_days(rows["day"].to_numpy(), cfg.seed, tc.val_fraction)
-    xy: Split = {
-        n: (p[list(W_NAMES)].to_numpy(), p[list(INPUT_NAMES)].to_numpy())
-        for n, p in ((n, rows[rows["day"].isin(s)]) for n, s in zip(("train", "val", "test"), days, strict=True))
-    }
+    xy: Split = {n: (p[list(W_NAMES)].to_numpy(), p[list(INPUT_NAMES)].to_numpy())
+                 for n,
+                 p in ((n, rows[rows["day"].isin(s)]) for n, s in zip(("train", "val", "test"), days, strict=True))}
     with stage_progress(ctx.console, "train", disable=ctx.quiet) as prog:
         net, hist, arch, results = _first_fit(cfg, xy, search, prog)
         phase_s = {"fit_s": time.perf_counter() - t0, "dagger_s": 0.0, "refit_s": 0.0}
         counts = {"rows_dagger": 0, "rows_dagger_replan": 0}
         for r in range(tc.dagger_rounds):
             t1 = time.perf_counter()
-            extra = _dagger(
-                ctx,
-                weights_of(net),
-                dagger_days(sorted(days[0]), tc.dagger_fraction, cfg.seed, r),
-                r,
-                prog,
-                dataset,
-                plan_of,
-            )
+            extra = _dagger(ctx, weights_of(net), dagger_days(sorted(days[0]), tc.dagger_fraction, cfg.seed, r), r,
+                            prog, dataset, plan_of)
             t2 = time.perf_counter()
             phase_s["dagger_s"] += t2 - t1
             counts["rows_dagger"] += len(extra)
             counts["rows_dagger_replan"] += int(extra["origin"].str.endswith("_replan").sum())
-            xy["train"] = (
-                np.vstack([xy["train"][0], extra[list(W_NAMES)].to_numpy()]),
-                np.vstack([xy["train"][1], extra[list(INPUT_NAMES)].to_numpy()]),
-            )
+            xy["train"] = (np.vstack([xy["train"][0], extra[list(W_NAMES)].to_numpy()]),
+                           np.vstack([xy["train"][1], extra[list(INPUT_NAMES)].to_numpy()]))
             net, hist = _refit(cfg, xy, net, arch, r, prog)
             phase_s["refit_s"] += time.perf_counter() - t2
             results.append(_candidate(arch, best_val_mse(hist), len(hist)))
@@ -99,37 +89,19 @@ def train(ctx: RunContext, rows: pd.DataFrame, dataset: Artifact, search: int, k
     metrics = (
         _metrics(net, weights, guard, xy, hist, days, ok) | phase_s | counts | {"wall_s": time.perf_counter() - t0}
     )
-    tables = {
-        "history.parquet": pa.Table.from_pandas(pd.DataFrame(hist), preserve_index=False),
-        "search.parquet": pa.Table.from_pandas(pd.DataFrame(results), preserve_index=False),
-    }
-    payload = {
-        "version": VERSION,
-        "dataset": dataset.key,
-        "seed": cfg.seed,
-        "weather": dataset.meta["payload"].get("weather"),
-        "weather_key": dataset.meta["payload"].get("weather_key"),
-    }
-    return ctx.store.put(
-        STAGE,
-        k,
-        payload,
-        tables=tables,
-        metrics=metrics,
-        files={POLICY_FILE: weights.to_bytes(), GUARD_FILE: guard.to_bytes()},
-    )
+    tables = {"history.parquet": pa.Table.from_pandas(pd.DataFrame(hist), preserve_index=False),
+              "search.parquet": pa.Table.from_pandas(pd.DataFrame(results), preserve_index=False)}
+    payload = {"version": VERSION, "dataset": dataset.key, "seed": cfg.seed,
+               "weather": dataset.meta["payload"].get("weather"),
+               "weather_key": dataset.meta["payload"].get("weather_key")}
+    return ctx.store.put(STAGE, k, payload, tables=tables, metrics=metrics,
+                         files={POLICY_FILE: weights.to_bytes(), GUARD_FILE: guard.to_bytes()})
 
 
 def _candidate(arch: tuple[tuple[int, ...], str], val: float, epochs: int) -> dict[str, Any]:
     hidden, act = arch
-    return {
-        "hidden": str(list(hidden)),
-        "activation": act,
-        "params": param_count(hidden),
-        "bytes": param_count(hidden) * 4,
-        "val_mse": val,
-        "epochs": epochs,
-    }
+    return {"hidden": str(list(hidden)), "activation": act, "params": param_count(hidden),
+            "bytes": param_count(hidden) * 4, "val_mse": val, "epochs": epochs}
 
 
 def _first_fit(cfg: Config, xy: Split, search: int, prog: Any) -> tuple[PolicyNet, list, tuple, list[dict]]:
@@ -142,15 +114,8 @@ def _first_fit(cfg: Config, xy: Split, search: int, prog: Any) -> tuple[PolicyNe
     for i, (hidden, act) in enumerate(candidates):
         name = f"fit {i + 1}/{len(candidates)} {list(hidden)} {act}"
         task = prog.add_task(name, total=tc.max_epochs, unit="epochs")
-        net, hist = fit(
-            *xy["train"],
-            *xy["val"],
-            tc,
-            fit_seed(cfg),
-            hidden,
-            act,
-            lambda e, v, t=task, n=name: prog.update(t, completed=e, description=f"{n}, val {v:.2e}"),
-        )
+        net, hist = fit(*xy["train"], *xy["val"], tc, fit_seed(cfg), hidden, act, lambda e, v, t=task,
+                        n=name: prog.update(t, completed=e, description=f"{n}, val {v:.2e}"))
         prog.update(task, completed=tc.max_epochs)
         val = best_val_mse(hist)
         results.append(_candidate((hidden, act), val, len(hist)))
@@ -168,48 +133,24 @@ def _refit(cfg: Config, xy: Split, net: PolicyNet, arch: tuple, round_: int, pro
     tc_r, init = tc, None
     if tc.refit_epochs > 0:
         tc_r, init = dataclasses.replace(tc, max_epochs=tc.refit_epochs, lr=tc.refit_lr), net
-    return fit(
-        *xy["train"],
-        *xy["val"],
-        tc_r,
-        fit_seed(cfg),
-        arch[0],
-        arch[1],
-        lambda e, v, t=task, n=name: prog.update(t, completed=e, description=f"{n}, val {v:.2e}"),
-        init=init,
-    )
+    return fit(*xy["train"], *xy["val"], tc_r, fit_seed(cfg), arch[0], arch[1], lambda e, v, t=task,
+               n=name: prog.update(t, completed=e, description=f"{n}, val {v:.2e}"), init=init)
 
 
-def _metrics(
-    net: PolicyNet, weights: PolicyWeights, guard: Guard, xy: Split, hist: list, days: tuple, ok: np.ndarray
-) -> dict[str, Any]:
+def _metrics(net: PolicyNet, weights: PolicyWeights, guard: Guard, xy: Split, hist: list, days: tuple,
+             ok: np.ndarray) -> dict[str, Any]:
     Xt, Yt = (torch.from_numpy(a.astype(np.float32)) for a in xy["test"])
     per = evaluate_mse(net, Xt, Yt, per_output=True)
     train_d, val_d, test_d = days
-    return {
-        "params": param_count(weights.hidden),
-        "bytes": weights.nbytes(),
-        "hidden": list(weights.hidden),
-        "activation": weights.activation,
-        "val_mse": best_val_mse(hist),
-        "test_mse": float(np.mean(per)),
-        **{f"test_mse_{n}": v for n, v in zip(INPUT_NAMES, per, strict=True)},
-        "epochs": len(hist),
-        "rows_train": len(xy["train"][0]),
-        "rows_val": len(xy["val"][0]),
-        "rows_test": len(xy["test"][0]),
-        "rows_excluded_failed": int((~ok).sum()),
-        "days_train": len(train_d),
-        "days_val": len(val_d),
-        "days_test": len(test_d),
-        "test_days": sorted(test_d),
-        "guard_d2_max": guard.d2_max,
-        "guard_quantile": guard.quantile,
-        "guard_box_level": guard.box_level,
-        "guard_bytes": guard.nbytes(),
-        **{f"guard_outside_{n}": float(np.mean(~guard.known(xy[n][0]))) for n in ("train", "val", "test")},
-        "kernels": {**kernel_settings(), "torch": torch.backends.cpu.get_cpu_capability()},
-    }
+    return {"params": param_count(weights.hidden), "bytes": weights.nbytes(), "hidden": list(weights.hidden),
+            "activation": weights.activation, "val_mse": best_val_mse(hist), "test_mse": float(np.mean(per)),
+            **{f"test_mse_{n}": v for n, v in zip(INPUT_NAMES, per, strict=True)}, "epochs": len(hist),
+            "rows_train": len(xy["train"][0]), "rows_val": len(xy["val"][0]), "rows_test": len(xy["test"][0]),
+            "rows_excluded_failed": int((~ok).sum()), "days_train": len(train_d), "days_val": len(val_d),
+            "days_test": len(test_d), "test_days": sorted(test_d), "guard_d2_max": guard.d2_max,
+            "guard_quantile": guard.quantile, "guard_box_level": guard.box_level, "guard_bytes": guard.nbytes(),
+            **{f"guard_outside_{n}": float(np.mean(~guard.known(xy[n][0]))) for n in ("train", "val", "test")},
+            "kernels": {**kernel_settings(), "torch": torch.backends.cpu.get_cpu_capability()}}
 
 
 def dagger_days(days: list[str], fraction: float, seed: int, round_: int) -> list[str]:
@@ -232,22 +173,13 @@ def dataset_weather(ctx: RunContext, dataset: Artifact) -> Config:
         return cfg
     w = cfg.weather
     if load_weather(source, w.co2_out_ppm, w.max_gap_s).digest != payload.get("weather_digest"):
-        raise GhcliError(
-            f"dataset {dataset.key[:12]} was labelled on weather {source}, which has changed since; "
-            "generate the dataset again"
-        )
+        raise GhcliError(f"dataset {dataset.key[:12]} was labelled on weather {source}, which has changed since; "
+                         "generate the dataset again")
     return dataclasses.replace(cfg, weather=dataclasses.replace(w, source=source))
 
 
-def _dagger(
-    ctx: RunContext,
-    weights: PolicyWeights,
-    days: list[str],
-    round_: int,
-    prog: Any,
-    dataset: Artifact,
-    plan_of: Callable,
-) -> pd.DataFrame:
+def _dagger(ctx: RunContext, weights: PolicyWeights, days: list[str], round_: int, prog: Any, dataset: Artifact,
+            plan_of: Callable) -> pd.DataFrame:
     """NMPC labels of the states the network visits on the training days (parallel over days); a seeded share
     ``train.dagger_replan_share`` of them re-plans every ``train.dagger_replan_every_s``, as ``evaluate
     --replan-every`` does, so the rows include the re-planned references the network will meet; with
@@ -273,19 +205,9 @@ def _dagger(
     )
     frames = []
     par = Parallel(n_jobs=min(len(days), os.cpu_count() or 1), return_as="generator")
-    for df in par(
-        delayed(relabel_day)(
-            cfg,
-            str(ctx.store.root.resolve()),
-            d,
-            weights,
-            round_,
-            plan_of,
-            tc.dagger_replan_every_s if d in replanned else 0.0,
-            tc.dagger_plant_error,
-        )
-        for d in days
-    ):
+    for df in par(delayed(relabel_day)(cfg, str(ctx.store.root.resolve()), d, weights, round_, plan_of,
+                                       tc.dagger_replan_every_s if d in replanned else 0.0, tc.dagger_plant_error)
+                  for d in days):
         frames.append(df)
         prog.advance(task)
     out = pd.concat(frames, ignore_index=True)
@@ -299,12 +221,8 @@ def load_weights(art: Artifact) -> PolicyWeights:
     if POLICY_FILE not in files:
         raise GhcliError(f"train/{art.key[:12]}: no {POLICY_FILE} recorded")
     m = art.meta.get("metrics", {})
-    weights = PolicyWeights.load(
-        art.file(POLICY_FILE),
-        sha256=files[POLICY_FILE]["sha256"],
-        hidden=tuple(m.get("hidden", ())),
-        activation=m.get("activation"),
-    )
+    weights = PolicyWeights.load(art.file(POLICY_FILE), sha256=files[POLICY_FILE]["sha256"],
+                                 hidden=tuple(m.get("hidden", ())), activation=m.get("activation"))
     if GUARD_FILE not in files:
         raise GhcliError(f"train/{art.key[:12]}: no {GUARD_FILE} recorded")
     weights.guard = Guard.load(art.file(GUARD_FILE), sha256=files[GUARD_FILE]["sha256"])

@@ -46,13 +46,11 @@ def run(ctx: RunContext, step: int = 300) -> StageResult:
     cached = art is not None
     if art is None:
         df = table(rec, step)
-        metrics = {
-            "source": rec.name, "typical_year": rec.typical_year, "step_s": step, "rows": len(df),
-            "start": str(df["time"].iloc[0]), "end": str(df["time"].iloc[-1]),
-            "days": round(len(df) * step / 86400, 3), "months": round(len(df) * step / 86400 / 30.44, 2),
-            "T_out_min": round(float(df["T_out"].min()), 2), "T_out_max": round(float(df["T_out"].max()), 2),
-            "Q_rad_max": round(float(df["Q_rad"].max()), 1), "digest": rec.digest,
-        }
+        metrics = {"source": rec.name, "typical_year": rec.typical_year, "step_s": step, "rows": len(df),
+                   "start": str(df["time"].iloc[0]), "end": str(df["time"].iloc[-1]),
+                   "days": round(len(df) * step / 86400, 3), "months": round(len(df) * step / 86400 / 30.44, 2),
+                   "T_out_min": round(float(df["T_out"].min()), 2), "T_out_max": round(float(df["T_out"].max()), 2),
+                   "Q_rad_max": round(float(df["Q_rad"].max()), 1), "digest": rec.digest}
         payload = {"version": VERSION, "source": rec.name, "step": step}
         art = ctx.store.put(STAGE, k, payload, tables={"data.parquet": pa.Table.from_pandas(df, preserve_index=False)},
                             metrics=metrics)

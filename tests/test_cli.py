@@ -26,11 +26,9 @@ def test_bad_uncertainty_and_x0(runner, tmp_path):
 
 def test_tables_are_readable_at_80_columns(runner, tmp_path):
     """Nothing the CLI prints is cut off ("…") or wider than an 80-column terminal."""
-    for args in (
-        ["config", "show"],
-        ["weather", "--weather", "bleiswijk", "--step", "3600", "--cache-dir", str(tmp_path)],
-        ["cache", "ls", "--cache-dir", str(tmp_path)],
-    ):
+    for args in (["config", "show"],
+                 ["weather", "--weather", "bleiswijk", "--step", "3600", "--cache-dir", str(tmp_path)],
+                 ["cache", "ls", "--cache-dir", str(tmp_path)]):
         res = runner.invoke(app, args, env={"COLUMNS": "80"})
         assert res.exit_code == 0, res.output
         assert "…" not in res.stdout, res.stdout

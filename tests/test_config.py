@@ -24,16 +24,14 @@ def test_override_and_show(runner, tmp_path):
     assert res.exit_code == 0 and "EUR kWh-1" in res.stdout
 
 
-@pytest.mark.parametrize(("text", "words"), [
-    ("[economics]\np_X = 1\n", "unknown key economics.p_X"),
-    ("[nope]\na = 1\n", "unknown key 'nope'"),
-    ("[economics]\np_E = 'cheap'\n", "economics.p_E must be a number"),
-    ("[nmpc]\nsolver = 'magic'\n", "must be one of"),
-    ("[bounds]\nx_soft_min = [1, 2]\n", "must be a list of 3"),
-    ("[bounds]\nx_soft_min = [30, 500, 60]\n", "x_soft_min must be below"),
-    ("[plan]\nn_steps = 2.5\n", "must be an integer"),
-    ("seed = [", "not valid TOML"),
-])
+@pytest.mark.parametrize(("text", "words"), [("[economics]\np_X = 1\n", "unknown key economics.p_X"),
+                                             ("[nope]\na = 1\n", "unknown key 'nope'"),
+                                             ("[economics]\np_E = 'cheap'\n", "economics.p_E must be a number"),
+                                             ("[nmpc]\nsolver = 'magic'\n", "must be one of"),
+                                             ("[bounds]\nx_soft_min = [1, 2]\n", "must be a list of 3"),
+                                             ("[bounds]\nx_soft_min = [30, 500, 60]\n", "x_soft_min must be below"),
+                                             ("[plan]\nn_steps = 2.5\n", "must be an integer"),
+                                             ("seed = [", "not valid TOML")])
 def test_bad_config(tmp_path, runner, text, words):
     from stages.cli import app
 

@@ -92,24 +92,21 @@ def test_runtime_is_the_evaluated_controller(controller, replan, connect, small_
 
 GOOD = {"x": {"T": 20.0, "C": 600.0, "RH": 75.0, "B": 1.0},
         "d": {"T_out": 20.0, "C_out": 415.0, "RH_out": 80.0, "Q_rad": 0.0}}
-BAD = [
-    ("not json", "not valid JSON"),
-    ("[1, 2, 3]", "JSON object"),
-    (json.dumps({"x": GOOD["x"], "d": GOOD["d"]}), "time is missing"),
-    (json.dumps({"time": "{t}", "d": GOOD["d"]}), "x is missing"),
-    (json.dumps({"time": "{t}", "x": {"C": 600.0, "RH": 75.0}, "d": GOOD["d"]}), "x.T is missing"),
-    (json.dumps({"time": "{t}", "x": GOOD["x"], "d": {"T_out": 5.0, "RH_out": 80.0}}), "d.Q_rad is missing"),
-    ('{"time": "{t}", "x": {"T": NaN, "C": 600.0, "RH": 75.0}, "d": ' + json.dumps(GOOD["d"]) + "}", "finite"),
-    ('{"time": "{t}", "x": {"T": 1e999, "C": 600.0, "RH": 75.0}, "d": ' + json.dumps(GOOD["d"]) + "}", "finite"),
-    (json.dumps({"time": "{t}", "x": {**GOOD["x"], "RH": 150.0}, "d": GOOD["d"]}), "x.RH = 150"),
-    (json.dumps({"time": "{t}", "x": {**GOOD["x"], "C": -5.0}, "d": GOOD["d"]}), "x.C = -5"),
-    (json.dumps({"time": "{t}", "x": {**GOOD["x"], "T": "warm"}, "d": GOOD["d"]}), "must be a number"),
-    (json.dumps({"time": "{t}", "x": GOOD["x"], "d": {**GOOD["d"], "H_out": 8.0}}), "exactly one of RH_out"),
-    (json.dumps({"time": "{t}", "x": GOOD["x"], "d": GOOD["d"], "path": "/etc/passwd"}), "unknown field"),
-    (json.dumps({"time": "yesterday", **GOOD}), "not an ISO 8601 time"),
-    (json.dumps({"time": "{prev}", **GOOD}), "is not after the previous request"),
-    ('{"time": "{t}", "pad": "' + "x" * 70000 + '"}', "over the limit"),
-]
+BAD = [("not json", "not valid JSON"), ("[1, 2, 3]", "JSON object"),
+       (json.dumps({"x": GOOD["x"], "d": GOOD["d"]}), "time is missing"),
+       (json.dumps({"time": "{t}", "d": GOOD["d"]}), "x is missing"),
+       (json.dumps({"time": "{t}", "x": {"C": 600.0, "RH": 75.0}, "d": GOOD["d"]}), "x.T is missing"),
+       (json.dumps({"time": "{t}", "x": GOOD["x"], "d": {"T_out": 5.0, "RH_out": 80.0}}), "d.Q_rad is missing"),
+       ('{"time": "{t}", "x": {"T": NaN, "C": 600.0, "RH": 75.0}, "d": ' + json.dumps(GOOD["d"]) + "}", "finite"),
+       ('{"time": "{t}", "x": {"T": 1e999, "C": 600.0, "RH": 75.0}, "d": ' + json.dumps(GOOD["d"]) + "}", "finite"),
+       (json.dumps({"time": "{t}", "x": {**GOOD["x"], "RH": 150.0}, "d": GOOD["d"]}), "x.RH = 150"),
+       (json.dumps({"time": "{t}", "x": {**GOOD["x"], "C": -5.0}, "d": GOOD["d"]}), "x.C = -5"),
+       (json.dumps({"time": "{t}", "x": {**GOOD["x"], "T": "warm"}, "d": GOOD["d"]}), "must be a number"),
+       (json.dumps({"time": "{t}", "x": GOOD["x"], "d": {**GOOD["d"], "H_out": 8.0}}), "exactly one of RH_out"),
+       (json.dumps({"time": "{t}", "x": GOOD["x"], "d": GOOD["d"], "path": "/etc/passwd"}), "unknown field"),
+       (json.dumps({"time": "yesterday", **GOOD}), "not an ISO 8601 time"),
+       (json.dumps({"time": "{prev}", **GOOD}), "is not after the previous request"),
+       ('{"time": "{t}", "pad": "' + "x" * 70000 + '"}', "over the limit")]
 
 
 @pytest.fixture(scope="module")

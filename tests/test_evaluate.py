@@ -44,16 +44,8 @@ def test_table_and_s_equals_v_minus_l(result):
     for level in ("0.01", "0.1"):
         for name in ("rules", "nmpc", "network"):
             s = result.metrics[level][name]
-            assert {
-                "S_eur",
-                "L_eur",
-                "V_eur",
-                "step_ms_mean",
-                "step_ms_sd",
-                "hard_violation_min",
-                "soft_violation_min",
-                "fallbacks",
-            } <= set(s)
+            assert {"S_eur", "L_eur", "V_eur", "step_ms_mean", "step_ms_sd", "hard_violation_min", "soft_violation_min",
+                    "fallbacks"} <= set(s)
     md = open(result.artifacts[2]).read()
     assert "| 1 % | nmpc |" in md and "| 10 % | network |" in md and "| 1 % | rules |" in md
     assert set(result.metrics["0.01"]["paired_vs_rules"]) == {"nmpc", "network"}
@@ -76,9 +68,8 @@ def test_actuator_minimum_for_both_controllers(small_ctx, small_policy, result):
     u_min = 0.05
     on_ctx = dataclasses.replace(
         small_ctx,
-        config=dataclasses.replace(
-            small_ctx.config, evaluate=dataclasses.replace(small_ctx.config.evaluate, min_input=u_min)
-        ),
+        config=dataclasses.replace(small_ctx.config,
+                                   evaluate=dataclasses.replace(small_ctx.config.evaluate, min_input=u_min)),
     )
     on = pipeline.evaluation(on_ctx, [0.01, 0.1])
     assert on.key != result.key
@@ -104,24 +95,21 @@ def test_safety_layer_catches_a_nonsense_network(small_ctx, small_policy):
         )
 
     on = pipeline.evaluation(ctx_with(guard=False, band=False), [0.01], date="2001-07-20", policy_override=all_heat)
-    off = pipeline.evaluation(
-        ctx_with(guard=False, safety=False, band=False), [0.01], date="2001-07-20", policy_override=all_heat
-    )
+    off = pipeline.evaluation(ctx_with(guard=False, safety=False, band=False), [0.01], date="2001-07-20",
+                              policy_override=all_heat)
     net_on, net_off = on.metrics["0.01"]["network"], off.metrics["0.01"]["network"]
     assert net_on["fallbacks"] > 0 and net_off["fallbacks"] == 0
     assert net_off["hard_violation_min"] > 0 and net_on["hard_violation_min"] < net_off["hard_violation_min"]
     # the guard (on by default) hands the states the heating drives into, which training never saw, to the
     # NMPC before the safety layer has to
-    guarded = pipeline.evaluation(
-        ctx_with(safety=False, band=False), [0.01], date="2001-07-20", policy_override=all_heat
-    )
+    guarded = pipeline.evaluation(ctx_with(safety=False, band=False), [0.01], date="2001-07-20",
+                                  policy_override=all_heat)
     net_g = guarded.metrics["0.01"]["network"]
     assert net_g["guard_fallbacks"] > 0 and net_g["fallbacks"] == 0
     assert net_g["hard_violation_min"] < net_off["hard_violation_min"]
     # the band check hands the steps that would leave the soft band to the NMPC, counted apart
-    band = pipeline.evaluation(
-        ctx_with(guard=False, safety=False, band=True), [0.01], date="2001-07-20", policy_override=all_heat
-    )
+    band = pipeline.evaluation(ctx_with(guard=False, safety=False, band=True), [0.01], date="2001-07-20",
+                               policy_override=all_heat)
     net_b = band.metrics["0.01"]["network"]
     assert net_b["band_fallbacks"] > 0 and net_b["fallbacks"] == 0 and net_b["guard_fallbacks"] == 0
     assert net_b["soft_violation_min"] < net_off["soft_violation_min"]
@@ -155,23 +143,8 @@ def test_whole_pipeline_on_a_users_epw(runner, small_toml, tmp_path):
     cache = tmp_path / "c"
     out = invoke_json(
         runner,
-        [
-            "evaluate",
-            "--weather",
-            str(epw),
-            "--start",
-            "12-01",
-            "--months",
-            "0.1",
-            "--days",
-            "1",
-            "--uncertainty",
-            "0.1",
-            "--config",
-            str(small_toml),
-            "--cache-dir",
-            str(cache),
-        ],
+        ["evaluate", "--weather", str(epw), "--start", "12-01", "--months", "0.1", "--days", "1", "--uncertainty",
+         "0.1", "--config", str(small_toml), "--cache-dir", str(cache)],
     )
     from ghcli.config import load_config
     from ghcli.store.artifacts import Store
@@ -192,23 +165,8 @@ def test_whole_pipeline_on_a_users_epw(runner, small_toml, tmp_path):
     assert out["metrics"]["0.1"]["network"]["runs"] == 1
     res = runner.invoke(
         app,
-        [
-            "evaluate",
-            "--weather",
-            str(epw),
-            "--start",
-            "12-01",
-            "--months",
-            "0.1",
-            "--days",
-            "1",
-            "--uncertainty",
-            "0.1",
-            "--config",
-            str(small_toml),
-            "--cache-dir",
-            str(cache),
-        ],
+        ["evaluate", "--weather", str(epw), "--start", "12-01", "--months", "0.1", "--days", "1", "--uncertainty",
+         "0.1", "--config", str(small_toml), "--cache-dir", str(cache)],
     )
     assert res.exit_code == 0 and "(cached)" in res.stdout and "on cold.epw" in res.stdout
 
@@ -218,21 +176,8 @@ def test_network_in_another_climate(runner, small_ctx, small_policy, small_toml)
     from stages.cli import app
     from tests.conftest import invoke_json
 
-    args = [
-        "evaluate",
-        "--model",
-        small_policy.key[:10],
-        "--weather",
-        "bleiswijk",
-        "--days",
-        "2",
-        "--uncertainty",
-        "0.01",
-        "--config",
-        str(small_toml),
-        "--cache-dir",
-        str(small_ctx.store.root),
-    ]
+    args = ["evaluate", "--model", small_policy.key[:10], "--weather", "bleiswijk", "--days", "2", "--uncertainty",
+            "0.01", "--config", str(small_toml), "--cache-dir", str(small_ctx.store.root)]
     out = invoke_json(runner, args)
     runs = pd.read_parquet(out["artifacts"][0])
     assert sorted(runs["date"].unique()) == ["2009-10-20", "2010-02-07"]  # spread over the whole record
@@ -254,17 +199,8 @@ def test_model_at_home_uses_its_held_out_days(runner, small_ctx, small_policy, s
 
     out = invoke_json(
         runner,
-        [
-            "evaluate",
-            "--model",
-            small_policy.key,
-            "--uncertainty",
-            "0.01",
-            "--config",
-            str(small_toml),
-            "--cache-dir",
-            str(small_ctx.store.root),
-        ],
+        ["evaluate", "--model", small_policy.key, "--uncertainty", "0.01", "--config", str(small_toml), "--cache-dir",
+         str(small_ctx.store.root)],
     )
     assert out["metrics"]["dates"] == small_policy.meta["metrics"]["test_days"][:1]
     assert out["metrics"]["trained_on"] == out["metrics"]["weather"] == "greensboro"

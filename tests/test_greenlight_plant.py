@@ -83,10 +83,8 @@ def test_the_rebuild_reproduces_greenlights_own_solver(tmp_path):
     sys.path.insert(0, str(BENCH))
     from greenlight_plant_check import rebuild_day
 
-    ref = {
-        (v["record"], v["day"]): v
-        for v in json.loads((BENCH / "results/greenlight_reference.json").read_text()).values()
-    }
+    ref = {(v["record"], v["day"]): v
+           for v in json.loads((BENCH / "results/greenlight_reference.json").read_text()).values()}
     got = rebuild_day(str(Path(PYTHON).expanduser()), "greensboro", dt.date(2001, 6, 15), tmp_path, tmp_path)
     r = ref[("greensboro", "2001-06-15")]
     assert np.max(np.abs(np.asarray(got["tAir"]) - np.asarray(r["series"]["tAir"]))) < 0.05

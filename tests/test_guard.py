@@ -78,10 +78,8 @@ def test_guard_box_is_the_narrowest_within_the_budget():
     assert out <= 0.01 and g.box_level in BOX_LEVELS
     i = BOX_LEVELS.index(g.box_level)
     if i > 0:  # the next narrower box leaves more than the budget out
-        lo, hi = (
-            np.quantile(x[:30000], 1 - BOX_LEVELS[i - 1], axis=0),
-            np.quantile(x[:30000], BOX_LEVELS[i - 1], axis=0),
-        )
+        lo, hi = (np.quantile(x[:30000], 1 - BOX_LEVELS[i - 1], axis=0),
+                  np.quantile(x[:30000], BOX_LEVELS[i - 1], axis=0))
         lo, hi = lo - BOX_MARGIN * (hi - lo), hi + BOX_MARGIN * (hi - lo)
         assert np.mean(np.any((x[30000:] < lo) | (x[30000:] > hi), axis=1)) > 0.01
     w = x[30000].copy()
@@ -143,21 +141,15 @@ def test_guarded_steps_are_the_nmpc_and_counted(small_cfg, shared_store, weights
     nmpc, ref = tracking_nmpc(small_cfg, shared_store), NumpyPolicy(weights)
     trained = Guard.fit(rows[::2], rows[1::2], 0.999)
     nothing = dataclasses.replace(trained, d2_max=1e-30)
-    x, xref, uref, d = (
-        rows[5, :4],
-        np.tile(rows[5, 4:8], (6, 1)),
-        np.tile(rows[5, 8:12], (5, 1)),
-        np.tile(rows[5, 12:], (5, 1)),
-    )
-    net = NetworkController(
-        small_cfg, ref, ref, safety=True, fallback=tracking_nmpc(small_cfg, shared_store), guard=nothing
-    )
+    x, xref, uref, d = (rows[5, :4], np.tile(rows[5, 4:8], (6, 1)), np.tile(rows[5, 8:12], (5, 1)),
+                        np.tile(rows[5, 12:], (5, 1)))
+    net = NetworkController(small_cfg, ref, ref, safety=True, fallback=tracking_nmpc(small_cfg, shared_store),
+                            guard=nothing)
     step = net.step(x, xref, uref, d)
     want = nmpc.step(x, xref, uref, d)
     assert step.guarded and not step.fallback and np.allclose(step.u, want.u, atol=1e-9)
-    net = NetworkController(
-        small_cfg, ref, ref, safety=True, fallback=tracking_nmpc(small_cfg, shared_store), guard=trained
-    )
+    net = NetworkController(small_cfg, ref, ref, safety=True, fallback=tracking_nmpc(small_cfg, shared_store),
+                            guard=trained)
     step = net.step(x, xref, uref, d)
     assert trained.known(rows[5]) == (not step.guarded)
     if not step.guarded:
@@ -185,9 +177,8 @@ def test_band_steps_are_the_nmpc_and_counted(small_cfg, shared_store, weights, r
     assert b.x_soft_max[0] < x_next[0] < b.x_hard_max[0]  # the case: out of the soft band, inside the hard box
     step = plain.step(x, xref, uref, d)
     assert not step.banded and not step.fallback and np.allclose(step.u, [0, 0, 1, 0])
-    banded = NetworkController(
-        small_cfg, all_heat, ref, safety=True, fallback=tracking_nmpc(small_cfg, shared_store), band=True
-    )
+    banded = NetworkController(small_cfg, all_heat, ref, safety=True, fallback=tracking_nmpc(small_cfg, shared_store),
+                               band=True)
     step = banded.step(x, xref, uref, d)
     want = nmpc.step(x, xref, uref, d)
     assert step.banded and not step.fallback and not step.guarded and np.allclose(step.u, want.u, atol=1e-9)
@@ -201,10 +192,7 @@ def test_the_band_checks_fallback_nmpc_weighs_the_soft_band(small_cfg):
     def with_eval(**ev):
         return dataclasses.replace(small_cfg, evaluate=dataclasses.replace(small_cfg.evaluate, **ev))
 
-    assert band_fallback_config(with_eval(band=True, band_c_soft=(250.0, 25.0, 35.0))).nmpc.c_soft == (
-        250.0,
-        25.0,
-        35.0,
-    )
+    assert band_fallback_config(with_eval(band=True, band_c_soft=(250.0, 25.0, 35.0))).nmpc.c_soft == (250.0, 25.0,
+                                                                                                       35.0)
     assert band_fallback_config(with_eval(band=False, band_c_soft=(250.0, 25.0, 35.0))).nmpc == small_cfg.nmpc
     assert band_fallback_config(with_eval(band=True, band_c_soft=(0.0, 0.0, 0.0))).nmpc.c_soft == (0.0, 0.0, 0.0)

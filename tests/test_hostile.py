@@ -342,16 +342,14 @@ def _bad_weather(tmp_path: Path, kind: str) -> Path:
     return path
 
 
-BAD_WEATHER = [
-    ("rh150", "RH_out = 150 % in row 41"), ("rh-20", "RH_out = -20 % in row 42"),
-    ("nan_long", "T_out is missing for 2.7 h"), ("duplicate", "duplicate timestamp"),
-    ("not_iso", "not ISO 8601"), ("mixed_offsets", "mixes stamps with and without a UTC offset"),
-    ("missing", "missing column(s) Q_rad"), ("no_humidity", "missing column RH_out or H_out"),
-    ("hot", "outside the physical range"), ("one_row", "fewer than two rows"),
-    ("text", "column Q_rad has no numeric values"), ("binary", "a binary file"), ("empty", "not a readable CSV"),
-    ("unknown_suffix", "unknown format '.xlsx'"), ("truncated_tmy3", "must cover 1 January to 31 December"),
-    ("huge", "larger than the 268 MB"),
-]
+BAD_WEATHER = [("rh150", "RH_out = 150 % in row 41"), ("rh-20", "RH_out = -20 % in row 42"),
+               ("nan_long", "T_out is missing for 2.7 h"), ("duplicate", "duplicate timestamp"),
+               ("not_iso", "not ISO 8601"), ("mixed_offsets", "mixes stamps with and without a UTC offset"),
+               ("missing", "missing column(s) Q_rad"), ("no_humidity", "missing column RH_out or H_out"),
+               ("hot", "outside the physical range"), ("one_row", "fewer than two rows"),
+               ("text", "column Q_rad has no numeric values"), ("binary", "a binary file"),
+               ("empty", "not a readable CSV"), ("unknown_suffix", "unknown format '.xlsx'"),
+               ("truncated_tmy3", "must cover 1 January to 31 December"), ("huge", "larger than the 268 MB")]
 
 
 @pytest.mark.parametrize(("kind", "words"), BAD_WEATHER, ids=[k for k, _ in BAD_WEATHER])
@@ -526,10 +524,8 @@ def _forge(small_policy, tmp_path, mutate) -> Path:
     tensors, meta = mutate(dict(load(blob)), dict(meta))
     (art / train.POLICY_FILE).write_bytes(save(tensors, metadata=meta))
     doc = json.loads((art / "meta.json").read_text())
-    doc["files"][train.POLICY_FILE] = {
-        "sha256": file_sha256(art / train.POLICY_FILE),
-        "bytes": (art / train.POLICY_FILE).stat().st_size,
-    }
+    doc["files"][train.POLICY_FILE] = {"sha256": file_sha256(art / train.POLICY_FILE),
+                                       "bytes": (art / train.POLICY_FILE).stat().st_size}
     doc["meta_sha256"] = _meta_digest(doc)
     (art / "meta.json").write_text(json.dumps(doc))
     return root
@@ -550,12 +546,9 @@ def test_forged_weights_are_refused_before_export(runner, small_policy, tmp_path
     mutate, words = FORGERIES[forgery]
     root = _forge(small_policy, tmp_path, mutate)
     out = tmp_path / "out"
-    refuse(
-        runner,
-        ["export", "--format", "c", "--model", small_policy.key, "--out", str(out), "--cache-dir", str(root)],
-        root,
-        words,
-    )
+    refuse(runner,
+           ["export", "--format", "c", "--model", small_policy.key, "--out", str(out), "--cache-dir", str(root)], root,
+           words)
     assert not out.exists()
 
 
@@ -585,12 +578,8 @@ def test_tampered_weights_are_reported_kept_and_retrained(small_ctx, small_polic
 
 
 def _interrupt_when(args: list[str], marker: str, cache: Path, delay: float) -> subprocess.CompletedProcess:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "stages.cli", *args, "--cache-dir", str(cache)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = subprocess.Popen([sys.executable, "-m", "stages.cli", *args, "--cache-dir", str(cache)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen = []
     deadline = time.time() + 240
     while time.time() < deadline:
@@ -616,11 +605,8 @@ def test_ctrl_c_during_a_plan_stores_nothing(tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_during_the_nmpc_loop_exits_130(tmp_path):
     cache = tmp_path / "c"
-    subprocess.run(
-        [sys.executable, "-m", "stages.cli", "plan", "--date", "2001-07-15", "--cache-dir", str(cache)],
-        check=True,
-        capture_output=True,
-    )
+    subprocess.run([sys.executable, "-m", "stages.cli", "plan", "--date", "2001-07-15", "--cache-dir", str(cache)],
+                   check=True, capture_output=True)
     res = _interrupt_when(["nmpc", "--date", "2001-07-15", "--uncertainty", "0.1"], "closed loop of", cache, 1.0)
     assert res.returncode == 130, res.stderr
     assert "interrupted" in res.stderr and "Traceback" not in res.stderr and "RuntimeError" not in res.stderr

@@ -56,16 +56,9 @@ def all_keys(cfg: Config) -> dict[str, str]:
     days = generate.days(rec, cfg.dataset.start, cfg.dataset.months)
     dk = generate.dataset_key(ctx, [generate.shard_key(ctx, wk, d) for d in days])
     tk = train.key(ctx, dk, 0)
-    return {
-        "weather": weather.key(ctx, rec, 300),
-        "plan": pk,
-        "nmpc": nmpc.key(ctx, pk, DAY, 0.1),
-        "shard": generate.shard_key(ctx, wk, DAY),
-        "generate": dk,
-        "train": tk,
-        "evaluate": evaluate.key(ctx, tk, wk, [0.1], [DAY]),
-        "solver": compiled.key(cfg, "cc (test) 1.0"),
-    }
+    return {"weather": weather.key(ctx, rec, 300), "plan": pk, "nmpc": nmpc.key(ctx, pk, DAY, 0.1),
+            "shard": generate.shard_key(ctx, wk, DAY), "generate": dk, "train": tk,
+            "evaluate": evaluate.key(ctx, tk, wk, [0.1], [DAY]), "solver": compiled.key(cfg, "cc (test) 1.0")}
 
 
 def leaf_fields(cfg: Config) -> list[str]:
@@ -79,39 +72,18 @@ def leaf_fields(cfg: Config) -> list[str]:
     return out
 
 
-CHOICES = {
-    "plan.discretisation": "rk4",
-    "nmpc.solver": "ipopt",
-    "train.activation": "tanh",
-    "train.loss": "mse",
-    "train.schedule": "plateau",
-    "dataset.start": "03-02",
-    "weather.error_model": "independent",
-    "model.heater": "gas",
-    "plan.soft_penalty": "slack",
-    "replan.forecast": "none",
-    "replan.every_s": 3600.0,
-    "evaluate.min_input": 0.05,
-    "plan.start": "cold",
-    "plan.n_steps": 282,
-    "plan.coarse_factor": 4,
-    "plan.ordering": "amd",
-    "plant.model": "greenlight",
-    "plant.greenlight_python": "/usr/bin/python3",
-    "plant.overrides": {"k_U": 7.0},
-    "nmpc.disturbance": "estimated",
-    "plant.error": 0.1,
-    "train.dagger_replan_share": 0.5,
-    "train.dagger_plant_error": 0.1,
-    "nmpc.disturbance_target": "none",
-}
+CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activation": "tanh", "train.loss": "mse",
+           "train.schedule": "plateau", "dataset.start": "03-02", "weather.error_model": "independent",
+           "model.heater": "gas", "plan.soft_penalty": "slack", "replan.forecast": "none", "replan.every_s": 3600.0,
+           "evaluate.min_input": 0.05, "plan.start": "cold", "plan.n_steps": 282, "plan.coarse_factor": 4,
+           "plan.ordering": "amd", "plant.model": "greenlight", "plant.greenlight_python": "/usr/bin/python3",
+           "plant.overrides": {"k_U": 7.0}, "nmpc.disturbance": "estimated", "plant.error": 0.1,
+           "train.dagger_replan_share": 0.5, "train.dagger_plant_error": 0.1, "nmpc.disturbance_target": "none"}
 # fields that act only together with another setting: varied, and compared, with it in place
-ACTIVE_WITH = {
-    "nmpc.disturbance_tau_s": {"nmpc": {"disturbance": "estimated"}},
-    "nmpc.disturbance_target": {"nmpc": {"disturbance": "estimated"}},
-    "evaluate.band_eur_h": {"evaluate": {"band": True}},
-    "evaluate.band_c_soft": {"evaluate": {"band": True}},
-}
+ACTIVE_WITH = {"nmpc.disturbance_tau_s": {"nmpc": {"disturbance": "estimated"}},
+               "nmpc.disturbance_target": {"nmpc": {"disturbance": "estimated"}},
+               "evaluate.band_eur_h": {"evaluate": {"band": True}},
+               "evaluate.band_c_soft": {"evaluate": {"band": True}}}
 
 
 def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:
@@ -122,11 +94,9 @@ def _candidates(field: str, value: Any, other_weather: str) -> list[Any]:
     if isinstance(value, bool):
         return [not value]
     if isinstance(value, (int, float)):
-        nums = (
-            [value + 1, value - 1]
-            if isinstance(value, int)
-            else [value * 1.01, value * 0.99, value * 2, value / 2, value + 0.01]
-        )
+        nums = ([value + 1, value - 1]
+                if isinstance(value, int)
+                else [value * 1.01, value * 0.99, value * 2, value / 2, value + 0.01])
         return [n for n in nums if n != value]  # a float at 0 has only its additive variation
     if isinstance(value, tuple):
         return [[c, *value[1:]] for c in _candidates(field, value[0], other_weather)]
@@ -211,9 +181,8 @@ def test_the_estimators_settings_stay_out_of_keys_without_the_estimator():
     est = apply_overrides(cfg, {"nmpc": {"disturbance": "estimated"}})
     est_moved = apply_overrides(est, {"nmpc": {"disturbance_tau_s": 120.0, "disturbance_target": "input"}})
     assert est_moved.key_dict()["nmpc"]["disturbance_tau_s"] == 120.0 and est_moved.key_dict() != est.key_dict()
-    beside = apply_overrides(
-        cfg, {"evaluate": {"offset_free": True}}
-    )  # evaluate --offset-free runs it beside the plain one
+    beside = apply_overrides(cfg,
+                             {"evaluate": {"offset_free": True}})  # evaluate --offset-free runs it beside the plain one
     beside_moved = apply_overrides(beside, {"nmpc": {"disturbance_tau_s": 120.0}})
     assert all_keys(beside_moved)["evaluate"] != all_keys(beside)["evaluate"]
 

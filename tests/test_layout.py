@@ -79,12 +79,8 @@ def test_the_nmpcs_layouts_are_its_vectors_and_its_former_offsets():
     assert (nm.nlp["x"].numel(), nm.nlp["p"].numel(), nm.nlp["g"].numel()) == (nm.w_layout.size, nm.p_layout.size,
                                                                               nm.g_layout.size)
     rng = np.random.default_rng(1)
-    x, xref, uref, d = (
-        rng.uniform(0, 1, 4),
-        rng.uniform(0, 1, (N + 1, 4)),
-        rng.uniform(0, 1, (N, 4)),
-        rng.uniform(0, 1, (N, 4)),
-    )
+    x, xref, uref, d = (rng.uniform(0, 1, 4), rng.uniform(0, 1, (N + 1, 4)), rng.uniform(0, 1, (N, 4)),
+                        rng.uniform(0, 1, (N, 4)))
     p = nm.p_layout.pack(x0=x, Xref=xref, Uref=uref, D=d)
     assert np.array_equal(p, np.concatenate([x, xref.ravel(), uref.ravel(), d.ravel()]))
     cold = nm._shifted(x, uref)

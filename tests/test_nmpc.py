@@ -85,7 +85,7 @@ def test_nmpc_without_a_compiler_runs_in_process_with_a_notice(monkeypatch, tmp_
     from ghcli.solvers.factories import tracking_nmpc
     from ghcli.store.artifacts import Store
 
-    monkeypatch.setattr(compiled, "compiler", lambda: None)
+    monkeypatch.setattr(compiled, "c_compiler", lambda: None)
     notes: list[str] = []
     cfg = dataclasses.replace(Config(), nmpc=dataclasses.replace(Config().nmpc, q=99.0))  # a fresh cache entry
     ctrl = tracking_nmpc(cfg, Store(tmp_path / "s"), notes.append)
@@ -112,44 +112,24 @@ def test_nmpc_stage_tracks_and_is_reproducible(runner, tmp_path):
     a = invoke_json(runner, [*args, "--cache-dir", str(tmp_path / "a")])
     # a second store with only the compiled solvers of the first (compiling them again costs 30 s):
     # weather, plan and closed loop computed afresh
-    shutil.copytree(
-        tmp_path / "a", tmp_path / "b", ignore=lambda d, names: [n for n in names if n in ("weather", "plan", "nmpc")]
-    )
+    shutil.copytree(tmp_path / "a", tmp_path / "b", ignore=lambda d,
+                    names: [n for n in names if n in ("weather", "plan", "nmpc")])
     assert not (tmp_path / "b" / "plan").exists() and (tmp_path / "b" / "solver").is_dir()
     b = invoke_json(runner, [*args, "--cache-dir", str(tmp_path / "b")])
     assert not b["cached"]
     m = a["metrics"]
     assert m["steps"] == 180 and m["failures"] == 0
     assert m["rmse_T"] < 0.5 and m["rmse_C"] < 30 and m["rmse_RH"] < 3
-    assert {
-        "solve_ms_mean",
-        "solve_ms_sd",
-        "solve_ms_median",
-        "solve_ms_p95",
-        "S_eur",
-        "L_eur",
-        "V_eur",
-        "hard_violation_min",
-    } <= set(m)
+    assert {"solve_ms_mean", "solve_ms_sd", "solve_ms_median", "solve_ms_p95", "S_eur", "L_eur", "V_eur",
+            "hard_violation_min"} <= set(m)
     assert a["key"] == b["key"]
     ta, tb = pd.read_parquet(a["artifacts"][0]), pd.read_parquet(b["artifacts"][0])
     cols = [c for c in ta.columns if c not in ("solver_ms", "wall_ms")]
     pd.testing.assert_frame_equal(ta[cols], tb[cols])
     c = invoke_json(
         runner,
-        [
-            "nmpc",
-            "--date",
-            "2001-07-15",
-            "--uncertainty",
-            "0.2",
-            "--seed",
-            "3",
-            "--config",
-            str(toml),
-            "--cache-dir",
-            str(tmp_path / "a"),
-        ],
+        ["nmpc", "--date", "2001-07-15", "--uncertainty", "0.2", "--seed", "3", "--config", str(toml), "--cache-dir",
+         str(tmp_path / "a")],
     )
     assert c["key"] != a["key"]
 

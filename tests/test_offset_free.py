@@ -81,12 +81,8 @@ def test_the_target_calculation_solves_the_damped_least_squares_problem():
     x, u, d = np.array([22.0, 700.0, 75.0, 0.3]), np.array([0.3, 0.4, 0.2, 0.1]), np.array([28.0, 410.0, 12.0, 500.0])
     dist = np.array([3e-4, 0.02, 2e-3, 0.0])
     h = 1e-6
-    B = np.column_stack(
-        [
-            (np.asarray(f(x, u + h * e, d)).ravel() - np.asarray(f(x, u - h * e, d)).ravel())[:3] / (2 * h)
-            for e in np.eye(NU)
-        ]
-    )
+    B = np.column_stack([(np.asarray(f(x, u + h * e, d)).ravel() - np.asarray(f(x, u - h * e, d)).ravel())[:3] / (2 * h)
+                         for e in np.eye(NU)])
     w = 3600.0 / np.asarray(CFG.nmpc.x_scale[:3])
     Bs, r = B * w[:, None], -dist[:3] * w
     expect = np.linalg.solve(Bs.T @ Bs + InputTarget.LAMBDA * np.eye(NU), Bs.T @ r)

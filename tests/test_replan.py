@@ -100,15 +100,8 @@ def test_corrected_forecast_persists_the_measured_error():
     assert np.allclose(c - f, rho[:, None] * e[None, :] * error_scale(f, w.error_T_floor))
     ind = corrected_forecast(f, d_now, f[0], lead, w.error_T_floor, "independent", w.error_tau_s)
     assert np.allclose(ind[0], d_now) and np.allclose(ind[1:], f[1:])  # white noise: nothing persists
-    night = corrected_forecast(
-        np.zeros((3, 4)) + [5, 400, 5, 0],
-        np.array([5, 400, 5, 0.0]),
-        np.array([5, 400, 5, 0.0]),
-        lead[:3],
-        w.error_T_floor,
-        w.error_model,
-        w.error_tau_s,
-    )
+    night = corrected_forecast(np.zeros((3, 4)) + [5, 400, 5, 0], np.array([5, 400, 5, 0.0]),
+                               np.array([5, 400, 5, 0.0]), lead[:3], w.error_T_floor, w.error_model, w.error_tau_s)
     assert np.all(np.isfinite(night)) and np.all(night[:, 3] == 0)
 
 

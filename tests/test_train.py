@@ -114,9 +114,8 @@ def test_applied_loss_power_is_free_beyond_the_bound_and_weights_small_errors_mo
     assert learning_fit.applied_loss(above, y, 1.5).item() == pytest.approx((0.1 ** 1.5 + 2 * 0.2 ** 1.5) / 4)
     assert learning_fit.applied_loss(above, y, 2.0).item() == learning_fit.applied_loss(above, y).item()
     small = torch.tensor([[0.01, 1.0, 0.4, 0.0]])  # one heater at 1 % where the NMPC's is off
-    assert learning_fit.applied_loss(small, y, 1.5).item() / learning_fit.applied_loss(
-        small, y
-    ).item() == pytest.approx(10.0)
+    assert learning_fit.applied_loss(small, y, 1.5).item() / learning_fit.applied_loss(small,
+                                                                                       y).item() == pytest.approx(10.0)
     # the validation criterion: the error of the clipped output, squared exactly at p = 2
     assert torch.equal(learning_fit.applied_error(above, y, 2.0), (above.clamp(0, 1) - y) ** 2)
     assert learning_fit.applied_error(below, y, 1.5).sum().item() == 0.0
@@ -149,33 +148,28 @@ def test_training_is_deterministic(small_ctx, small_dataset):
     assert any(not torch.equal(va, vc) for va, vc in zip(a.state_dict().values(), c.state_dict().values(), strict=True))
     # the DAgger refit continues from a network: its normalisation is kept (not refitted to the new rows)
     # and, at a vanishing learning rate, its weights barely move
-    d, _ = learning_fit.fit(
-        x[60:], y[60:], x[:60], y[:60], dataclasses.replace(tc, max_epochs=1, lr=1e-12), 0, (26,) * 5, "relu", init=a
-    )
+    d, _ = learning_fit.fit(x[60:], y[60:], x[:60], y[:60], dataclasses.replace(tc, max_epochs=1, lr=1e-12), 0,
+                            (26,) * 5, "relu", init=a)
     assert torch.equal(d.mean, a.mean) and torch.equal(d.std, a.std)
     assert not torch.equal(d.mean, torch.from_numpy(x[60:].mean(0).astype(np.float32)))
     for (k, va), vd in zip(a.state_dict().items(), d.state_dict().values(), strict=True):
         assert torch.allclose(va, vd, atol=1e-6), k
     # train.loss_power: another loss and criterion, another network; the history keeps the true MSE
     assert tc.loss_power == 1.5
-    sq, hist_sq = learning_fit.fit(
-        x[:120], y[:120], x[120:], y[120:], dataclasses.replace(tc, loss_power=2.0), 0, (26,) * 5, "relu"
-    )
+    sq, hist_sq = learning_fit.fit(x[:120], y[:120], x[120:], y[120:], dataclasses.replace(tc, loss_power=2.0), 0,
+                                   (26,) * 5, "relu")
     assert all(h["val_loss"] == h["val_mse"] for h in hist_sq)  # squared: the criterion is the MSE
-    assert any(
-        not torch.equal(va, vs) for va, vs in zip(a.state_dict().values(), sq.state_dict().values(), strict=True)
-    )
+    assert any(not torch.equal(va, vs) for va,
+               vs in zip(a.state_dict().values(), sq.state_dict().values(), strict=True))
     e, hist = b, learning_fit.fit(x[:120], y[:120], x[120:], y[120:], tc, 0, (26,) * 5, "relu")[1]
     Xv, Yv = (torch.from_numpy(v.astype(np.float32)) for v in (x[120:], y[120:]))
     best = min(hist, key=lambda h: h["val_loss"])
     crit, mse = learning_fit.validation_errors(e, Xv, Yv, 1.5)
     assert best["val_loss"] == pytest.approx(crit, rel=1e-6)
-    assert (
-        learning_fit.best_val_mse(hist)
-        == best["val_mse"]
-        == pytest.approx(mse, rel=1e-6)
-        == learning_fit.evaluate_mse(e, Xv, Yv)
-    )
+    assert (learning_fit.best_val_mse(hist)
+            == best["val_mse"]
+            == pytest.approx(mse, rel=1e-6)
+            == learning_fit.evaluate_mse(e, Xv, Yv))
     assert best["val_loss"] != best["val_mse"]
 
 
@@ -207,19 +201,8 @@ def test_export_cli(runner, small_ctx, small_policy, small_toml, tmp_path):
     for fmt, names in (("onnx", {"ghcli_policy.onnx"}), ("c", {"ghcli_policy.c", "ghcli_policy.h"})):
         res = runner.invoke(
             app,
-            [
-                "export",
-                "--format",
-                fmt,
-                "--out",
-                str(tmp_path / fmt),
-                "--model",
-                small_policy.key,
-                "--cache-dir",
-                str(small_ctx.store.root),
-                "--config",
-                str(small_toml),
-            ],
+            ["export", "--format", fmt, "--out", str(tmp_path / fmt), "--model", small_policy.key, "--cache-dir",
+             str(small_ctx.store.root), "--config", str(small_toml)],
         )
         assert res.exit_code == 0, res.output
         assert {p.name for p in (tmp_path / fmt).iterdir()} == names

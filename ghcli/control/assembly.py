@@ -40,11 +40,9 @@ class MinimumInput:
 
 def with_minimum(cfg: Config, controller: Any) -> Any:
     """``controller`` wrapped in ``MinimumInput`` when ``evaluate.min_input`` > 0."""
-    return (
-        controller
-        if controller is None or cfg.evaluate.min_input <= 0
-        else MinimumInput(controller, cfg.evaluate.min_input)
-    )
+    return (controller
+            if controller is None or cfg.evaluate.min_input <= 0
+            else MinimumInput(controller, cfg.evaluate.min_input))
 
 
 def offset_free_config(cfg: Config) -> Config:
@@ -76,9 +74,8 @@ class Controllers(NamedTuple):
     network: Any
 
 
-def evaluated_controllers(
-    cfg: Config, store: Store, weights: PolicyWeights | None, ext: str | None, policy_override: Any = None
-) -> Controllers:
+def evaluated_controllers(cfg: Config, store: Store, weights: PolicyWeights | None, ext: str | None,
+                          policy_override: Any = None) -> Controllers:
     """The NMPC and the network (with its guard, safety layer and fallback NMPC, which keeps its own warm
     start), as ``evaluate`` and ``ghcli control`` run them; ``ext``: the compiled policy extension (numpy
     without one); ``evaluate.min_input`` wraps both alike."""
@@ -87,11 +84,9 @@ def evaluated_controllers(
     if weights is not None:
         guard = weights.guard if ev.guard else None
         fb_cfg = band_fallback_config(cfg)
-        fallback = (
-            TrackingNmpc(fb_cfg, library=nmpc_library(fb_cfg, store))
-            if ev.safety or guard is not None or ev.band
-            else None
-        )
+        fallback = (TrackingNmpc(fb_cfg, library=nmpc_library(fb_cfg, store))
+                    if ev.safety or guard is not None or ev.band
+                    else None)
         if policy_override is not None:
             policy = policy_override
         else:

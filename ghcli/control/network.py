@@ -26,6 +26,7 @@ from ghcli.learning.guard import Guard
 from ghcli.learning.policy import NumpyPolicy
 from ghcli.model.economics import soft_penalty
 from ghcli.model.greenhouse import build_rk4
+from ghcli.model.signals import W
 from ghcli.solvers.nmpc import TrackingNmpc
 
 
@@ -82,7 +83,7 @@ class NetworkController:
     def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> NetworkStep:
         buf = getattr(self.policy, "input", None)
         if buf is not None:  # compiled policy: fill its input buffer, time the call alone
-            np.concatenate([x, xref[0], uref[0], d[0]], out=buf)
+            W.pack(out=buf, x=x, x_ref=xref[0], u_ref=uref[0], d=d[0])
             w = buf
             run = self.policy.run
             t0 = time.perf_counter()
@@ -91,7 +92,7 @@ class NetworkController:
             u = self.policy.output.copy()
             d2 = float(self.d2_out[0]) if self.d2_out is not None and self.guard is not None else 0.0
         else:
-            w = np.concatenate([x, xref[0], uref[0], d[0]])
+            w = W.pack(x=x, x_ref=xref[0], u_ref=uref[0], d=d[0])
             t0 = time.perf_counter()
             u = self.policy(w)
             d2 = float(self.guard.score(w)) if self.guard is not None else 0.0
@@ -118,17 +119,8 @@ class NetworkController:
                 self.band and self.fallback is not None and (not finite or self.penalty_rate(x_next) > self.band_eur_h)
             ):
                 fb = self._handover(x, xref, uref, d)  # where penalties act (docs/model.md, The band check)
-                return NetworkStep(
-                    u=np.asarray(fb.u, float),
-                    wall_ms=wall_ms + fb.wall_ms,
-                    safety_ms=safety_ms,
-                    clipped=clipped,
-                    fallback=False,
-                    success=fb.success,
-                    d2=d2,
-                    banded=True,
-                )
+                return NetworkStep(u=np.asarray(fb.u, float), wall_ms=wall_ms + fb.wall_ms, safety_ms=safety_ms,
+                                   clipped=clipped, fallback=False, success=fb.success, d2=d2, banded=True)
         self._fb_prev = fallback
-        return NetworkStep(
-            u=np.asarray(u, float), wall_ms=wall_ms, safety_ms=safety_ms, clipped=clipped, fallback=fallback, d2=d2
-        )
+        return NetworkStep(u=np.asarray(u, float), wall_ms=wall_ms, safety_ms=safety_ms, clipped=clipped,
+                           fallback=fallback, d2=d2)

@@ -231,13 +231,9 @@ def resume_state(log: RunLog) -> dict[str, Any]:
     if not len(ok):
         return {"last_time": None, "steps": len(df), "B": None, "u": None}
     last = ok.iloc[-1]
-    return {
-        "last_time": dt.datetime.fromisoformat(last["time"]),
-        "steps": int(df["index"].max()) + 1,
-        "B": float(last["B"]),
-        "u": np.array([float(last[n]) for n in INPUT_NAMES]),
-        "day": dt.date.fromisoformat(last["day"]),
-    }
+    return {"last_time": dt.datetime.fromisoformat(last["time"]), "steps": int(df["index"].max()) + 1,
+            "B": float(last["B"]), "u": np.array([float(last[n]) for n in INPUT_NAMES]),
+            "day": dt.date.fromisoformat(last["day"])}
 
 
 def report(store: Store, name: str, cfg: Config) -> dict[str, Any]:
@@ -260,12 +256,5 @@ def report(store: Store, name: str, cfg: Config) -> dict[str, Any]:
         m["answer_ms_p99"] = float(np.percentile(g["answer_ms"], 99))
         days[str(day)] = m
     refused = int((df["step"] < 0).sum())
-    return {
-        "run": name,
-        "controller": log.about.get("controller"),
-        "days": days,
-        "refused": refused,
-        "rows": int(len(df)),
-        "first": str(df["time"].dropna().iloc[0]),
-        "last": str(df["time"].dropna().iloc[-1]),
-    }
+    return {"run": name, "controller": log.about.get("controller"), "days": days, "refused": refused,
+            "rows": int(len(df)), "first": str(df["time"].dropna().iloc[0]), "last": str(df["time"].dropna().iloc[-1])}

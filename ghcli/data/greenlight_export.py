@@ -46,14 +46,9 @@ def main(spec_path: str) -> None:
             mdl.load()
     inputs = [k for k in mdl.input_data.columns if k != "Time"]
     assert inputs == list(mdl.inputs), (inputs, list(mdl.inputs))
-    out = {
-        "greenlight_version": metadata.version("greenlight"),
-        "commands": mdl.commands,
-        "states": list(mdl.states),
-        "inputs": inputs,
-        "aux": [k for k in mdl.solving_order if k not in mdl.inputs],
-        "init": {k: float(mdl.init[k]) for k in mdl.states},
-    }
+    out = {"greenlight_version": metadata.version("greenlight"), "commands": mdl.commands, "states": list(mdl.states),
+           "inputs": inputs, "aux": [k for k in mdl.solving_order if k not in mdl.inputs],
+           "init": {k: float(mdl.init[k]) for k in mdl.states}}
     with open(spec["out"], "w", encoding="utf-8") as f:
         json.dump(out, f)
 

@@ -17,49 +17,12 @@ from ghcli.model.economics import PART_NAMES
 CONTROLLERS = ("rules", "nmpc", "nmpc_of", "network", "nmpc_replan", "nmpc_of_replan", "network_replan")
 PAIRED_VS_NMPC = ("S_eur", "rmse_T", "rmse_C", "rmse_RH", "hard_violation_min")
 GREENLIGHT_REPORT = ("gl_heat_kWh", "gl_co2_kg", "gl_cool_el_kWh", "gl_ch2o_g_m2", "gl_transpiration_kg_m2")
-REPORT = (
-    "S_eur",
-    "L_eur",
-    "V_eur",
-    *PART_NAMES,
-    "biomass_kg_m2",
-    "heat_kWh",
-    "cool_kWh",
-    "co2_kg",
-    "soft_violation_min",
-    "hard_violation_min",
-    "rmse_T",
-    "rmse_C",
-    "rmse_RH",
-    "step_ms_mean",
-    "step_ms_sd",
-    "step_ms_median",
-    "step_ms_p95",
-    "step_ms_max",
-    "fallbacks",
-    "guard_fallbacks",
-    "band_fallbacks",
-    "clipped_steps",
-    "failures",
-    "wall_s",
-    *REPLAN_REPORT,
-    *GREENLIGHT_REPORT,
-)
-T975 = {
-    1: 12.71,
-    2: 4.30,
-    3: 3.18,
-    4: 2.78,
-    5: 2.57,
-    6: 2.45,
-    7: 2.36,
-    8: 2.31,
-    9: 2.26,
-    10: 2.23,
-    15: 2.13,
-    20: 2.09,
-    30: 2.04,
-}
+REPORT = ("S_eur", "L_eur", "V_eur", *PART_NAMES, "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg",
+          "soft_violation_min", "hard_violation_min", "rmse_T", "rmse_C", "rmse_RH", "step_ms_mean", "step_ms_sd",
+          "step_ms_median", "step_ms_p95", "step_ms_max", "fallbacks", "guard_fallbacks", "band_fallbacks",
+          "clipped_steps", "failures", "wall_s", *REPLAN_REPORT, *GREENLIGHT_REPORT)
+T975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23, 15: 2.13, 20: 2.09,
+        30: 2.04}
 
 
 def t975(df: int) -> float:
@@ -94,15 +57,10 @@ def imitation_gap(g: pd.DataFrame, nmpc: str, network: str, area_m2: float) -> d
     short = a["S_eur"].to_numpy() - b["S_eur"].to_numpy()
     L = a["L_eur"].to_numpy()
     m, ci = mean_ci(short)
-    return {
-        "eur_day": m,
-        "eur_day_ci95": ci,
-        "pct_L": 100 * m / float(np.mean(L)),
-        "pct_L_ci95": 100 * ci / float(np.mean(L)),
-        "pct_L_worst_run": float(np.max(100 * short / L)),
-        "eur_m2_year": 365 * m / area_m2,
-        **{f"{c}_day": float(b[c].mean()) if c in b else 0.0 for c in ("guard_fallbacks", "band_fallbacks")},
-    }
+    return {"eur_day": m, "eur_day_ci95": ci, "pct_L": 100 * m / float(np.mean(L)),
+            "pct_L_ci95": 100 * ci / float(np.mean(L)), "pct_L_worst_run": float(np.max(100 * short / L)),
+            "eur_m2_year": 365 * m / area_m2,
+            **{f"{c}_day": float(b[c].mean()) if c in b else 0.0 for c in ("guard_fallbacks", "band_fallbacks")}}
 
 
 def summarise(runs: pd.DataFrame, area_m2: float = 1000.0) -> dict[str, Any]:
@@ -149,14 +107,11 @@ def summarise(runs: pd.DataFrame, area_m2: float = 1000.0) -> dict[str, Any]:
         entry["S_ratio"] = float(b / a) if a != 0 else float("nan")
         entry["speedup"] = entry["nmpc"]["step_ms_mean"] / entry["network"]["step_ms_mean"]
         if "nmpc_replan" in present:
-            entry["paired_S_diff_replan_eur"], entry["paired_S_diff_replan_ci95"] = _paired(
-                g, "nmpc_replan", "network_replan", "S_eur"
-            )
+            entry["paired_S_diff_replan_eur"], entry["paired_S_diff_replan_ci95"] = _paired(g, "nmpc_replan",
+                                                                                            "network_replan", "S_eur")
             entry["replan_gain"] = {
-                name: {
-                    col: dict(zip(("mean", "ci95"), _paired(g, name, f"{name}_replan", col), strict=True))
-                    for col in ("S_eur", "soft_violation_min", "hard_violation_min")
-                }
+                name: {col: dict(zip(("mean", "ci95"), _paired(g, name, f"{name}_replan", col), strict=True))
+                       for col in ("S_eur", "soft_violation_min", "hard_violation_min")}
                 for name in ("nmpc", "network")
             }
         out[f"{level:g}"] = entry

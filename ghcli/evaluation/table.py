@@ -46,32 +46,22 @@ def markdown(summary: dict[str, Any], runs: pd.DataFrame) -> str:
             lines.append(f"| {float(level) * 100:g} % | {entry['paired_S_diff_eur']:.2f} ± "
                          f"{entry['paired_S_diff_ci95']:.2f} | {entry['S_ratio']:.4f} | {entry['speedup']:.0f}x |")
     if any(isinstance(e, dict) and "replan_gain" in e for e in summary.values()):
-        lines += [
-            "",
-            "| uncertainty | controller | re-planned - static: S [EUR] | soft viol. [min] | hard viol. [min] | "
-            "re-plans/day | re-plan time [s/day] |",
-            "|---|---|---|---|---|---|---|",
-        ]
+        lines += ["",
+                  "| uncertainty | controller | re-planned - static: S [EUR] | soft viol. [min] | hard viol. [min] | "
+                  "re-plans/day | re-plan time [s/day] |", "|---|---|---|---|---|---|---|"]
         for level, entry in summary.items():
             if not (isinstance(entry, dict) and "replan_gain" in entry):
                 continue
             for name, gain in entry["replan_gain"].items():
                 r = entry[f"{name}_replan"]
-                cells = [
-                    f"{gain[c]['mean']:+.2f} ± {gain[c]['ci95']:.2f}"
-                    for c in ("S_eur", "soft_violation_min", "hard_violation_min")
-                ]
-                lines.append(
-                    f"| {float(level) * 100:g} % | {name} | {' | '.join(cells)} | {r['replans']:.0f} | "
-                    f"{r['replan_s']:.1f} |"
-                )
+                cells = [f"{gain[c]['mean']:+.2f} ± {gain[c]['ci95']:.2f}"
+                         for c in ("S_eur", "soft_violation_min", "hard_violation_min")]
+                lines.append(f"| {float(level) * 100:g} % | {name} | {' | '.join(cells)} | {r['replans']:.0f} | "
+                             f"{r['replan_s']:.1f} |")
     u_min = summary.get("min_input", 0.0)
-    lines += [
-        "",
-        f"Actuator minimum (both controllers): commands below {u_min:g} of full scale applied as 0."
-        if u_min
-        else "Raw commands applied (no actuator minimum).",
-    ]
+    lines += ["", f"Actuator minimum (both controllers): commands below {u_min:g} of full scale applied as 0."
+                  if u_min
+                  else "Raw commands applied (no actuator minimum)."]
     return "\n".join(lines) + "\n"
 
 
@@ -82,10 +72,8 @@ def terminal(metrics: dict[str, Any], about: dict[str, Any], key: str, cached: b
         where += f", network trained on {about.get('trained_on')}"
     n_days = len(about.get("dates") or [])
     t = Table(
-        title=Text(
-            f"Rules, NMPC and network {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
-            f"evaluate/{key[:12]}{' (cached)' if cached else ''}"
-        ),
+        title=Text(f"Rules, NMPC and network {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
+                   f"evaluate/{key[:12]}{' (cached)' if cached else ''}"),
         box=box.SIMPLE_HEAD,
         padding=(0, 1, 0, 0),
         caption=Text(
@@ -107,50 +95,22 @@ def terminal(metrics: dict[str, Any], about: dict[str, Any], key: str, cached: b
             if name not in entry:
                 continue
             s = entry[name]
-            t.add_row(
-                f"{float(level) * 100:g}%",
-                label[name],
-                f"{s['S_eur']:.1f}±{s['S_eur_ci95']:.1f}",
-                f"{s['L_eur']:.1f}",
-                f"{s['V_eur']:.1f}",
-                f"{s['soft_violation_min']:.0f}",
-                f"{s['hard_violation_min']:.1f}",
-                f"{s['step_ms_mean']:.3g}",
-                f"{s['fallbacks']:.1f}"
-                + "".join(
-                    f"/{s[c]:.1f}"
-                    for c in ("guard_fallbacks", "band_fallbacks")
-                    if name.startswith("network") and c in s and (c == "guard_fallbacks" or s[c] > 0)
-                ),
-            )
+            t.add_row(f"{float(level) * 100:g}%", label[name], f"{s['S_eur']:.1f}±{s['S_eur_ci95']:.1f}",
+                      f"{s['L_eur']:.1f}", f"{s['V_eur']:.1f}", f"{s['soft_violation_min']:.0f}",
+                      f"{s['hard_violation_min']:.1f}", f"{s['step_ms_mean']:.3g}",
+                      f"{s['fallbacks']:.1f}"
+                      + "".join(f"/{s[c]:.1f}"
+                                for c in ("guard_fallbacks", "band_fallbacks")
+                                if name.startswith("network") and c in s and (c == "guard_fallbacks" or s[c] > 0)))
         for name in ("nmpc", "network"):
             vs = entry.get("paired_vs_rules", {}).get(name)
             if vs is not None:
                 t.add_row("", f"{label[name]}-rules", f"{vs['mean']:.1f}±{vs['ci95']:.1f}", "", "", "", "", "", "")
-        t.add_row(
-            "",
-            "net-NMPC",
-            f"{entry['paired_S_diff_eur']:.1f}±{entry['paired_S_diff_ci95']:.1f}",
-            "",
-            "",
-            "",
-            "",
-            f"/{entry['speedup']:.0f}",
-            "",
-            end_section="replan_gain" not in entry,
-        )
+        t.add_row("", "net-NMPC", f"{entry['paired_S_diff_eur']:.1f}±{entry['paired_S_diff_ci95']:.1f}", "", "", "", "",
+                  f"/{entry['speedup']:.0f}", "", end_section="replan_gain" not in entry)
         for name, gain in entry.get("replan_gain", {}).items():
             g = {c: gain[c] for c in ("S_eur", "soft_violation_min", "hard_violation_min")}
-            t.add_row(
-                "",
-                f"{label[name]} re-st",
-                f"{g['S_eur']['mean']:+.1f}±{g['S_eur']['ci95']:.1f}",
-                "",
-                "",
-                f"{g['soft_violation_min']['mean']:+.0f}",
-                f"{g['hard_violation_min']['mean']:+.1f}",
-                f"{entry[name + '_replan']['replan_s']:.0f}s",
-                "",
-                end_section=name == "network",
-            )
+            t.add_row("", f"{label[name]} re-st", f"{g['S_eur']['mean']:+.1f}±{g['S_eur']['ci95']:.1f}", "", "",
+                      f"{g['soft_violation_min']['mean']:+.0f}", f"{g['hard_violation_min']['mean']:+.1f}",
+                      f"{entry[name + '_replan']['replan_s']:.0f}s", "", end_section=name == "network")
     return t

@@ -65,10 +65,8 @@ def to_onnx(weights: PolicyWeights, path: Path) -> Path:
     act = {"relu": "Relu", "tanh": "Tanh", "gelu": "Gelu"}[weights.activation]
     h = "h0"
     for i, (W, b) in enumerate(weights.layers):
-        inits += [
-            numpy_helper.from_array(W.astype(np.float32), f"W{i}"),
-            numpy_helper.from_array(b.astype(np.float32), f"b{i}"),
-        ]
+        inits += [numpy_helper.from_array(W.astype(np.float32), f"W{i}"),
+                  numpy_helper.from_array(b.astype(np.float32), f"b{i}")]
         z = f"z{i}"
         nodes.append(helper.make_node("Gemm", [h, f"W{i}", f"b{i}"], [z], transB=1))
         if i < len(weights.layers) - 1:
@@ -79,14 +77,12 @@ def to_onnx(weights: PolicyWeights, path: Path) -> Path:
     outputs = [helper.make_tensor_value_info("u", TensorProto.FLOAT, ["batch", N_OUT])]
     g = weights.guard
     if g is not None:  # d2 = sum((P (w - mu))^2) per row, and whether it is inside the trained region
-        inits += [
-            numpy_helper.from_array(g.mean.astype(np.float32), "guard_mean"),
-            numpy_helper.from_array(np.ascontiguousarray(g.P.T.astype(np.float32)), "guard_PT"),
-            numpy_helper.from_array(np.array(np.float32(g.d2_max)), "guard_d2_max"),
-            numpy_helper.from_array(np.array([1], np.int64), "guard_axis"),
-            numpy_helper.from_array(g.lo.astype(np.float32), "guard_lo"),
-            numpy_helper.from_array(g.hi.astype(np.float32), "guard_hi"),
-        ]
+        inits += [numpy_helper.from_array(g.mean.astype(np.float32), "guard_mean"),
+                  numpy_helper.from_array(np.ascontiguousarray(g.P.T.astype(np.float32)), "guard_PT"),
+                  numpy_helper.from_array(np.array(np.float32(g.d2_max)), "guard_d2_max"),
+                  numpy_helper.from_array(np.array([1], np.int64), "guard_axis"),
+                  numpy_helper.from_array(g.lo.astype(np.float32), "guard_lo"),
+                  numpy_helper.from_array(g.hi.astype(np.float32), "guard_hi")]
         nodes += [
             helper.make_node("Sub", ["w", "guard_mean"], ["gz"]),
             helper.make_node("MatMul", ["gz", "guard_PT"], ["gy"]),
@@ -101,13 +97,10 @@ def to_onnx(weights: PolicyWeights, path: Path) -> Path:
             helper.make_node("Greater", ["box_f", "lo"], ["in_box"]),  # lo is 0.0: every feature inside
             helper.make_node("And", ["in_box", "near"], ["known"]),
         ]
-        outputs += [
-            helper.make_tensor_value_info("d2", TensorProto.FLOAT, ["batch"]),
-            helper.make_tensor_value_info("known", TensorProto.BOOL, ["batch"]),
-        ]
-    graph = helper.make_graph(
-        nodes, "ghcli_policy", [helper.make_tensor_value_info("w", TensorProto.FLOAT, ["batch", N_W])], outputs, inits
-    )
+        outputs += [helper.make_tensor_value_info("d2", TensorProto.FLOAT, ["batch"]),
+                    helper.make_tensor_value_info("known", TensorProto.BOOL, ["batch"])]
+    graph = helper.make_graph(nodes, "ghcli_policy",
+                              [helper.make_tensor_value_info("w", TensorProto.FLOAT, ["batch", N_W])], outputs, inits)
     opset = 20 if weights.activation == "gelu" else 18  # 18: ReduceMin takes its axes as an input
     model = helper.make_model(graph, producer_name="ghcli", opset_imports=[helper.make_opsetid("", opset)])
     onnx.checker.check_model(model)
@@ -136,65 +129,48 @@ def to_c(weights: PolicyWeights, out_dir: Path, name: str = "ghcli_policy") -> t
     guard_decl = (
         ""
         if g is None
-        else (
-            f"/* The guard: d2 = squared Mahalanobis distance of w from the training rows; above\n"
-            f"   {prefix}_D2_MAX, w lies outside the region the network was trained on (hand the step on).\n"
-            f"   A feature outside the training box gives a score of +inf.  {name}_known: 1 inside the box with\n"
-            f"   d2 <= {prefix}_D2_MAX (0 for NaN). */\n"
-            f"#define {prefix}_HAS_GUARD 1\n#define {prefix}_D2_MAX {np.float32(g.d2_max):.9e}f\n"
-            f"float {name}_d2(const float w[{N_W}]);\nfloat {name}_score(const float w[{N_W}]);\n"
-            f"int {name}_known(const float w[{N_W}]);\n"
-        )
+        else (f"/* The guard: d2 = squared Mahalanobis distance of w from the training rows; above\n"
+              f"   {prefix}_D2_MAX, w lies outside the region the network was trained on (hand the step on).\n"
+              f"   A feature outside the training box gives a score of +inf.  {name}_known: 1 inside the box with\n"
+              f"   d2 <= {prefix}_D2_MAX (0 for NaN). */\n"
+              f"#define {prefix}_HAS_GUARD 1\n#define {prefix}_D2_MAX {np.float32(g.d2_max):.9e}f\n"
+              f"float {name}_d2(const float w[{N_W}]);\nfloat {name}_score(const float w[{N_W}]);\n"
+              f"int {name}_known(const float w[{N_W}]);\n")
     )
-    header = (
-        f"/* ghcli policy network: u = pi_NN(w), w = [x, x_ref, u_ref, d] (16), u in [0,1]^4. */\n"
-        f"#ifndef {guard}\n#define {guard}\n#define {prefix}_N_IN {N_W}\n#define {prefix}_N_OUT {N_OUT}\n"
-        f"void {name}(const float w[{N_W}], float u[{N_OUT}]);\n{guard_decl}#endif\n"
-    )
-    body = [
-        f"/* Generated by ghcli export; {sum(W.size + b.size for W, b in weights.layers)} parameters, "
-        f'hidden {list(weights.hidden)}, {weights.activation}. */\n#include <math.h>\n#include "{name}.h"\n\n',
-        _arr("MEAN", weights.mean),
-        _arr("INV_STD", 1.0 / weights.std.astype(np.float64)),
-    ]
+    header = (f"/* ghcli policy network: u = pi_NN(w), w = [x, x_ref, u_ref, d] (16), u in [0,1]^4. */\n"
+              f"#ifndef {guard}\n#define {guard}\n#define {prefix}_N_IN {N_W}\n#define {prefix}_N_OUT {N_OUT}\n"
+              f"void {name}(const float w[{N_W}], float u[{N_OUT}]);\n{guard_decl}#endif\n")
+    body = [f"/* Generated by ghcli export; {sum(W.size + b.size for W, b in weights.layers)} parameters, "
+            f'hidden {list(weights.hidden)}, {weights.activation}. */\n#include <math.h>\n#include "{name}.h"\n\n',
+            _arr("MEAN", weights.mean), _arr("INV_STD", 1.0 / weights.std.astype(np.float64))]
     for i, (W, b) in enumerate(weights.layers):
         body += [_arr(f"WT{i}", np.ascontiguousarray(W.T)), _arr(f"B{i}", b)]  # transposed: axpy form
-    body.append(
-        f"\nvoid {name}(const float w[{N_W}], float u[{N_OUT}]) {{\n"
-        f"    float h0[{max_w}], h1[{max_w}];\n    float *in = h0, *out = h1, *t;\n"
-        f"    for (int i = 0; i < {N_W}; ++i) h0[i] = (w[i] - MEAN[i]) * INV_STD[i];\n"
-    )
+    body.append(f"\nvoid {name}(const float w[{N_W}], float u[{N_OUT}]) {{\n"
+                f"    float h0[{max_w}], h1[{max_w}];\n    float *in = h0, *out = h1, *t;\n"
+                f"    for (int i = 0; i < {N_W}; ++i) h0[i] = (w[i] - MEAN[i]) * INV_STD[i];\n")
     n_prev = N_W
     for i, n in enumerate(widths):
         last = i == len(widths) - 1
         store = "out[j] = a < 0.0f ? 0.0f : (a > 1.0f ? 1.0f : a);" if last else f"out[j] = {act};"
-        body.append(
-            f"    for (int j = 0; j < {n}; ++j) out[j] = B{i}[j];\n"
-            f"    for (int k = 0; k < {n_prev}; ++k) {{\n        const float x = in[k];\n"
-            f"        for (int j = 0; j < {n}; ++j) out[j] += WT{i}[k * {n} + j] * x;\n    }}\n"
-            f"    for (int j = 0; j < {n}; ++j) {{\n        const float a = out[j];\n        {store}\n    }}\n"
-            f"    t = in; in = out; out = t;\n"
-        )
+        body.append(f"    for (int j = 0; j < {n}; ++j) out[j] = B{i}[j];\n"
+                    f"    for (int k = 0; k < {n_prev}; ++k) {{\n        const float x = in[k];\n"
+                    f"        for (int j = 0; j < {n}; ++j) out[j] += WT{i}[k * {n} + j] * x;\n    }}\n"
+                    f"    for (int j = 0; j < {n}; ++j) {{\n        const float a = out[j];\n        {store}\n    }}\n"
+                    f"    t = in; in = out; out = t;\n")
         n_prev = n
     body.append(f"    for (int j = 0; j < {N_OUT}; ++j) u[j] = in[j];\n}}\n")
     if g is not None:  # P's lower triangle, row by row: 136 multiply-adds
         tri = np.concatenate([g.P[i, : i + 1] for i in range(N_W)])
-        body += [
-            "\n",
-            _arr("GUARD_LO", g.lo),
-            _arr("GUARD_HI", g.hi),
-            _arr("GUARD_MEAN", g.mean),
-            _arr("GUARD_P", tri),
-            f"\nfloat {name}_d2(const float w[{N_W}]) {{\n    float z[{N_W}], d2 = 0.0f;\n    int p = 0;\n"
-            f"    for (int i = 0; i < {N_W}; ++i) z[i] = w[i] - GUARD_MEAN[i];\n"
-            f"    for (int i = 0; i < {N_W}; ++i) {{\n        float a = 0.0f;\n"
-            f"        for (int j = 0; j <= i; ++j) a += GUARD_P[p++] * z[j];\n        d2 += a * a;\n    }}\n"
-            f"    return d2;\n}}\n\nfloat {name}_score(const float w[{N_W}]) {{\n"
-            f"    for (int i = 0; i < {N_W}; ++i)\n"
-            f"        if (!(w[i] >= GUARD_LO[i] && w[i] <= GUARD_HI[i])) return INFINITY;  /* NaN too */\n"
-            f"    return {name}_d2(w);\n}}\n\nint {name}_known(const float w[{N_W}]) {{\n"
-            f"    return {name}_score(w) <= {prefix}_D2_MAX;\n}}\n",
-        ]
+        body += ["\n", _arr("GUARD_LO", g.lo), _arr("GUARD_HI", g.hi), _arr("GUARD_MEAN", g.mean), _arr("GUARD_P", tri),
+                 f"\nfloat {name}_d2(const float w[{N_W}]) {{\n    float z[{N_W}], d2 = 0.0f;\n    int p = 0;\n"
+                 f"    for (int i = 0; i < {N_W}; ++i) z[i] = w[i] - GUARD_MEAN[i];\n"
+                 f"    for (int i = 0; i < {N_W}; ++i) {{\n        float a = 0.0f;\n"
+                 f"        for (int j = 0; j <= i; ++j) a += GUARD_P[p++] * z[j];\n        d2 += a * a;\n    }}\n"
+                 f"    return d2;\n}}\n\nfloat {name}_score(const float w[{N_W}]) {{\n"
+                 f"    for (int i = 0; i < {N_W}; ++i)\n"
+                 f"        if (!(w[i] >= GUARD_LO[i] && w[i] <= GUARD_HI[i])) return INFINITY;  /* NaN too */\n"
+                 f"    return {name}_d2(w);\n}}\n\nint {name}_known(const float w[{N_W}]) {{\n"
+                 f"    return {name}_score(w) <= {prefix}_D2_MAX;\n}}\n"]
     h_path, c_path = out_dir / f"{name}.h", out_dir / f"{name}.c"
     h_path.write_text(header)
     c_path.write_text("".join(body))

@@ -117,16 +117,10 @@ class Guard:
         return 4 * (3 * N_W + N_W * (N_W + 1) // 2 + 1)
 
     def to_bytes(self) -> bytes:
-        return tensors.dump(
-            {
-                "mean": self.mean.astype(np.float32),
-                "P": self.P.astype(np.float32),
-                "d2_max": np.array([self.d2_max], np.float32),
-                "lo": np.asarray(self.lo, np.float32),
-                "hi": np.asarray(self.hi, np.float32),
-            },
-            {"quantile": repr(self.quantile), "box_level": repr(self.box_level)},
-        )
+        return tensors.dump({"mean": self.mean.astype(np.float32), "P": self.P.astype(np.float32),
+                             "d2_max": np.array([self.d2_max], np.float32), "lo": np.asarray(self.lo, np.float32),
+                             "hi": np.asarray(self.hi, np.float32)},
+                            {"quantile": repr(self.quantile), "box_level": repr(self.box_level)})
 
     @classmethod
     def load(cls, path: Path, sha256: str | None = None) -> Guard:
@@ -141,12 +135,10 @@ class Guard:
             raise GhcliError(f"guard {path}: not a readable guard file ({type(exc).__name__})") from None
         shapes = {"mean": (N_W,), "P": (N_W, N_W), "d2_max": (1,), "lo": (N_W,), "hi": (N_W,)}
         for name, shape in shapes.items():
-            if (
-                name not in t
+            if (name not in t
                 or t[name].shape != shape
                 or t[name].dtype != np.float32
-                or not np.all(np.isfinite(t[name]))
-            ):
+                or not np.all(np.isfinite(t[name]))):
                 raise GhcliError(f"guard {path}: {name} missing, of the wrong shape or not finite")
         if np.any(np.triu(t["P"], 1) != 0) or not float(t["d2_max"][0]) > 0 or np.any(t["lo"] > t["hi"]):
             raise GhcliError(f"guard {path}: P is not lower triangular, the threshold not positive or lo > hi")

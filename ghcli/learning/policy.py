@@ -124,11 +124,8 @@ class NumpyPolicy:
         self.mean = weights.mean.astype(np.float64)
         self.inv_std = 1.0 / weights.std.astype(np.float64)
         act = weights.activation
-        self.act = {
-            "relu": lambda h: np.maximum(h, 0.0, out=h),
-            "tanh": np.tanh,
-            "gelu": lambda h: 0.5 * h * (1 + np.tanh(0.7978845608 * (h + 0.044715 * h**3))),
-        }[act]
+        self.act = {"relu": lambda h: np.maximum(h, 0.0, out=h), "tanh": np.tanh,
+                    "gelu": lambda h: 0.5 * h * (1 + np.tanh(0.7978845608 * (h + 0.044715 * h**3)))}[act]
 
     def raw(self, w: np.ndarray) -> np.ndarray:
         """Unclipped output for w (16,) or (n, 16).

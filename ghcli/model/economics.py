@@ -41,9 +41,8 @@ def soft_penalty(x: Any, lo: float, hi: float, c: float, gamma: float | None) ->
     return c * w / 2 * (_sqrt((zl - z) ** 2 + gamma) + _sqrt((zh - z) ** 2 + gamma) - (zh - zl))
 
 
-def cost_parts(
-    x: Any, u: Any, dt: float, cfg: Config, prices: Any = None, gamma: float | None = None
-) -> dict[str, Any]:
+def cost_parts(x: Any, u: Any, dt: float, cfg: Config, prices: Any = None,
+               gamma: float | None = None) -> dict[str, Any]:
     """The parts of L_k [EUR] for one step: x, u are 4-vectors (casadi) or (n, 4) arrays.
 
     ``prices`` = (p_E, p_C) overrides the configured prices (symbols in the planner).
@@ -55,18 +54,15 @@ def cost_parts(
     pen = 0
     for j, c in enumerate((e.c_T, e.c_C, e.c_RH)):
         pen = pen + soft_penalty(col(x, j), b.x_soft_min[j], b.x_soft_max[j], c, gamma)
-    return {
-        "L_vent": dt_h * p_E * A / 1000 * p.P_v_max * col(u, 0),
-        "L_co2": dt_h * p_C * 3.6 * p.C_max_area * A * col(u, 1),
-        "L_heat": dt_h
-        * A
-        / 1000
-        * p.P_h_max
-        * col(u, 2)
-        * (e.p_gas / p.eta_gas if p.heater == "gas" else p_E / e.COP_h),
-        "L_cool": dt_h * p_E * A / 1000 * p.P_c_max / e.COP_c * col(u, 3),
-        "L_penalty": dt_h * A * pen,
-    }
+    return {"L_vent": dt_h * p_E * A / 1000 * p.P_v_max * col(u, 0),
+            "L_co2": dt_h * p_C * 3.6 * p.C_max_area * A * col(u, 1),
+            "L_heat": dt_h
+            * A
+            / 1000
+            * p.P_h_max
+            * col(u, 2)
+            * (e.p_gas / p.eta_gas if p.heater == "gas" else p_E / e.COP_h),
+            "L_cool": dt_h * p_E * A / 1000 * p.P_c_max / e.COP_c * col(u, 3), "L_penalty": dt_h * A * pen}
 
 
 def terminal_value(B_end: Any, B_start: Any, cfg: Config, p_y: Any = None) -> Any:
@@ -75,9 +71,8 @@ def terminal_value(B_end: Any, B_start: Any, cfg: Config, p_y: Any = None) -> An
     return price * cfg.economics.k_B_fruit * cfg.model.k_A_gh * cfg.model.k_A_s_frac * (B_end - B_start)
 
 
-def violation_minutes(
-    x: np.ndarray, dt: float, lo: tuple[float, ...], hi: tuple[float, ...], tol: float = 1e-6
-) -> float:
+def violation_minutes(x: np.ndarray, dt: float, lo: tuple[float, ...], hi: tuple[float, ...],
+                      tol: float = 1e-6) -> float:
     """Minutes [min] in which any of T, C, RH lies outside [lo, hi] (x is (n, 4), one row per step)."""
     xs = x[:, :3]
     out = np.any((xs < np.asarray(lo[:3]) - tol) | (xs > np.asarray(hi[:3]) + tol), axis=1)

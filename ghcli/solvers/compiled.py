@@ -104,13 +104,9 @@ def libraries(requests: list[tuple[str, Config, Callable[[Path], None]]], store:
                     _failed(kind, err or f"exit code {proc.returncode}", notice)
                     out[kind] = None
                     continue
-                art = store.put(
-                    STAGE,
-                    keys[kind],
-                    {"version": VERSION, "kind": kind, "casadi": ca.__version__, "compiler": cc.version},
-                    files={LIBRARY[kind]: lib.read_bytes()},
-                    metrics={"bytes": lib.stat().st_size},
-                )
+                art = store.put(STAGE, keys[kind],
+                                {"version": VERSION, "kind": kind, "casadi": ca.__version__, "compiler": cc.version},
+                                files={LIBRARY[kind]: lib.read_bytes()}, metrics={"bytes": lib.stat().st_size})
                 out[kind] = art.file(LIBRARY[kind])
         finally:
             for proc in running.values():  # interrupted: no compiler left running

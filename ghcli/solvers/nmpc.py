@@ -82,14 +82,10 @@ class TrackingNmpc:
         self.F = build_rk4(cfg.model, c.dt, 1)
         self._layouts()
         sym = self._symbols()
-        self.nlp = {
-            "x": self.w_layout.vertcat(X=sym["Xs"], U=sym["U"], S=sym["S"], Ss=sym["Ss"]),
-            "p": self.p_layout.vertcat(
-                **{k: sym[k] for k in ("x0", "Xref", "Uref", "D", "dist") if k in self.p_layout}
-            ),
-            "f": self._cost(sym),
-            "g": self.g_layout.vertcat(**self._constraints(sym)),
-        }
+        self.nlp = {"x": self.w_layout.vertcat(X=sym["Xs"], U=sym["U"], S=sym["S"], Ss=sym["Ss"]),
+                    "p": self.p_layout.vertcat(
+                        **{k: sym[k] for k in ("x0", "Xref", "Uref", "D", "dist") if k in self.p_layout}
+                    ), "f": self._cost(sym), "g": self.g_layout.vertcat(**self._constraints(sym))}
         self.solver, self._interpreted, self.compiled = self._solver(library)
         self._bounds()
         self._call = BufferedCall(self.solver)
@@ -106,30 +102,18 @@ class TrackingNmpc:
         """The named layouts of the decision vector, the parameters and the constraints (``ghcli.solvers.layout``)."""
         N, ns = self.N, self.n_soft
         self.w_layout = Layout(("X", NX, N + 1), ("U", NU, N), ("S", 3, N), ("Ss", 3, ns))
-        self.p_layout = Layout(
-            ("x0", NX, 1),
-            ("Xref", NX, N + 1),
-            ("Uref", NU, N),
-            ("D", ND, N),
-            ("dist", NX, 1 if self.offset_free else 0),
-        )
+        self.p_layout = Layout(("x0", NX, 1), ("Xref", NX, N + 1), ("Uref", NU, N), ("D", ND, N),
+                               ("dist", NX, 1 if self.offset_free else 0))
         # hard: [above the lower bound (T, C, RH); below the upper bound] per node; soft: the same for the band
         self.g_layout = Layout(("init", NX, 1), ("dyn", NX, N), ("hard", 6, N), ("soft", 6, ns))
 
     def _symbols(self) -> dict[str, ca.SX]:
         """Decision variables (scaled states Xs, inputs U, hard and soft slacks S, Ss) and parameters."""
         N = self.N
-        sym = {
-            "Xs": ca.SX.sym("Xs", NX, N + 1),
-            "U": ca.SX.sym("U", NU, N),
-            "S": ca.SX.sym("S", 3, N),
-            "Ss": ca.SX.sym("Ss", 3, self.n_soft),
-            "x0": ca.SX.sym("x0", NX),
-            "Xref": ca.SX.sym("Xref", NX, N + 1),
-            "Uref": ca.SX.sym("Uref", NU, N),
-            "D": ca.SX.sym("D", ND, N),
-            "dist": ca.SX.sym("dist", NX) if self.offset_free else ca.SX.zeros(NX),
-        }  # additive on dx/dt [unit s-1]
+        sym = {"Xs": ca.SX.sym("Xs", NX, N + 1), "U": ca.SX.sym("U", NU, N), "S": ca.SX.sym("S", 3, N),
+               "Ss": ca.SX.sym("Ss", 3, self.n_soft), "x0": ca.SX.sym("x0", NX), "Xref": ca.SX.sym("Xref", NX, N + 1),
+               "Uref": ca.SX.sym("Uref", NU, N), "D": ca.SX.sym("D", ND, N),
+               "dist": ca.SX.sym("dist", NX) if self.offset_free else ca.SX.zeros(NX)}  # additive on dx/dt [unit s-1]
         sym["X"] = sym["Xs"] * ca.repmat(ca.DM(self._sc), 1, N + 1)
         return sym
 
@@ -154,34 +138,21 @@ class TrackingNmpc:
         def relaxed(lo: tuple[float, ...], hi: tuple[float, ...], slack: ca.SX, n: int) -> ca.SX:
             """(x - lo) / band + slack and (hi - x) / band + slack (both >= 0) of the nodes 1..n, stacked per node."""
             Xn = X[:3, 1 : n + 1]
-            return ca.vertcat(
-                (Xn - ca.repmat(ca.DM(lo[:3]), 1, n)) / band[:, :n] + slack,
-                (ca.repmat(ca.DM(hi[:3]), 1, n) - Xn) / band[:, :n] + slack,
-            )
+            return ca.vertcat((Xn - ca.repmat(ca.DM(lo[:3]), 1, n)) / band[:, :n] + slack,
+                              (ca.repmat(ca.DM(hi[:3]), 1, n) - Xn) / band[:, :n] + slack)
 
-        return {
-            "init": sym["Xs"][:, 0] - sym["x0"] / scm,
-            "dyn": ca.horzcat(*[step[j] / scm - sym["Xs"][:, j + 1] for j in range(N)]),
-            "hard": relaxed(b.x_hard_min, b.x_hard_max, sym["S"], N),
-            "soft": relaxed(b.x_soft_min, b.x_soft_max, sym["Ss"], self.n_soft),
-        }
+        return {"init": sym["Xs"][:, 0] - sym["x0"] / scm,
+                "dyn": ca.horzcat(*[step[j] / scm - sym["Xs"][:, j + 1] for j in range(N)]),
+                "hard": relaxed(b.x_hard_min, b.x_hard_max, sym["S"], N),
+                "soft": relaxed(b.x_soft_min, b.x_soft_max, sym["Ss"], self.n_soft)}
 
     def _solver(self, library: Path | str | None) -> tuple[ca.Function, ca.Function, bool]:
         """(the solver used, the in-process solver, whether the used one is the compiled library)."""
         c = self.cfg.nmpc
         if c.solver == "ipopt":
-            opts = {
-                "print_time": False,
-                "error_on_fail": False,
-                "ipopt": {
-                    "print_level": 0,
-                    "sb": "yes",
-                    "max_iter": c.max_iter,
-                    "tol": 1e-8,
-                    "warm_start_init_point": "yes",
-                    "mu_init": 1e-3,
-                },
-            }
+            opts = {"print_time": False, "error_on_fail": False,
+                    "ipopt": {"print_level": 0, "sb": "yes", "max_iter": c.max_iter, "tol": 1e-8,
+                              "warm_start_init_point": "yes", "mu_init": 1e-3}}
             solver = ca.nlpsol("nmpc", "ipopt", self.nlp, opts)
             return solver, solver, False
         # Gauss-Newton Hessian of the tracking cost (constant, positive definite): the QPs stay convex without
@@ -190,25 +161,12 @@ class TrackingNmpc:
         diag = self.w_layout.pack(X=2 * c.q, U=2 * c.r, S=1e-6, Ss=1e-6)
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", ng)
         wsym, psym = ca.SX.sym("x", nw), ca.SX.sym("p", npar)
-        hess = ca.Function(
-            "nlp_hess_l",
-            [wsym, psym, lam_f, lam_g],
-            [ca.triu(lam_f * ca.diag(ca.DM(diag)))],
-            ["x", "p", "lam_f", "lam_g"],
-            ["hess_gamma_x_x"],
-        )
-        opts = {
-            "hess_lag": hess,
-            "qpsol": "qrqp",
-            "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
-            "print_header": False,
-            "print_iteration": False,
-            "print_status": False,
-            "print_time": False,
-            "max_iter": c.max_iter,
-            "show_eval_warnings": False,
-            "error_on_fail": False,
-        }
+        hess = ca.Function("nlp_hess_l", [wsym, psym, lam_f, lam_g], [ca.triu(lam_f * ca.diag(ca.DM(diag)))],
+                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        opts = {"hess_lag": hess, "qpsol": "qrqp",
+                "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
+                "print_header": False, "print_iteration": False, "print_status": False, "print_time": False,
+                "max_iter": c.max_iter, "show_eval_warnings": False, "error_on_fail": False}
         interpreted = ca.nlpsol("nmpc", "sqpmethod", self.nlp, opts)
         if library is not None and _claim(str(library)):  # the same solver as C (ghcli.solvers.compiled): 2-3x faster
             weakref.finalize(self, _release, str(library))
@@ -296,16 +254,9 @@ class TrackingNmpc:
             solver_ms = 1e3 * sum(float(v) for k, v in st.items() if k.startswith("t_wall_"))
         if self.estimator is not None:
             self.estimator.applied(x, u, d[0])
-        return NmpcStep(
-            u=u,
-            success=ok,
-            status=str(st.get("return_status", "unknown")),
-            iterations=int(st.get("iter_count", -1)),
-            solver_ms=solver_ms,
-            wall_ms=wall_ms,
-            fallback=not ok,
-            estimator_us=est_us,
-        )
+        return NmpcStep(u=u, success=ok, status=str(st.get("return_status", "unknown")),
+                        iterations=int(st.get("iter_count", -1)), solver_ms=solver_ms, wall_ms=wall_ms, fallback=not ok,
+                        estimator_us=est_us)
 
     def _fallback(self, uref: np.ndarray) -> np.ndarray:
         """The previous solution's second input (shifted), or u_ref without one; warm start dropped."""

@@ -49,13 +49,8 @@ MUMPS_ORDERING = {"amd": 0, "amf": 2, "pord": 4, "qamd": 6, "auto": 7}
 # Barrier parameter when starting from the refined coarse solution (plan.start = "coarse"): low enough to keep
 # the coarse solution's progress, high enough not to stop at the acceptable level (docs/experiments.md, planner).
 COARSE_MU_INIT = 1e-5
-WARM_PUSH = (
-    "warm_start_bound_push",
-    "warm_start_bound_frac",
-    "warm_start_slack_bound_push",
-    "warm_start_slack_bound_frac",
-    "warm_start_mult_bound_push",
-)
+WARM_PUSH = ("warm_start_bound_push", "warm_start_bound_frac", "warm_start_slack_bound_push",
+             "warm_start_slack_bound_frac", "warm_start_mult_bound_push")
 
 
 @dataclass
@@ -77,14 +72,8 @@ class PlanSolution:
 class DayPlanner:
     """The economic OCP for one day, built once and solved for any forecast and x0."""
 
-    def __init__(
-        self,
-        cfg: Config,
-        library: Path | str | None = None,
-        solver: bool = True,
-        shrinking: bool = False,
-        coarse: DayPlanner | None = None,
-    ) -> None:
+    def __init__(self, cfg: Config, library: Path | str | None = None, solver: bool = True, shrinking: bool = False,
+                 coarse: DayPlanner | None = None) -> None:
         """Build the OCP for ``cfg``; ``library`` is its compiled NLP (``generate_c``) if there is one.
 
         ``solver=False`` builds the symbolic problem only (for ``generate_c``), not the in-process solver.
@@ -122,15 +111,8 @@ class DayPlanner:
         forecast D, prices p_E, p_C, p_y, the penalty smoothing gamma; re-planning: the mask ``active`` of the
         remaining day and an additive disturbance ``dist`` on dx/dt [unit s-1], the offset-free NMPC's estimate)."""
         N, sym = self.N, ca.MX.sym
-        out = {
-            "Xs": sym("Xs", NX, self.N + 1),
-            "U": sym("U", NU, N),
-            "S": sym("S", 3, N + 1),
-            "x0": sym("x0", NX),
-            "D": sym("D", ND, N),
-            "prices": sym("prices", 3),
-            "gamma": sym("gamma"),
-        }
+        out = {"Xs": sym("Xs", NX, self.N + 1), "U": sym("U", NU, N), "S": sym("S", 3, N + 1), "x0": sym("x0", NX),
+               "D": sym("D", ND, N), "prices": sym("prices", 3), "gamma": sym("gamma")}
         if self.shrinking:  # 1: interval in the remaining day, 0: the tail
             out["active"], out["dist"] = sym("active", 1, N), sym("dist", NX)
         out["X"] = out["Xs"] * ca.repmat(ca.DM(X_SCALE), 1, N + 1)
@@ -172,9 +154,8 @@ class DayPlanner:
             parts.pop("L_penalty")
         L = ca.Function("L", [xk, uk, pk, gk], [sum(parts.values())])
         J = ca.sum2(
-            self._masked(
-                sym, L.map(N, "serial")(X[:, 1:], U, ca.repmat(sym["prices"], 1, N), ca.repmat(sym["gamma"], 1, N))
-            )
+            self._masked(sym,
+                         L.map(N, "serial")(X[:, 1:], U, ca.repmat(sym["prices"], 1, N), ca.repmat(sym["gamma"], 1, N)))
         )
         w_band = np.array(b.x_soft_max) - np.array(b.x_soft_min)
         band = ca.repmat(ca.DM(w_band), 1, N + 1)
@@ -208,39 +189,17 @@ class DayPlanner:
         """The named layouts of the decision vector, the parameters and the constraints (``ghcli.solvers.layout``)."""
         N, deg, n_soft, r = self.N, self.deg, self.N if self._slack_soft else 0, self.shrinking
         self.w_layout = Layout(("X", NX, N + 1), ("XC", NX * deg, N), ("U", NU, N), ("S", 3, N + 1), ("E", 3, n_soft))
-        self.p_layout = Layout(
-            ("x0", NX, 1),
-            ("D", ND, N),
-            ("prices", 3, 1),
-            ("gamma", 1, 1),
-            ("active", 1, N if r else 0),
-            ("dist", NX, 1 if r else 0),
-        )
-        self.g_layout = Layout(
-            ("init", NX, 1),
-            ("coll", NX * deg, N),
-            ("cont", NX, N),
-            ("hard_lo", 3, N + 1),
-            ("hard_hi", 3, N + 1),
-            ("soft_lo", 3, n_soft),
-            ("soft_hi", 3, n_soft),
-        )
+        self.p_layout = Layout(("x0", NX, 1), ("D", ND, N), ("prices", 3, 1), ("gamma", 1, 1),
+                               ("active", 1, N if r else 0), ("dist", NX, 1 if r else 0))
+        self.g_layout = Layout(("init", NX, 1), ("coll", NX * deg, N), ("cont", NX, N), ("hard_lo", 3, N + 1),
+                               ("hard_hi", 3, N + 1), ("soft_lo", 3, n_soft), ("soft_hi", 3, n_soft))
 
     def _ipopt_options(self) -> dict[str, Any]:
         pc = self.cfg.plan
-        return {
-            "print_level": 0,
-            "max_iter": pc.max_iter,
-            "tol": pc.tol,
-            "sb": "yes",
-            "linear_solver": "mumps",
-            "acceptable_tol": pc.acceptable_tol,
-            "acceptable_iter": pc.acceptable_iter,
-            "mu_init": pc.mu_init,
-            "max_soc": pc.max_soc,
-            "mumps_mem_percent": MUMPS_MEM_PERCENT,
-            "mumps_pivot_order": MUMPS_ORDERING[pc.ordering],
-        }
+        return {"print_level": 0, "max_iter": pc.max_iter, "tol": pc.tol, "sb": "yes", "linear_solver": "mumps",
+                "acceptable_tol": pc.acceptable_tol, "acceptable_iter": pc.acceptable_iter, "mu_init": pc.mu_init,
+                "max_soc": pc.max_soc, "mumps_mem_percent": MUMPS_MEM_PERCENT,
+                "mumps_pivot_order": MUMPS_ORDERING[pc.ordering]}
 
     def _solver(self, library: Path | str | None) -> ca.Function:
         """IPOPT on the compiled NLP (``ghcli.solvers.compiled``: loads in milliseconds), else on the MX graph
@@ -280,13 +239,8 @@ class DayPlanner:
         finally:
             os.chdir(cwd)
 
-    def solve(
-        self,
-        x0: np.ndarray,
-        d: np.ndarray,
-        prices: tuple[float, float, float] | None = None,
-        warm: dict[str, np.ndarray] | None = None,
-    ) -> PlanSolution:
+    def solve(self, x0: np.ndarray, d: np.ndarray, prices: tuple[float, float, float] | None = None,
+              warm: dict[str, np.ndarray] | None = None) -> PlanSolution:
         """Plan from state ``x0`` under forecast ``d`` (N, 4) [T_out, C_out, H_out, Q_rad].
 
         ``warm`` is a primal-dual starting point {x, lam_x, lam_g} (another day's ``last``), else cold.
@@ -295,13 +249,8 @@ class DayPlanner:
         if prices is None:
             prices = (e.p_E, e.p_C, e.p_y)
         w0 = self._cold_guess(x0)
-        p = self.p_layout.pack(
-            x0=x0,
-            D=np.asarray(d, float),
-            prices=prices,
-            gamma=self.cfg.model.gamma,
-            **({"active": 1.0, "dist": 0.0} if self.shrinking else {}),
-        )
+        p = self.p_layout.pack(x0=x0, D=np.asarray(d, float), prices=prices, gamma=self.cfg.model.gamma,
+                               **({"active": 1.0, "dist": 0.0} if self.shrinking else {}))
         bounds = {"lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg}
         t0 = time.perf_counter()
         start, coarse_it, fine_it = "cold", 0, 0
@@ -339,15 +288,9 @@ class DayPlanner:
 
     def _warm_started(self, name: str, mu_init: float) -> ca.Function:
         """This NLP's IPOPT for a given primal-dual starting point: barrier ``mu_init``, bound pushes near zero."""
-        opts = {
-            "print_time": False,
-            "ipopt": {
-                **self._opts["ipopt"],
-                "warm_start_init_point": "yes",
-                "mu_init": mu_init,
-                **{k: 1e-9 for k in WARM_PUSH},
-            },
-        }
+        opts = {"print_time": False,
+                "ipopt": {**self._opts["ipopt"], "warm_start_init_point": "yes", "mu_init": mu_init,
+                          **{k: 1e-9 for k in WARM_PUSH}}}
         nlp = str(self._library) if self._library is not None else self._nlp_sx
         return ca.nlpsol(name, "ipopt", nlp, opts)
 
@@ -371,14 +314,8 @@ class DayPlanner:
         lw, lg = self.w_layout, self.g_layout
         return {"x": move(warm["x"], lw), "lam_x": move(warm["lam_x"], lw), "lam_g": move(warm["lam_g"], lg)}
 
-    def solve_rest(
-        self,
-        x0: np.ndarray,
-        d: np.ndarray,
-        warm: dict[str, np.ndarray] | None = None,
-        prices: tuple[float, float, float] | None = None,
-        dist: np.ndarray | None = None,
-    ) -> PlanSolution:
+    def solve_rest(self, x0: np.ndarray, d: np.ndarray, warm: dict[str, np.ndarray] | None = None,
+                   prices: tuple[float, float, float] | None = None, dist: np.ndarray | None = None) -> PlanSolution:
         """Re-plan the rest of the day: ``len(d)`` = m <= N intervals from the measured state ``x0``
         under the forecast ``d`` (m, 4), warm-started from ``warm`` (``shifted`` of the previous plan's
         ``last``) or cold.  ``dist`` (4,) [unit s-1] is an additive disturbance on dx/dt held over the rest
@@ -394,14 +331,9 @@ class DayPlanner:
         if prices is None:
             prices = (e.p_E, e.p_C, e.p_y)
         D = np.vstack([d, np.repeat(d[-1:], N - m, axis=0)])
-        p = self.p_layout.pack(
-            x0=x0,
-            D=D,
-            prices=prices,
-            gamma=self.cfg.model.gamma,
-            active=np.r_[np.ones(m), np.zeros(N - m)][:, None],
-            dist=np.zeros(NX) if dist is None else np.asarray(dist, float),
-        )
+        p = self.p_layout.pack(x0=x0, D=D, prices=prices, gamma=self.cfg.model.gamma,
+                               active=np.r_[np.ones(m), np.zeros(N - m)][:, None],
+                               dist=np.zeros(NX) if dist is None else np.asarray(dist, float))
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lw = self.w_layout
         for bound in (lbx, ubx):  # the tail: inputs fixed at 0, slacks at a value that never binds
@@ -435,13 +367,6 @@ class DayPlanner:
         x = lw.view(wopt, "X") * X_SCALE
         u = np.clip(lw.view(wopt, "U"), 0.0, 1.0)
         s = lw.view(wopt, "S").copy()
-        return PlanSolution(
-            x=x,
-            u=u,
-            slack=s,
-            status=st["return_status"],
-            success=bool(st["success"]),
-            iterations=int(st.get("iter_count", -1)),
-            solve_s=solve_s,
-            objective=float(sol["f"]) * 100.0,
-        )
+        return PlanSolution(x=x, u=u, slack=s, status=st["return_status"], success=bool(st["success"]),
+                            iterations=int(st.get("iter_count", -1)), solve_s=solve_s,
+                            objective=float(sol["f"]) * 100.0)

@@ -289,32 +289,18 @@ class Store:
                 if m:
                     live = _pid_alive(int(m.group(1))) and now - d.stat().st_mtime < STALE_TMP_S
                     rows.append(
-                        {
-                            "stage": stage_dir.name,
-                            "key": d.name,
-                            "bytes": size,
-                            "age_s": now - d.stat().st_mtime,
-                            "ok": False,
-                            "problem": "in progress (live writer)" if live else "temporary leftover",
-                            "version": None,
-                            "live": live,
-                        }
+                        {"stage": stage_dir.name, "key": d.name, "bytes": size, "age_s": now - d.stat().st_mtime,
+                         "ok": False, "problem": "in progress (live writer)" if live else "temporary leftover",
+                         "version": None, "live": live}
                     )
                     continue
                 if not KEY_RE.match(d.name):
                     continue
                 meta, problem = self._read(d, stage_dir.name, d.name)
                 rows.append(
-                    {
-                        "stage": stage_dir.name,
-                        "key": d.name,
-                        "bytes": size,
-                        "age_s": now - d.stat().st_mtime,
-                        "ok": problem is None,
-                        "problem": problem,
-                        "version": meta.get("payload", {}).get("version"),
-                        "live": False,
-                    }
+                    {"stage": stage_dir.name, "key": d.name, "bytes": size, "age_s": now - d.stat().st_mtime,
+                     "ok": problem is None, "problem": problem, "version": meta.get("payload", {}).get("version"),
+                     "live": False}
                 )
         return rows
 

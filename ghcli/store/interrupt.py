@@ -15,8 +15,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 
-class InterruptGuard:
-    """Whether Ctrl-C arrived inside the guarded block; ``check()`` raises KeyboardInterrupt if so."""
+class InterruptFlag:
+    """Whether Ctrl-C arrived inside the watched block; ``check()`` raises KeyboardInterrupt if so."""
 
     def __init__(self) -> None:
         self.hit = False
@@ -27,24 +27,24 @@ class InterruptGuard:
 
 
 @contextmanager
-def interruptible() -> Iterator[InterruptGuard]:
-    """Guard a block of solver calls; a Ctrl-C inside it always ends as KeyboardInterrupt."""
-    guard = InterruptGuard()
+def interruptible() -> Iterator[InterruptFlag]:
+    """Watch a block of solver calls; a Ctrl-C inside it always ends as KeyboardInterrupt."""
+    flag = InterruptFlag()
     if threading.current_thread() is not threading.main_thread():
-        yield guard
+        yield flag
         return
 
     def handler(signum: int, frame: object) -> None:
-        guard.hit = True
+        flag.hit = True
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGINT, handler)
     try:
-        yield guard
+        yield flag
     except Exception:
-        if guard.hit:
+        if flag.hit:
             raise KeyboardInterrupt from None
         raise
     finally:
         signal.signal(signal.SIGINT, previous)
-    guard.check()
+    flag.check()

@@ -212,13 +212,8 @@ def _from_pvlib(data: pd.DataFrame, co2_ppm: float, path: Path, shift_min: float
         raise GhcliError(f"weather {path}: missing {', '.join(missing)}")
     T = data["temp_air"].to_numpy(np.float64)
     rh = check_rh(data["relative_humidity"].to_numpy(np.float64), str(Path(path).name))
-    df = pd.DataFrame({
-        "time": data.index.tz_localize(None) if data.index.tz is not None else data.index,
-        "T_out": T,
-        "C_out": co2_ppm,
-        "H_out": h_from_rh(rh, T),
-        "Q_rad": data["ghi"].to_numpy(np.float64),
-    })
+    df = pd.DataFrame({"time": data.index.tz_localize(None) if data.index.tz is not None else data.index, "T_out": T,
+                       "C_out": co2_ppm, "H_out": h_from_rh(rh, T), "Q_rad": data["ghi"].to_numpy(np.float64)})
     return _typical(df, shift_min)
 
 

@@ -1,6 +1,7 @@
 """The ``ghcli`` command line: thin commands, one module per group (``stages_cmd``: the pipeline's stages;
-``evaluate_cmd``; ``control_cmd``: the service and the simulated greenhouse; ``tools_cmd``: configuration, store,
-benchmark), sharing ``common``'s option types and error handling.  It lives beside the stages, so the library
+``evaluate_cmd``; ``control_cmd``: the service; ``plant_sim_cmd``: the simulated greenhouse played to it;
+``tools_cmd``: configuration, store, benchmark), sharing ``common``'s option types and error handling and
+``output``'s files and tables.  It lives beside the stages, so the library
 ``ghcli/`` never imports it.
 
 Every stage command accepts ``--config`` (TOML overrides), ``--cache-dir`` (or the GHCLI_CACHE_DIR environment
@@ -14,7 +15,7 @@ from typing import Annotated
 
 import typer
 
-from stages.cli import control_cmd, evaluate_cmd, stages_cmd, tools_cmd
+from stages.cli import control_cmd, evaluate_cmd, plant_sim_cmd, stages_cmd, tools_cmd
 from stages.cli.common import Group, echo
 
 app = typer.Typer(
@@ -25,9 +26,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     help="Two-level optimal greenhouse control (economic day plan -> tracking NMPC -> imitating network).",
 )
-cache_app = typer.Typer(
-    cls=Group, no_args_is_help=True, rich_markup_mode=None, help="Inspect and tidy the artifact store."
-)
+cache_app = typer.Typer(cls=Group, no_args_is_help=True, rich_markup_mode=None,
+                        help="Inspect and tidy the artifact store.")
 config_app = typer.Typer(cls=Group, no_args_is_help=True, rich_markup_mode=None, help="The effective configuration.")
 
 
@@ -48,18 +48,10 @@ def _root(
     """Two-level optimal greenhouse control (economic day plan -> tracking NMPC -> imitating network)."""
 
 
-for name, fn in (
-    ("weather", stages_cmd.weather_command),
-    ("plan", stages_cmd.plan),
-    ("nmpc", stages_cmd.nmpc),
-    ("generate", stages_cmd.generate),
-    ("train", stages_cmd.train),
-    ("export", stages_cmd.export),
-    ("evaluate", evaluate_cmd.evaluate),
-    ("control", control_cmd.control),
-    ("plant-sim", control_cmd.plant_sim),
-    ("bench", tools_cmd.bench),
-):
+for name, fn in (("weather", stages_cmd.weather_command), ("plan", stages_cmd.plan), ("nmpc", stages_cmd.nmpc),
+                 ("generate", stages_cmd.generate), ("train", stages_cmd.train), ("export", stages_cmd.export),
+                 ("evaluate", evaluate_cmd.evaluate), ("control", control_cmd.control),
+                 ("plant-sim", plant_sim_cmd.plant_sim), ("bench", tools_cmd.bench)):
     app.command(name)(fn)
 app.add_typer(cache_app, name="cache")
 app.add_typer(config_app, name="config")

@@ -3,10 +3,8 @@ configuration field it overrides), the effective configuration, output folders a
 
 from __future__ import annotations
 
-import json
 import sys
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager, nullcontext
+from collections.abc import Callable
 from dataclasses import dataclass
 from dataclasses import fields as dc_fields
 from pathlib import Path
@@ -14,14 +12,12 @@ from typing import Annotated, Any, get_args, get_origin, get_type_hints
 
 import typer
 from rich.console import Console
-from rich.table import Table
-from rich.text import Text
 from typer.core import TyperGroup
 
 from ghcli.config import Config, _num, load_config
 from ghcli.errors import GhcliError
 from ghcli.store.artifacts import ENV_VAR, Store
-from ghcli.store.context import RunContext, StageResult
+from ghcli.store.context import RunContext
 
 try:  # typer >= 0.17 runs on its own copy of click
     from typer._click import exceptions as _cx
@@ -159,57 +155,33 @@ CacheOpt = Annotated[str | None, typer.Option("--cache-dir", envvar=ENV_VAR,
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="Print one JSON object {stage, key, cached, artifacts, metrics} on stdout.")
 ]
-DateOpt = Annotated[
-    str, typer.Option("--date", help="Day to plan, YYYY-MM-DD (typical-year records use month and day).")
-]
+DateOpt = Annotated[str,
+                    typer.Option("--date", help="Day to plan, YYYY-MM-DD (typical-year records use month and day).")]
 UncOpt = Annotated[
     str, typer.Option("--uncertainty", help="Forecast error level(s) as fractions, e.g. 0.1 or 0.01,0.1,0.2,0.3.")
 ]
 PlotOpt = Annotated[str | None, typer.Option("--plot", help="Write a PNG figure to this .png file.")]
 ModelOpt = Annotated[
     str | None,
-    typer.Option(
-        "--model",
-        help="A trained network: train key or unique prefix (6+ hex digits), from ghcli cache ls or "
-        "ghcli train --json.",
-    ),
+    typer.Option("--model",
+                 help="A trained network: train key or unique prefix (6+ hex digits), from ghcli cache ls or "
+                 "ghcli train --json."),
 ]
-WeatherOpt = setting(
-    str | None,
-    "--weather",
-    "weather.source",
-    "Bundled record (greensboro, bleiswijk) or a .epw / TMY3 .csv / schema .csv file",
-)
+WeatherOpt = setting(str | None, "--weather", "weather.source",
+                     "Bundled record (greensboro, bleiswijk) or a .epw / TMY3 .csv / schema .csv file")
 SeedOpt = setting(int | None, "--seed", "seed", "Root seed")
-ReplanOpt = setting(
-    float | None,
-    "--replan-every",
-    "replan.every_s",
-    "Re-plan the rest of the day from the measured state every this many seconds (a multiple of "
-    "plan.dt, e.g. 3600); 0 = off",
-)
-GuardOpt = setting(
-    bool | None,
-    "--guard/--no-guard",
-    "evaluate.guard",
-    "Hand a network step whose input lies outside its trained region to the NMPC",
-)
-BandOpt = setting(
-    bool | None,
-    "--band/--no-band",
-    "evaluate.band",
-    "Hand a network step the model predicts would leave the soft band (penalty above "
-    "evaluate.band_eur_h, EUR h-1) to the NMPC",
-)
-SafetyOpt = setting(
-    bool | None,
-    "--safety/--no-safety",
-    "evaluate.safety",
-    "One-step model check of the network's u, falling back to the NMPC",
-)
-MonthsOpt = setting(
-    float | None, "--months", "dataset.months", "Months of days to label (30.44 d each, at most the record's length)"
-)
+ReplanOpt = setting(float | None, "--replan-every", "replan.every_s",
+                    "Re-plan the rest of the day from the measured state every this many seconds (a multiple of "
+                    "plan.dt, e.g. 3600); 0 = off")
+GuardOpt = setting(bool | None, "--guard/--no-guard", "evaluate.guard",
+                   "Hand a network step whose input lies outside its trained region to the NMPC")
+BandOpt = setting(bool | None, "--band/--no-band", "evaluate.band",
+                  "Hand a network step the model predicts would leave the soft band (penalty above "
+                  "evaluate.band_eur_h, EUR h-1) to the NMPC")
+SafetyOpt = setting(bool | None, "--safety/--no-safety", "evaluate.safety",
+                    "One-step model check of the network's u, falling back to the NMPC")
+MonthsOpt = setting(float | None, "--months", "dataset.months",
+                    "Months of days to label (30.44 d each, at most the record's length)")
 StartOpt = setting(str | None, "--start", "dataset.start", "First day, MM-DD or YYYY-MM-DD")
 
 
@@ -235,63 +207,3 @@ def one_level(text: str, command: str, note: str = "") -> float:
     if len(levels) != 1:
         raise GhcliError(f"--uncertainty {text!r}: {command} runs one level{note}")
     return levels[0]
-
-
-# ---------------------------------------------------------------- output files and the result table
-def plot_path(plot: str | None) -> Path | None:
-    """A .png file name (its folder is created when the figure is written)."""
-    if plot is None:
-        return None
-    path = Path(plot)
-    if not plot.strip() or path.suffix.lower() != ".png" or path.is_dir():
-        raise GhcliError(f"--plot {plot!r}: expected a .png file name")
-    return path
-
-
-def plot_folder(png: Path | None) -> Any:
-    """The folder of a ``--plot`` file, made before any work (see ``out_dir``); nothing without a plot."""
-    return nullcontext() if png is None else out_dir(str(png.parent), "--plot")
-
-
-@contextmanager
-def out_dir(text: str, option: str) -> Iterator[Path]:
-    """A folder for output files, made before any work (an empty name, a file, or a place that cannot
-    hold a folder is refused at once) and removed again if the command fails and left it empty."""
-    if not text.strip():
-        raise GhcliError(f"{option} {text!r}: expected a folder name")
-    path = Path(text)
-    if path.exists() and not path.is_dir():
-        raise GhcliError(f"{option} {text}: exists and is not a folder")
-    made = [p for p in (path, *path.parents) if not p.exists()]
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise GhcliError(f"{option} {text}: cannot create the folder ({exc.strerror})") from None
-    try:
-        yield path
-    except BaseException:
-        for p in made:  # innermost first
-            if p.is_dir() and not any(p.iterdir()):
-                p.rmdir()
-        raise
-
-
-def emit(result: StageResult, as_json: bool, title: str, keys: list[str] | None = None) -> None:
-    """A stage's result: one JSON object on stdout, or its metrics as a table and its artifacts."""
-    if as_json:
-        sys.stdout.write(json.dumps(result.as_json(), default=float) + "\n")
-        return
-    table = Table(title=Text(f"{title}  {result.stage}/{result.key[:12]}{' (cached)' if result.cached else ''}"))
-    table.add_column("metric", overflow="fold")
-    table.add_column("value", justify="right", overflow="fold")
-    for k in keys or list(result.metrics):
-        if k in result.metrics:
-            v = result.metrics[k]
-            table.add_row(k, f"{v:.4g}" if isinstance(v, float) else str(v))
-    Console().print(table, markup=False)
-    for a in result.artifacts:
-        echo(f"artifact: {a}")
-
-
-def print_json(obj: Any) -> None:
-    sys.stdout.write(json.dumps(obj, default=float) + "\n")

@@ -28,13 +28,12 @@ from stages.cli.common import (
     WeatherOpt,
     context,
     echo,
-    emit,
     from_config,
     one_line_errors,
-    out_dir,
     parse_levels,
     setting,
 )
+from stages.cli.output import emit, out_dir
 
 DaysOpt = setting(int | None, "--days", "evaluate.days", "Held-out days to evaluate")
 SeedsOpt = setting(int | None, "--seeds", "evaluate.seeds", "Noise draws per day")
@@ -68,26 +67,17 @@ def evaluate(
     band: BandOpt = None,
     min_input: MinInputOpt = None,
     model: ModelOpt = None,
-    plot: Annotated[
-        str | None, typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")
-    ] = None,
-    jobs: Annotated[
-        int | None,
-        typer.Option(
-            "--jobs",
-            help="Worker processes for the closed loops (one day each) "
-            "and, if it must be generated, the dataset [default: all "
-            "cores].",
-        ),
-    ] = None,
+    plot: Annotated[str | None,
+                    typer.Option("--plot", help="Folder for PNG figures (NMPC and network side by side).")] = None,
+    jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes for the closed loops (one day each) "
+                                                       "and, if it must be generated, the dataset [default: all "
+                                                       "cores].")] = None,
     replan_every: ReplanOpt = None,
     plant_error: Annotated[
         str | None,
-        typer.Option(
-            "--plant-error",
-            help="Random plants: the plant's uncertain parameters deviate by about this fraction, e.g. "
-            "0.1 or a list 0,0.1,0.2,0.3 (one evaluation each) " + from_config("plant.error"),
-        ),
+        typer.Option("--plant-error",
+                     help="Random plants: the plant's uncertain parameters deviate by about this fraction, e.g. "
+                     "0.1 or a list 0,0.1,0.2,0.3 (one evaluation each) " + from_config("plant.error")),
     ] = None,
     offset_free: OffsetFreeOpt = None,
     months: MonthsOpt = None,

@@ -24,14 +24,11 @@ from stages.cli.common import (
     StartOpt,
     WeatherOpt,
     context,
-    emit,
     one_level,
     one_line_errors,
-    out_dir,
-    plot_folder,
-    plot_path,
     setting,
 )
+from stages.cli.output import emit, out_dir, plot_folder, plot_path
 from stages.plan import parse_x0
 from stages.work import check_args
 
@@ -54,10 +51,8 @@ def weather_command(
     emit(one_line_errors(lambda: weather_stage.run(context(weather_command, params), step)), as_json, "weather")
 
 
-def plan(
-    date: DateOpt, weather: WeatherOpt = None, x0: X0Opt = None, plot: PlotOpt = None,
-    config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
-) -> None:
+def plan(date: DateOpt, weather: WeatherOpt = None, x0: X0Opt = None, plot: PlotOpt = None, config: ConfigOpt = None,
+         cache_dir: CacheOpt = None, as_json: JsonOpt = False) -> None:
     """Solve the day-ahead economic OCP (288 steps of 300 s): references x_ref, u_ref.
 
     Reports L (operating cost incl. soft-bound penalties), V (fruit value of the day's biomass)
@@ -71,48 +66,18 @@ def plan(
         with plot_folder(png):
             return pipeline.plan_day(ctx, day, png)
 
-    emit(
-        one_line_errors(go),
-        as_json,
-        "plan",
-        [
-            "date",
-            "status",
-            "iterations",
-            "solve_s",
-            "S_eur",
-            "L_eur",
-            "V_eur",
-            "L_heat",
-            "L_cool",
-            "L_co2",
-            "L_vent",
-            "L_penalty",
-            "heat_kWh",
-            "cool_kWh",
-            "co2_kg",
-            "B_start",
-            "B_end",
-            "soft_violation_min",
-            "hard_violation_min",
-            "steps",
-        ],
-    )
+    emit(one_line_errors(go), as_json, "plan",
+         ["date", "status", "iterations", "solve_s", "S_eur", "L_eur", "V_eur", "L_heat", "L_cool", "L_co2", "L_vent",
+          "L_penalty", "heat_kWh", "cool_kWh", "co2_kg", "B_start", "B_end", "soft_violation_min", "hard_violation_min",
+          "steps"])
 
 
-def nmpc(
-    date: DateOpt,
-    uncertainty: Annotated[
-        str, typer.Option("--uncertainty", help="Forecast error level as a fraction in [0, 1] (0.1 = 10 %).")
-    ] = "0",
-    seed: SeedOpt = None,
-    weather: WeatherOpt = None,
-    plot: PlotOpt = None,
-    replan_every: ReplanOpt = None,
-    config: ConfigOpt = None,
-    cache_dir: CacheOpt = None,
-    as_json: JsonOpt = False,
-) -> None:
+def nmpc(date: DateOpt,
+         uncertainty: Annotated[
+             str, typer.Option("--uncertainty", help="Forecast error level as a fraction in [0, 1] (0.1 = 10 %).")
+         ] = "0", seed: SeedOpt = None, weather: WeatherOpt = None, plot: PlotOpt = None,
+         replan_every: ReplanOpt = None, config: ConfigOpt = None, cache_dir: CacheOpt = None,
+         as_json: JsonOpt = False) -> None:
     """Run one day of the closed loop: tracking NMPC every 60 s (N = 5) on the CVODES plant.
 
     Prints tracking RMSE per state [degC, ppm, %, kg m-2], L, V, S [EUR], violation minutes and
@@ -127,52 +92,20 @@ def nmpc(
         with plot_folder(png):
             return pipeline.nmpc_day(ctx, day, level, png)
 
-    emit(
-        one_line_errors(go),
-        as_json,
-        "nmpc",
-        [
-            "date",
-            "uncertainty",
-            "steps",
-            "failures",
-            "fallbacks",
-            "rmse_T",
-            "rmse_C",
-            "rmse_RH",
-            "S_eur",
-            "L_eur",
-            "V_eur",
-            "soft_violation_min",
-            "hard_violation_min",
-            "solve_ms_mean",
-            "solve_ms_sd",
-            "solve_ms_median",
-            "solve_ms_p95",
-            "solve_ms_max",
-            "solver_ms_median",
-            "replans",
-            "replans_skipped",
-            "replan_failures",
-            "replan_s",
-        ],
-    )
+    emit(one_line_errors(go), as_json, "nmpc",
+         ["date", "uncertainty", "steps", "failures", "fallbacks", "rmse_T", "rmse_C", "rmse_RH", "S_eur", "L_eur",
+          "V_eur", "soft_violation_min", "hard_violation_min", "solve_ms_mean", "solve_ms_sd", "solve_ms_median",
+          "solve_ms_p95", "solve_ms_max", "solver_ms_median", "replans", "replans_skipped", "replan_failures",
+          "replan_s"])
 
 
-def generate(
-    months: MonthsOpt = None,
-    jobs: JobsOpt = 1,
-    start: StartOpt = None,
-    backend: Annotated[
-        str, typer.Option("--backend", help="loky (local processes) or dask (a cluster, with --address).")
-    ] = "loky",
-    address: Annotated[str | None, typer.Option("--address", help="Dask scheduler, tcp://host:port.")] = None,
-    weather: WeatherOpt = None,
-    seed: SeedOpt = None,
-    config: ConfigOpt = None,
-    cache_dir: CacheOpt = None,
-    as_json: JsonOpt = False,
-) -> None:
+def generate(months: MonthsOpt = None, jobs: JobsOpt = 1, start: StartOpt = None,
+             backend: Annotated[
+                 str, typer.Option("--backend", help="loky (local processes) or dask (a cluster, with --address).")
+             ] = "loky",
+             address: Annotated[str | None, typer.Option("--address", help="Dask scheduler, tcp://host:port.")] = None,
+             weather: WeatherOpt = None, seed: SeedOpt = None, config: ConfigOpt = None, cache_dir: CacheOpt = None,
+             as_json: JsonOpt = False) -> None:
     """Label months of NMPC closed loops as pairs w = [x, x_ref, u_ref, d] -> u (one row per 60 s).
 
     Resumable: finished days are kept as shards; the same command again computes only what is missing.
@@ -189,20 +122,13 @@ def generate(
 
 
 def train(
-    dataset: Annotated[
-        str | None,
-        typer.Option(
-            "--dataset",
-            help="Dataset key (or a unique prefix of 6+ hex digits) "
-            "[default: the configured dataset, generated if "
-            "missing].",
-        ),
-    ] = None,
+    dataset: Annotated[str | None, typer.Option("--dataset", help="Dataset key (or a unique prefix of 6+ hex digits) "
+                                                             "[default: the configured dataset, generated if "
+                                                             "missing].")] = None,
     search: Annotated[
         int,
-        typer.Option(
-            "--search", help="Random-search candidates (depth, width, activation) under train.max_bytes, 0 to 100."
-        ),
+        typer.Option("--search",
+                     help="Random-search candidates (depth, width, activation) under train.max_bytes, 0 to 100."),
     ] = 0,
     jobs: Annotated[int, typer.Option("--jobs", help="Worker processes if the dataset must be generated.")] = 1,
     months: MonthsOpt = None,

@@ -96,24 +96,18 @@ def _size(n: float) -> str:
 
 
 def _age(s: float) -> str:
-    return (
-        f"{s:.0f} s"
-        if s < 120
-        else f"{s / 60:.0f} min"
-        if s < 7200
-        else f"{s / 3600:.1f} h"
-        if s < 172800
-        else f"{s / 86400:.0f} d"
-    )
+    return (f"{s:.0f} s"
+            if s < 120
+            else f"{s / 60:.0f} min"
+            if s < 7200
+            else f"{s / 3600:.1f} h"
+            if s < 172800
+            else f"{s / 86400:.0f} d")
 
 
-def bench(
-    steps: Annotated[
-        int, typer.Option("--steps", help="Closed-loop NMPC steps per solver, 1 to 1440 (1440 = one day).")
-    ] = 300,
-    config: ConfigOpt = None,
-    as_json: JsonOpt = False,
-) -> None:
+def bench(steps: Annotated[
+              int, typer.Option("--steps", help="Closed-loop NMPC steps per solver, 1 to 1440 (1440 = one day).")
+          ] = 300, config: ConfigOpt = None, as_json: JsonOpt = False) -> None:
     """Time the planner [s], the NMPC solvers [ms per solve] and the policy [us per call] on this machine."""
     from ghcli import bench as b
 
@@ -140,15 +134,11 @@ def bench(
     t.add_row("planner (IPOPT)", "build", f"{p['build_s']:.2f} s")
     t.add_row("", "solve per day, median / max", f"{p['solve_s_median']:.2f} s / {p['solve_s_max']:.2f} s")
     for solver, s in out["nmpc"].items():
-        t.add_row(
-            f"NMPC ({solver})",
-            "solve median / p95 / max",
-            f"{s['ms_median']:.2f} ms / {s['ms_p95']:.2f} ms / {s['ms_max']:.2f} ms",
-        )
+        t.add_row(f"NMPC ({solver})", "solve median / p95 / max",
+                  f"{s['ms_median']:.2f} ms / {s['ms_p95']:.2f} ms / {s['ms_max']:.2f} ms")
     for name, s in out["policy"].items():
         t.add_row(f"policy ({name})", "call median / p95", f"{s['us_median']:.2f} us / {s['us_p95']:.2f} us")
     fastest = min(s["us_median"] for s in out["policy"].values())
-    t.add_row(
-        "speed-up", "NMPC (sqp) / fastest policy, medians", f"{out['nmpc']['sqp']['ms_median'] * 1e3 / fastest:.0f}x"
-    )
+    t.add_row("speed-up", "NMPC (sqp) / fastest policy, medians",
+              f"{out['nmpc']['sqp']['ms_median'] * 1e3 / fastest:.0f}x")
     Console().print(t, markup=False)

@@ -186,9 +186,9 @@ class Runtime:
             _, d = day_weather(rec, date, self.dt_c, self.n + self.cfg.nmpc.n_horizon)
             return d
         except GhcliError:  # no forecast for that day: persistence of the last measurement
-            last = (
-                self._last_d if self._last_d is not None else np.array([15.0, self.cfg.weather.co2_out_ppm, 8.0, 0.0])
-            )
+            last = self._last_d
+            if last is None:
+                last = np.array([15.0, self.cfg.weather.co2_out_ppm, 8.0, 0.0])
             return np.repeat(last[None, :], self.n + self.cfg.nmpc.n_horizon, axis=0)
 
     # ---- re-planning
@@ -206,9 +206,8 @@ class Runtime:
         """The session's ``replan`` in wait mode: the worker solves, the answer waits."""
         if not self._due(k) or self.day not in self.plans:
             return None
-        out = self.pool.submit(
-            planning.replan, self.cfg, self.root, self.plans[self.day].raw, k, x, d_now, f_now, self._disturbance()
-        ).result()
+        out = self.pool.submit(planning.replan, self.cfg, self.root, self.plans[self.day].raw, k, x, d_now, f_now,
+                               self._disturbance()).result()
         self._replan_done(out)
         return out["refs"]
 
@@ -238,9 +237,8 @@ class Runtime:
             self.warnings.append("re-plan being solved: tracking the current plan")
         if self.pending_replan is None and self._due(k) and self.day in self.plans and self.holding is None:
             f_now = self.session.d_forecast[k]
-            self.pending_replan = self.pool.submit(
-                planning.replan, self.cfg, self.root, self.plans[self.day].raw, k, x, d_now, f_now, self._disturbance()
-            )
+            self.pending_replan = self.pool.submit(planning.replan, self.cfg, self.root, self.plans[self.day].raw, k, x,
+                                                   d_now, f_now, self._disturbance())
 
     # ---- one step
     def step(self, raw: str | bytes | dict[str, Any]) -> dict[str, Any]:
@@ -261,23 +259,15 @@ class Runtime:
         except ProtocolError as exc:
             out = answer(None, None, self.last_u, "hold", self.session_plan, error=str(exc))
         except Exception as exc:  # never leave the greenhouse without a command
-            out = answer(
-                m.time,
-                None,
-                self.last_u,
-                "hold",
-                self.session_plan,
-                error=f"controller failed ({type(exc).__name__}: {str(exc)[:120]}); holding the last command",
-            )
+            out = answer(m.time, None, self.last_u, "hold", self.session_plan,
+                         error=f"controller failed ({type(exc).__name__}: {str(exc)[:120]}); holding the last command")
         self._log(m, out.get("step"), out, t0, error=out.get("error"))
         return out
 
     def _control(self, m: Measurement) -> dict[str, Any]:
         if self.not_before is not None and m.time < self.not_before:
-            raise ProtocolError(
-                f"time {m.time.isoformat()} is before the run's start "
-                f"{self.not_before.isoformat()} (--date, --start-time)"
-            )
+            raise ProtocolError(f"time {m.time.isoformat()} is before the run's start "
+                                f"{self.not_before.isoformat()} (--date, --start-time)")
         self.last_time = m.time
         self._last_d = m.d
         date = m.time.date()
@@ -317,15 +307,9 @@ class Runtime:
             self.warnings.append("the controller's command was not finite: holding the last command")
             u, source = self.last_u, "hold"
         elif self.kind == "network":
-            source = (
-                "guard"
-                if getattr(res, "guarded", False)  # w outside the trained region: the NMPC's u
-                else "band"
-                if getattr(res, "banded", False)  # predicted to leave the soft band: the NMPC's u
-                else "fallback"
-                if getattr(res, "fallback", False)
-                else "network"
-            )
+            source = ("guard" if getattr(res, "guarded", False)  # w outside the trained region: the NMPC's u
+                      else "band" if getattr(res, "banded", False)  # predicted to leave the soft band: the NMPC's u
+                      else "fallback" if getattr(res, "fallback", False) else "network")
         else:
             source = self.kind  # "nmpc" or "rules"
         if not getattr(res, "success", True):
@@ -335,16 +319,8 @@ class Runtime:
         u = np.clip(u, 0.0, 1.0)
         self.last_u = u
         self._crop_step = (x, u, m.d)  # B of the next step, if it is not measured
-        return answer(
-            m.time,
-            k,
-            u,
-            source,
-            self.session_plan,
-            m.estimated,
-            self.warnings,
-            solve_ms=float(getattr(res, "wall_ms", float("nan"))),
-        )
+        return answer(m.time, k, u, source, self.session_plan, m.estimated, self.warnings,
+                      solve_ms=float(getattr(res, "wall_ms", float("nan"))))
 
     def _midnight_state(self, date: dt.date) -> tuple[float, ...] | None:
         """The state a plan of ``date`` starts from: the current plan's reference at midnight, in the hard box
@@ -364,12 +340,9 @@ class Runtime:
             self.log.append(row["index"], row)
 
     def _log(self, m: Measurement | None, k: int | None, out: dict[str, Any], t0: float, error: str | None) -> None:
-        row: dict[str, Any] = {
-            "index": self.steps,
-            "time": None if m is None else m.time.isoformat(),
-            "day": None if m is None else m.time.date().isoformat(),
-            "step": -1 if k is None else int(k),
-        }
+        row: dict[str, Any] = {"index": self.steps, "time": None if m is None else m.time.isoformat(),
+                               "day": None if m is None else m.time.date().isoformat(),
+                               "step": -1 if k is None else int(k)}
         x = getattr(self, "_x_used", None) if m is not None else None
         for j, name in enumerate(STATE_NAMES):
             row[name] = float("nan") if x is None else float(x[j])
@@ -378,15 +351,9 @@ class Runtime:
         for name in INPUT_NAMES:
             row[name] = float(out["u"][name])
         row.update(
-            {
-                "source": out["source"],
-                "plan": out.get("plan") or "",
-                "error": error or "",
-                "warnings": "; ".join(out.get("warnings", [])),
-                "estimated": ",".join(out.get("estimated", [])),
-                "solve_ms": float(out.get("solve_ms", float("nan"))),
-                "answer_ms": (time.perf_counter() - t0) * 1e3,
-            }
+            {"source": out["source"], "plan": out.get("plan") or "", "error": error or "",
+             "warnings": "; ".join(out.get("warnings", [])), "estimated": ",".join(out.get("estimated", [])),
+             "solve_ms": float(out.get("solve_ms", float("nan"))), "answer_ms": (time.perf_counter() - t0) * 1e3}
         )
         self._row = row
         self.steps += 1
@@ -396,31 +363,16 @@ class Runtime:
         if self.session is None:
             return {"date": None, "plan": None}
         x_ref, u_ref = self.session.references()
-        t = [
-            (dt.datetime.combine(self.day, dt.time()) + dt.timedelta(seconds=i * self.dt_c)).isoformat()
-            for i in range(self.n)
-        ]
-        return {
-            "date": self.day.isoformat(),
-            "plan": self.session_plan,
-            "holding": self.holding,
-            "time": t,
-            **{f"{n}_ref": x_ref[:-1, j].tolist() for j, n in enumerate(STATE_NAMES)},
-            **{f"{n}_ref": u_ref[:, j].tolist() for j, n in enumerate(INPUT_NAMES)},
-        }
+        t = [(dt.datetime.combine(self.day, dt.time()) + dt.timedelta(seconds=i * self.dt_c)).isoformat()
+             for i in range(self.n)]
+        return {"date": self.day.isoformat(), "plan": self.session_plan, "holding": self.holding, "time": t,
+                **{f"{n}_ref": x_ref[:-1, j].tolist() for j, n in enumerate(STATE_NAMES)},
+                **{f"{n}_ref": u_ref[:, j].tolist() for j, n in enumerate(INPUT_NAMES)}}
 
     def health(self) -> dict[str, Any]:
-        return {
-            "status": "ok",
-            "version": __version__,
-            "controller": self.kind,
-            "day": str(self.day),
-            "plan": self.session_plan,
-            "holding": self.holding,
-            "steps": self.steps,
-            "planning": sorted(str(d) for d in self.pending_plan),
-            "replanning": self.pending_replan is not None,
-        }
+        return {"status": "ok", "version": __version__, "controller": self.kind, "day": str(self.day),
+                "plan": self.session_plan, "holding": self.holding, "steps": self.steps,
+                "planning": sorted(str(d) for d in self.pending_plan), "replanning": self.pending_replan is not None}
 
     def resume_from(self, state: dict[str, Any]) -> None:
         """Continue after the last logged step of a crashed run (``resume_state``)."""
