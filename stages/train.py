@@ -3,7 +3,8 @@
 Split by day (never by row, which would leak neighbouring minutes): 20 % of days are the test set, 10 % of
 the remaining days the validation set for early stopping.  Rows whose NMPC solve failed (fallback inputs) are
 excluded and counted.  Then DAgger rounds: the network drives, the NMPC labels (``stages.dagger``), and the
-network is refitted.  Deterministic on CPU: one thread, seeded generators, deterministic algorithms.
+network is refitted.  Deterministic on CPU: one thread, seeded generators, deterministic algorithms.  PyTorch is
+imported when a network is trained, not by the commands that only use one.
 """
 
 from __future__ import annotations
@@ -11,17 +12,15 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
-import torch
 
 from ghcli.config import Config
 from ghcli.errors import GhcliError
 from ghcli.kernels import kernel_settings
-from ghcli.learning.fit import PolicyNet, best_val_mse, evaluate_mse, fit, search_space, split_days, weights_of
 from ghcli.learning.guard import GUARD_FILE, Guard
 from ghcli.learning.policy import PolicyWeights, param_count
 from ghcli.model.signals import INPUT_NAMES, W_NAMES
@@ -30,6 +29,9 @@ from ghcli.store.context import RunContext
 from ghcli.store.keys import stage_key
 from ghcli.store.progress import stage_progress
 from stages import STAGE_VERSIONS
+
+if TYPE_CHECKING:
+    from ghcli.learning.fit import PolicyNet
 
 STAGE = "train"
 VERSION = STAGE_VERSIONS[STAGE]
@@ -57,6 +59,10 @@ def fit_seed(cfg: Config) -> int:
 def train(ctx: RunContext, rows: pd.DataFrame, dataset: Artifact, search: int, k: str, plan_of: Callable) -> Artifact:
     """Fit, DAgger and refit on the dataset's ``rows``; the train artifact ``k`` (``plan_of``: the plans DAgger's
     days track, ``stages.pipeline.plan``)."""
+    import torch
+
+    from ghcli.learning.fit import best_val_mse, split_days, weights_of
+
     cfg = ctx.config
     tc = cfg.train
     t0 = time.perf_counter()
@@ -107,6 +113,8 @@ def _candidate(arch: tuple[tuple[int, ...], str], val: float, epochs: int) -> di
 def _first_fit(cfg: Config, xy: Split, search: int, prog: Any) -> tuple[PolicyNet, list, tuple, list[dict]]:
     """The configured architecture and ``search`` random candidates under the budget; the best by validation
     MSE: (network, history, architecture, every candidate's row)."""
+    from ghcli.learning.fit import best_val_mse, fit, search_space
+
     tc = cfg.train
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5EA]))
     candidates = [(tuple(tc.hidden), tc.activation)] + [search_space(tc, rng) for _ in range(search)]
@@ -127,6 +135,8 @@ def _first_fit(cfg: Config, xy: Split, search: int, prog: Any) -> tuple[PolicyNe
 def _refit(cfg: Config, xy: Split, net: PolicyNet, arch: tuple, round_: int, prog: Any) -> tuple[PolicyNet, list]:
     """The refit after DAgger round ``round_``: continued from the network that drove on a shorter, gentler
     cycle (``train.refit_epochs`` > 0), else from scratch."""
+    from ghcli.learning.fit import fit
+
     tc = cfg.train
     name = f"refit after DAgger round {round_ + 1}"
     task = prog.add_task(name, total=tc.refit_epochs or tc.max_epochs, unit="epochs")
@@ -139,6 +149,10 @@ def _refit(cfg: Config, xy: Split, net: PolicyNet, arch: tuple, round_: int, pro
 
 def _metrics(net: PolicyNet, weights: PolicyWeights, guard: Guard, xy: Split, hist: list, days: tuple,
              ok: np.ndarray) -> dict[str, Any]:
+    import torch
+
+    from ghcli.learning.fit import best_val_mse, evaluate_mse
+
     Xt, Yt = (torch.from_numpy(a.astype(np.float32)) for a in xy["test"])
     per = evaluate_mse(net, Xt, Yt, per_output=True)
     train_d, val_d, test_d = days
