@@ -1,9 +1,18 @@
-"""Shared fixtures: a small configuration and one small pipeline (plan -> dataset -> network) per session."""
+"""Shared fixtures: a small configuration and one small pipeline (plan -> dataset -> network) per test run.
+
+The pipeline's store and the compiled solvers (``GHCLI_SOLVER_CACHE``) are shared by the run's xdist workers: the
+first worker to need the small dataset or network computes it while the other waits on a lock, then finds it in
+the store.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -54,10 +63,35 @@ def small_cfg(small_toml: Path) -> Config:
     return load_config(small_toml)
 
 
+def _run_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder of this test run shared by its xdist workers (each worker's base folder sits in it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@contextmanager
+def _one_at_a_time(lock: Path) -> Iterator[None]:
+    """Hold ``lock`` (a file) exclusively: one worker computes a shared artifact, the others wait for it."""
+    with open(lock, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def shared_solver_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Compiled solvers shared by every store of the run (``GHCLI_SOLVER_CACHE``; child processes inherit it)."""
+    root = _run_root(tmp_path_factory) / "solvers"
+    os.environ["GHCLI_SOLVER_CACHE"] = str(root)
+    return root
+
+
 @pytest.fixture(scope="session")
 def shared_store(tmp_path_factory: pytest.TempPathFactory) -> Store:
-    """One store for the session, so plans and the small dataset are computed once."""
-    return Store(tmp_path_factory.mktemp("store"))
+    """One store for the run, so plans and the small dataset are computed once."""
+    return Store(_run_root(tmp_path_factory) / "store")
 
 
 @pytest.fixture
@@ -74,14 +108,16 @@ def small_ctx(small_cfg: Config, shared_store: Store) -> RunContext:
 def small_dataset(small_ctx: RunContext) -> str:
     from stages import pipeline
 
-    return pipeline.dataset(small_ctx, jobs=2).key
+    with _one_at_a_time(small_ctx.store.root.parent / "dataset.lock"):
+        return pipeline.dataset(small_ctx, jobs=2).key
 
 
 @pytest.fixture(scope="session")
 def small_policy(small_ctx: RunContext, small_dataset: str):
     from stages import pipeline
 
-    art, _ = pipeline.network(small_ctx, small_dataset)
+    with _one_at_a_time(small_ctx.store.root.parent / "network.lock"):
+        art, _ = pipeline.network(small_ctx, small_dataset)
     return art
 
 

@@ -14,6 +14,7 @@ import pytest
 from ghcli.config import Config
 from ghcli.solvers import compiled
 from ghcli.store.artifacts import Store
+from ghcli.toolchain import c_compiler
 
 SOURCES = {"ta": "double ghcli_f(double x) { return 2.0 * x + 1.0; }\n",
            "tb": "double ghcli_f(double x) { return x * x - 3.0; }\n"}
@@ -32,6 +33,32 @@ def _call(lib: Path, x: float) -> float:
     f = ctypes.CDLL(str(lib)).ghcli_f
     f.restype, f.argtypes = ctypes.c_double, [ctypes.c_double]
     return f(x)
+
+
+@pytest.fixture(autouse=True)
+def own_stores(monkeypatch):
+    """These tests compile into stores of their own: no shared cache of compiled solvers."""
+    monkeypatch.delenv("GHCLI_SOLVER_CACHE", raising=False)
+
+
+def test_a_new_store_takes_a_solver_from_the_shared_cache(kinds, tmp_path, monkeypatch):
+    """With GHCLI_SOLVER_CACHE a solver compiled for one store is kept there and a new store takes it, the same
+    bytes, without generating or compiling; a damaged copy in the cache is quarantined and compiled again."""
+    monkeypatch.setenv("GHCLI_SOLVER_CACHE", str(tmp_path / "shared"))
+    first = compiled.libraries(kinds, Store(tmp_path / "a"))
+    built: list[str] = []
+    second = compiled.libraries([(k, c, lambda p, k=k, g=g: (built.append(k), g(p))) for k, c, g in kinds],
+                                Store(tmp_path / "b"))
+    assert built == [] and all(second[k].read_bytes() == first[k].read_bytes() for k in first)
+    assert str(second["ta"]).startswith(str(tmp_path / "b"))  # a copy of the store's own, checked like any artifact
+    shared = Store(tmp_path / "shared")
+    victim = shared.get(compiled.STAGE, compiled.key(kinds[0][1], c_compiler().version, "ta"))
+    victim.file(compiled.LIBRARY["ta"]).write_bytes(b"not a library")
+    third = compiled.libraries([(k, c, lambda p, k=k, g=g: (built.append(k), g(p))) for k, c, g in kinds],
+                               Store(tmp_path / "c"))
+    assert built == ["ta"] and third["ta"].read_bytes() == first["ta"].read_bytes()
+    trash = list((tmp_path / "shared" / ".trash").iterdir())  # the damaged copy is kept as evidence
+    assert len(trash) == 1 and "does not match" in (trash[0] / "QUARANTINED.txt").read_text()
 
 
 def test_side_by_side_equals_one_at_a_time_and_is_stored(kinds, tmp_path):

@@ -83,8 +83,17 @@ def test_the_nmpcs_layouts_are_its_vectors_and_its_former_offsets():
                         rng.uniform(0, 1, (N, 4)))
     p = nm.p_layout.pack(x0=x, Xref=xref, Uref=uref, D=d)
     assert np.array_equal(p, np.concatenate([x, xref.ravel(), uref.ravel(), d.ravel()]))
-    cold = nm._shifted(x, uref)
+    nm._start(x, uref)
+    cold = nm._call.arg["x0"].copy()
     assert np.array_equal(cold, np.concatenate([np.tile(x / nm._sc, N + 1), uref.ravel(), np.zeros(3 * N)]))
+    prev = rng.uniform(0, 1, nm.w_layout.size)  # a previous solution: the warm start is it one step on
+    nm._w = prev
+    nm._start(x, uref)
+    warm = nm.w_layout
+    X, U = warm.view(prev, "X"), warm.view(prev, "U")
+    want = warm.pack(X=np.vstack([x / nm._sc, X[2:], X[-1:]]), U=np.vstack([U[1:], U[-1:]]), S=0.0)
+    assert np.array_equal(nm._call.arg["x0"], want)
+    nm.reset()
     g = np.asarray(ca.Function("g", [nm.nlp["x"], nm.nlp["p"]], [nm.nlp["g"]])(cold, p)).ravel()
     assert np.allclose(nm.g_layout.view(g, "init"), 0.0)
     assert np.array_equal(nm._ubg, np.concatenate([np.zeros(NX * (N + 1)), np.full(6 * N, np.inf)]))

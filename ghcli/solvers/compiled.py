@@ -7,12 +7,15 @@ artifact ``solver/<key>/``; every later process loads it in milliseconds (``nlps
 ``.so``).  The key covers everything the generated code depends on: the configuration the
 NLP is built from, the CasADi version, the compiler and its flags.
 
-Without a C compiler (or if compiling fails) the caller falls back to the in-process SX
-solver, with a one-line notice.
+With ``GHCLI_SOLVER_CACHE`` set to a folder, compiled solvers are also kept there and a new store takes
+them from it (checked like any artifact) instead of compiling again: a folder shared by one's stores, or
+by the test suite's workers.  Without a C compiler (or if compiling fails) the caller falls back to the
+in-process SX solver, with a one-line notice.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import tempfile
@@ -22,15 +25,17 @@ from pathlib import Path
 import casadi as ca
 
 from ghcli.config import Config
-from ghcli.store.artifacts import Store
+from ghcli.errors import GhcliError
+from ghcli.store.artifacts import Artifact, Store
 from ghcli.store.keys import stage_key
-from ghcli.toolchain import c_compiler
+from ghcli.toolchain import CCompiler, c_compiler
 
 STAGE = "solver"
 VERSION = 1
 REVISION = {"replan": 2}  # a kind's generated problem changed (replan 2: the disturbance parameter)
 READS = ("model", "economics", "bounds", "plan")  # what the planner's NLP is built from
 NMPC_READS = ("model", "bounds", "nmpc")  # what the tracking NMPC is built from
+SHARED_ENV = "GHCLI_SOLVER_CACHE"  # a folder of compiled solvers shared by stores (``shared_cache``)
 MAX_INSTANCES = 64  # solver memories in one library: CasADi's generated code holds 1 unless told otherwise
 CFLAGS = {"plan": ("-O1", "-fPIC", "-shared"),  # -O1: 11 s to compile its 10 MB of C; -O2 took 3x longer
           "replan": ("-O1", "-fPIC", "-shared"),  # the planner with a remaining-horizon mask (re-planning)
@@ -55,40 +60,76 @@ _FALLBACK = {"plan": "the planner is built in-process (~7 s per process)",
              "nmpc": "the NMPC runs in CasADi's virtual machine (about 2-3x slower per step)"}
 
 
+def shared_cache() -> Store | None:
+    """The solver cache shared by stores (``$GHCLI_SOLVER_CACHE``, a folder kept as a store of ``solver``
+    artifacts only), or None: a new store then takes a compiled solver from there instead of compiling it."""
+    root = os.environ.get(SHARED_ENV, "").strip()
+    return Store(root) if root else None
+
+
+def _adopt(store: Store, shared: Store | None, k: str) -> Artifact | None:
+    """The compiled solver ``k`` copied into ``store`` from the shared cache (checked there as any artifact)."""
+    art = shared.get(STAGE, k) if shared is not None else None
+    if art is None:
+        return None
+    return store.put(STAGE, k, art.meta["payload"], files={n: art.file(n).read_bytes() for n in art.meta["files"]},
+                     metrics=art.meta["metrics"])
+
+
+def _keep(store: Store, shared: Store | None, k: str, kind: str, cc_version: str, lib: Path,
+          notice: Callable[[str], None] | None) -> Artifact:
+    """A freshly compiled library as an artifact of ``store`` and, if there is one, of the shared cache."""
+    payload = {"version": VERSION, "kind": kind, "casadi": ca.__version__, "compiler": cc_version}
+    files, metrics = {LIBRARY[kind]: lib.read_bytes()}, {"bytes": lib.stat().st_size}
+    if shared is not None:
+        try:
+            shared.put(STAGE, k, payload, files=files, metrics=metrics)
+        except (GhcliError, OSError) as exc:  # the shared cache is a convenience: a store of one's own still works
+            if notice:
+                notice(f"{SHARED_ENV}: cannot keep the {kind} solver there ({exc})")
+    return store.put(STAGE, k, payload, files=files, metrics=metrics)
+
+
 def libraries(requests: list[tuple[str, Config, Callable[[Path], None]]], store: Store,
               notice: Callable[[str], None] | None = None) -> dict[str, Path | None]:
-    """The compiled solvers (kind, cfg, generate) of ``requests``, kind "plan", "replan" or "nmpc", from
-    the store: each missing one's C is generated in turn and handed to the compiler at once, so that
-    the compilers run side by side (planner and NMPC: 14 s on two cores against 25 s one after the
-    other; the same source, compiler and flags give the same libraries).  A kind maps to None without
-    a compiler or if compiling it fails (the caller then builds that solver in-process), with a notice."""
+    """The compiled solvers (kind, cfg, generate) of ``requests``, kind "plan", "replan" or "nmpc", from the store
+    (or the shared cache, ``shared_cache``): each missing one's C is generated in turn and handed to the compiler
+    at once, so that the compilers run side by side (planner and NMPC: 14 s on two cores against 25 s one after
+    the other; the same source, compiler and flags give the same libraries).  A kind maps to None without a
+    compiler or if compiling it fails (the caller then builds that solver in-process), with a notice."""
     cc = c_compiler()
     if cc is None:
         if notice:
             for kind, _, _ in requests:
                 notice(f"no C compiler found (cc, gcc, clang): {_FALLBACK[kind]}")
         return {kind: None for kind, _, _ in requests}
-    out: dict[str, Path | None] = {}
     keys = {kind: key(cfg, cc.version, kind) for kind, cfg, _ in requests}
-    if any(store.get(STAGE, k) is None for k in keys.values()):
+    found = {kind: store.get(STAGE, k) for kind, k in keys.items()}
+    if any(a is None for a in found.values()):
         store.ensure_store()  # a store that cannot be made is refused before minutes of compiling
+        shared = shared_cache()
+        found = {kind: a if a is not None else _adopt(store, shared, keys[kind]) for kind, a in found.items()}
+    out: dict[str, Path | None] = {kind: a.file(LIBRARY[kind]) for kind, a in found.items() if a is not None}
+    missing = [(kind, generate) for kind, _, generate in requests if found[kind] is None]
+    if missing:
+        out |= _compile(missing, keys, cc, store, shared_cache(), notice)
+    return {kind: out.get(kind) for kind, _, _ in requests}
+
+
+def _compile(missing: list[tuple[str, Callable[[Path], None]]], keys: dict[str, str], cc: CCompiler, store: Store,
+             shared: Store | None, notice: Callable[[str], None] | None) -> dict[str, Path | None]:
+    """Generate the C of each ``missing`` kind and compile them side by side; the libraries kept in the store."""
+    out: dict[str, Path | None] = {}
     with tempfile.TemporaryDirectory(prefix="ghcli-cc-") as tmp:
         running: dict[str, subprocess.Popen] = {}
         try:
-            for kind, _, generate in requests:
-                art = store.get(STAGE, keys[kind])
-                if art is not None:
-                    out[kind] = art.file(LIBRARY[kind])
-                    continue
+            for kind, generate in missing:
                 src = Path(tmp) / f"{kind}.c"
                 generate(src)
                 try:
-                    running[kind] = subprocess.Popen(
-                        [cc.path, *CFLAGS[kind], str(src), "-o", str(Path(tmp) / LIBRARY[kind]), "-lm"],
-                        stdout=subprocess.DEVNULL,
-                        stderr=subprocess.PIPE,
-                        text=True,
-                    )
+                    running[kind] = subprocess.Popen([cc.path, *CFLAGS[kind], str(src), "-o",
+                                                      str(Path(tmp) / LIBRARY[kind]), "-lm"],
+                                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
                 except OSError as exc:
                     _failed(kind, str(exc), notice)
                     out[kind] = None
@@ -104,10 +145,7 @@ def libraries(requests: list[tuple[str, Config, Callable[[Path], None]]], store:
                     _failed(kind, err or f"exit code {proc.returncode}", notice)
                     out[kind] = None
                     continue
-                art = store.put(STAGE, keys[kind],
-                                {"version": VERSION, "kind": kind, "casadi": ca.__version__, "compiler": cc.version},
-                                files={LIBRARY[kind]: lib.read_bytes()}, metrics={"bytes": lib.stat().st_size})
-                out[kind] = art.file(LIBRARY[kind])
+                out[kind] = _keep(store, shared, keys[kind], kind, cc.version, lib, notice).file(LIBRARY[kind])
         finally:
             for proc in running.values():  # interrupted: no compiler left running
                 if proc.poll() is None:

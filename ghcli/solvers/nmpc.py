@@ -91,6 +91,9 @@ class TrackingNmpc:
         self._call = BufferedCall(self.solver)
         for n, v in (("lbx", self._lbx), ("ubx", self._ubx), ("lbg", self._lbg), ("ubg", self._ubg)):
             self._call.arg[n][:] = v
+        self._p = {n: self.p_layout.view(self._call.arg["p"], n) for n in self.p_layout.names}  # views, bound once
+        self._guess_x = self.w_layout.view(self._call.arg["x0"], "X")
+        self._shift, self._slacks = self._shift_map()
         self._w: np.ndarray | None = None
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
@@ -200,33 +203,46 @@ class TrackingNmpc:
         if self.estimator is not None:
             self.estimator.reset()
 
-    def _shifted(self, x: np.ndarray, uref: np.ndarray) -> np.ndarray:
-        """Initial guess: previous solution shifted one step, or x tiled and u_ref when cold."""
+    def _shift_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where each entry of the warm start comes from in the previous solution (states and inputs one step
+        on, the last repeated), and the entries that start at 0 (the slacks)."""
         lw = self.w_layout
+        src, zero = np.arange(lw.size), np.zeros(lw.size, bool)
+        for b in lw.blocks:
+            v = lw.view(src, b.name)
+            if b.name in ("X", "U"):
+                v[:] = np.vstack([v[1:], v[-1:]])
+            else:
+                lw.view(zero, b.name)[:] = True
+        return src, zero
+
+    def _start(self, x: np.ndarray, uref: np.ndarray) -> None:
+        """The solver's initial guess, in its argument buffer: the previous solution shifted one step, or x tiled
+        and u_ref when cold; the measured state at the first node, slacks at 0."""
+        guess = self._call.arg["x0"]
         if self._w is None:
-            return lw.pack(X=x / self._sc, U=uref, S=0.0, Ss=0.0)
-        xs, us = lw.view(self._w, "X"), lw.view(self._w, "U")
-        xs = np.vstack([xs[1:], xs[-1:]])
-        xs[0] = x / self._sc
-        return lw.pack(X=xs, U=np.vstack([us[1:], us[-1:]]), S=0.0, Ss=0.0)
+            guess[:] = self.w_layout.pack(X=x / self._sc, U=uref, S=0.0, Ss=0.0)
+            return
+        np.take(self._w, self._shift, out=guess)
+        guess[self._slacks] = 0.0
+        self._guess_x[0] = x / self._sc
 
     def step(self, x: np.ndarray, xref: np.ndarray, uref: np.ndarray, d: np.ndarray) -> NmpcStep:
         """Solve for state x (4,), references xref (N+1, 4), uref (N, 4), weather d (N, 4)."""
-        a, lp = self._call.arg, self.p_layout
-        p = a["p"]
+        a, pv = self._call.arg, self._p
         est_us = 0.0
         if self.estimator is not None:  # the measured one-step prediction error updates the estimate
             t_est = time.perf_counter()
             dist = self.estimator.update(x)
-            lp.view(p, "dist")[:] = dist
+            pv["dist"][:] = dist
             if self.target is not None:  # the reference input that cancels it (target calculation)
                 uref = np.clip(uref + self.target.du(xref[0], uref[0], d[0], dist), 0.0, 1.0)
             est_us = (time.perf_counter() - t_est) * 1e6
-        a["x0"][:] = self._shifted(x, uref)
-        lp.view(p, "x0")[:] = x
-        lp.view(p, "Xref")[:] = xref
-        lp.view(p, "Uref")[:] = uref
-        lp.view(p, "D")[:] = d
+        self._start(x, uref)
+        pv["x0"][:] = x
+        pv["Xref"][:] = xref
+        pv["Uref"][:] = uref
+        pv["D"][:] = d
         if self._lam_x is not None:
             a["lam_x0"][:], a["lam_g0"][:] = self._lam_x, self._lam_g
         else:
