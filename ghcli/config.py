@@ -294,6 +294,18 @@ class ReplanConfig:
 
 
 @dataclass(frozen=True)
+class IdentifyConfig:
+    """``ghcli identify``: the model fitted to a compartment's measurements (docs/identification.md)."""
+
+    params: str = par("k_C_gh,k_U,k_u_vent,k_leak,k_LAI,k_tot,P_h_max,P_c_max,C_max_area", "-", "the [model] parameters fitted, comma-separated")
+    segment_s: float = par(3600.0, "s", "length of the shooting windows, each started from its measured state", lo=600.0, hi=86400.0)
+    noise: tuple[float, ...] = par((0.2, 15.0, 1.5), "[K, ppm, %]", "measurement noise of T, C, RH: the residuals' weights", **POS)
+    prior_sd: float = par(0.5, "-", "relative SD of the prior toward the configured value (weak: a parameter the data cannot see stays)", "A", **POS, hi=10.0)
+    identified_ratio: float = par(0.5, "-", "a parameter is identified when its standard error is below this share of its prior's", "A", **POS, hi=1.0)
+    min_duration_s: float = par(3600.0, "s", "least measured time an identification takes", lo=60.0, hi=1e7)
+
+
+@dataclass(frozen=True)
 class Config:
     """The effective configuration; one root seed."""
 
@@ -309,6 +321,7 @@ class Config:
     evaluate: EvalConfig = field(default_factory=EvalConfig)
     replan: ReplanConfig = field(default_factory=ReplanConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)
 
     @functools.cached_property
     def _canonical(self) -> str:
@@ -534,27 +547,37 @@ def apply_overrides(cfg: Config, data: dict[str, Any]) -> Config:
     return out
 
 
-def load_config(path: Path | None, options: dict[str, tuple[str, Any]] | None = None) -> Config:
-    """Defaults, overridden by the TOML file at ``path``, then by command-line ``options``.
+def _read_toml(path: Path) -> dict[str, Any]:
+    path = Path(path)
+    if path.is_dir():
+        raise GhcliError(f"config: {path} is a directory, not a TOML file")
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise GhcliError(f"config: file not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise GhcliError(f"config: cannot read {path} as UTF-8 text ({type(exc).__name__})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise GhcliError(f"config: {path} is not valid TOML ({exc})") from None
+
+
+def load_config(paths: Path | str | list[Path | str] | tuple | None,
+                options: dict[str, tuple[str, Any]] | None = None) -> Config:
+    """Defaults, overridden by the TOML files ``paths`` in order (a later file overrides an earlier one; each is
+    checked as it is applied, and an error names its file), then by command-line ``options``.
 
     ``options`` maps a dotted key (``"dataset.months"``, ``"seed"``) to (option name, value);
     ``None`` values are skipped.  Every value is checked as a TOML value would be, and an error
     names the option that carried it.
     """
     cfg = Config()
-    if path is not None:
-        path = Path(path)
-        if path.is_dir():
-            raise GhcliError(f"config: {path} is a directory, not a TOML file")
+    files = [] if paths is None else [paths] if isinstance(paths, (str, Path)) else list(paths)
+    for path in files:
+        data = _read_toml(Path(path))
         try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise GhcliError(f"config: file not found: {path}") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise GhcliError(f"config: cannot read {path} as UTF-8 text ({type(exc).__name__})") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise GhcliError(f"config: {path} is not valid TOML ({exc})") from None
-        cfg = apply_overrides(cfg, data)
+            cfg = apply_overrides(cfg, data)
+        except GhcliError as exc:
+            raise GhcliError(f"{str(exc)} (in {path})" if len(files) > 1 else str(exc)) from None
     for dotted, (option, value) in (options or {}).items():
         if value is None:
             continue

@@ -216,3 +216,14 @@ def test_the_coarser_planners_share_compiled_nlps():
     kinds = lambda c: [k for k, _ in coarse_levels(c)]  # noqa: E731
     assert kinds(cfg) == ["plan_coarse", "plan_mid"] and kinds(one) == ["plan_coarse"]
     assert kinds(apply_overrides(cfg, {"plan": {"start": "cold"}})) == []
+
+
+def test_the_greenlight_plants_identity_is_pinned():
+    """GreenLight's exported model is keyed by its version, ghcli's actuators on it and the exporter's bytes
+    (``ghcli.plants.greenlight.model_key``): every evaluation on GreenLight's greenhouse and the store's exports
+    carry it, so it changes only on purpose (a reformatted exporter changed it once)."""
+    from ghcli.plants import greenlight
+
+    cfg = Config()
+    key = greenlight.model_key(greenlight.plant_mods(cfg.model, cfg.economics))
+    assert key == "08a9b6db0d4b9f99257209e510a98cacdfede8abde9d30d5832eb01ea7276fd7"

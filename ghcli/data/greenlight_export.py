@@ -36,9 +36,7 @@ def main(spec_path: str) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         weather = os.path.join(tmp, "weather.csv")  # two rows: the inputs are declared by the file's columns
         with open(weather, "w", encoding="utf-8") as f:
-            f.write(
-                ",".join(WEATHER_COLUMNS) + "\n" + ",".join(WEATHER_COLUMNS) + "\n" + ",".join(WEATHER_UNITS) + "\n"
-            )
+            f.write(",".join(WEATHER_COLUMNS) + "\n" + ",".join(WEATHER_COLUMNS) + "\n" + ",".join(WEATHER_UNITS) + "\n")
             f.write("0,10,1000,700,2,0,10,0,0,0,0,0\n86400,10,1000,700,2,0,10,0,0,0,0,0\n")
         prompt = ["katzin_2021/definition/main_katzin_2021.json", weather, *spec["mods"]]
         mdl = GreenLight(base_path=models, input_prompt=prompt, output_path=os.path.join(tmp, "out.csv"))
@@ -46,9 +44,14 @@ def main(spec_path: str) -> None:
             mdl.load()
     inputs = [k for k in mdl.input_data.columns if k != "Time"]
     assert inputs == list(mdl.inputs), (inputs, list(mdl.inputs))
-    out = {"greenlight_version": metadata.version("greenlight"), "commands": mdl.commands, "states": list(mdl.states),
-           "inputs": inputs, "aux": [k for k in mdl.solving_order if k not in mdl.inputs],
-           "init": {k: float(mdl.init[k]) for k in mdl.states}}
+    out = {
+        "greenlight_version": metadata.version("greenlight"),
+        "commands": mdl.commands,
+        "states": list(mdl.states),
+        "inputs": inputs,
+        "aux": [k for k in mdl.solving_order if k not in mdl.inputs],
+        "init": {k: float(mdl.init[k]) for k in mdl.states},
+    }
     with open(spec["out"], "w", encoding="utf-8") as f:
         json.dump(out, f)
 
