@@ -24,6 +24,7 @@ from ghcli.weather.records import WeatherRecord, parse_date, resolve_day
 from stages import evaluate as evaluate_stage
 from stages import export as export_stage
 from stages import generate as generate_stage
+from stages import identify as identify_stage
 from stages import nmpc as nmpc_stage
 from stages import plan as plan_stage
 from stages import train as train_stage
@@ -236,3 +237,22 @@ def _evaluation_days(ctx: RunContext, model: str | None, window: bool, date: str
     if dates is None:
         dates = evaluate_stage.spread(days, cfg.evaluate.days)
     return rec, train_art, dates
+
+
+# ---------------------------------------------------------------- identification
+def identification(ctx: RunContext, sources: list[str], params: str | None = None,
+                   rec: WeatherRecord | None = None) -> tuple[StageResult, Artifact, list]:
+    """``ghcli identify``: the model fitted to the measurements of ``sources`` (``rec``: the outdoor weather of
+    files that lack it), from the store or fitted now; (result, artifact, segments)."""
+    from ghcli.control.measurements import digest
+    from ghcli.solvers.identify import parameter_names
+
+    names = parameter_names(ctx.config, params)
+    segments = identify_stage.load(ctx, sources, rec)
+    k = identify_stage.key(ctx, digest(segments), names)
+    art = ctx.store.get(identify_stage.STAGE, k)
+    cached = art is not None
+    if art is None:
+        art = identify_stage.identify(ctx, segments, names, k, [str(s) for s in sources])
+    files = [str(art.file(n)) for n in ("params.parquet", "correlation.parquet", "fit_rmse.parquet")]
+    return StageResult(identify_stage.STAGE, k, cached, files, dict(art.meta["metrics"])), art, segments

@@ -4,7 +4,8 @@ It is the template of a bridge to a climate computer: each minute it sends the m
 the ``plant.model`` plant, ghcli's own on CVODES or GreenLight's greenhouse, under the seeded actual
 weather of (seed, day, draw) at the forecast-error level, exactly the closed loop ``evaluate`` runs) as a
 protocol-1 request, applies the answer's command to the plant, and
-records the trajectory and the latency of every answer as the client sees it.  ``connect`` is
+records the trajectory (time, the measured state and weather, the command) and the latency of every answer as
+the client sees it: a complete record, which ``ghcli identify`` reads.  ``connect`` is
 ``stdio`` (it starts ``ghcli control`` itself, with the same configuration) or ``http://host:port``.
 """
 
@@ -25,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from ghcli.errors import GhcliError
-from ghcli.model.signals import INPUT_NAMES, STATE_NAMES
+from ghcli.model.signals import DIST_NAMES, INPUT_NAMES, STATE_NAMES
 from ghcli.store.context import RunContext
 
 
@@ -157,7 +158,8 @@ def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, c
         if pace_s > 0:
             time.sleep(max(0.0, next_at - time.perf_counter()))
             next_at = max(next_at + pace_s, time.perf_counter())
-        req = measurement(midnight + dt.timedelta(seconds=k * cfg.nmpc.dt), x, d_act[k])
+        at = midnight + dt.timedelta(seconds=k * cfg.nmpc.dt)
+        req = measurement(at, x, d_act[k])
         t0 = time.perf_counter()
         ans = client.send(req)
         latency = (time.perf_counter() - t0) * 1e3
@@ -165,7 +167,8 @@ def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, c
             raise GhcliError(f"plant-sim: the controller refused step {k}: {ans['error']}")
         u = np.array([ans["u"][n_] for n_ in INPUT_NAMES])
         x_next = sim.step(x, u, d_act[k])
-        rows.append({"step": k, **{n_: x[j] for j, n_ in enumerate(STATE_NAMES)},
+        rows.append({"step": k, "time": at.isoformat(), **{n_: x[j] for j, n_ in enumerate(STATE_NAMES)},
+                     **{n_: d_act[k, j] for j, n_ in enumerate(DIST_NAMES)},
                      **{n_: u[j] for j, n_ in enumerate(INPUT_NAMES)},
                      **{f"{n_}_next": x_next[j] for j, n_ in enumerate(STATE_NAMES)},
                      "source": ans["source"], "plan": ans.get("plan"), "warnings": "; ".join(ans["warnings"]),

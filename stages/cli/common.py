@@ -148,8 +148,9 @@ def context(command: Callable[..., Any], params: dict[str, Any], quiet: bool | N
 
 
 # ---------------------------------------------------------------- option types every command shares
-ConfigOpt = Annotated[Path | None, typer.Option(
-    "--config", help="TOML file overriding any parameter, price, bound or solver setting.")]
+ConfigOpt = Annotated[list[Path] | None, typer.Option(
+    "--config", metavar="FILE.toml", help="TOML file overriding any parameter, price, bound or solver setting; "
+                                          "repeatable, a later file overriding an earlier one.")]
 CacheOpt = Annotated[str | None, typer.Option("--cache-dir", envvar=ENV_VAR,
                                               help="Artifact store folder [default: ./cache].")]
 JsonOpt = Annotated[

@@ -85,10 +85,12 @@ def child_args(p: dict[str, Any]) -> list[str]:
             args.append(flags[s.key] if value else "--no-" + flags[s.key].removeprefix("--"))
         elif value is not None:
             args += [flags[s.key], str(value)]
-    for flag, value in (("--model", p["model"]), ("--controller", p["controller_kind"]), ("--config", p["config"]),
+    for flag, value in (("--model", p["model"]), ("--controller", p["controller_kind"]),
                         ("--cache-dir", p["cache_dir"])):
         if value is not None:
             args += [flag, str(value)]
+    for path in p["config"] or []:
+        args += ["--config", str(path)]
     return args
 
 
