@@ -54,9 +54,10 @@ def identify(ctx: RunContext, segments: list[Segment], names: tuple[str, ...], k
     fit = Estimator(cfg, names, segments).fit()
     after = fit.model(cfg)
     restart = cfg.identify.segment_s
+    sims = {"before": simulate(cfg, segments, cfg.model, restart), "after": simulate(cfg, segments, after, restart)}
     rows = []
-    for which, params in (("before", cfg.model), ("after", after)):
-        for i, (seg, sim) in enumerate(zip(segments, simulate(cfg, segments, params, restart), strict=True)):
+    for which, sim_w in sims.items():
+        for i, (seg, sim) in enumerate(zip(segments, sim_w, strict=True)):
             for ch, v in rmse([seg], [sim]).items():
                 rows.append({"fit": which, "segment": i, "source": seg.source, "start": str(seg.time[0]),
                              "channel": ch, "rmse": v})
@@ -64,8 +65,7 @@ def identify(ctx: RunContext, segments: list[Segment], names: tuple[str, ...], k
                           for n, p, v, s, ps, ok in zip(fit.names, fit.prior, fit.value, fit.std, fit.prior_sd,
                                                         fit.identified, strict=True)])
     fit_rmse = pd.DataFrame(rows)
-    overall = {which: rmse(segments, simulate(cfg, segments, params, restart))
-               for which, params in (("before", cfg.model), ("after", after))}
+    overall = {which: rmse(segments, sim_w) for which, sim_w in sims.items()}
     metrics = {"params": params_json(fit), "success": fit.success, "status": fit.status, "iterations": fit.iterations,
                "solve_s": fit.solve_s, "chi2_red": fit.chi2_red, "residuals": fit.residuals,
                "not_identified": [n for n, ok in zip(fit.names, fit.identified, strict=True) if not ok],

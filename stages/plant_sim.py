@@ -126,10 +126,24 @@ def measurement(time_: dt.datetime, x: np.ndarray, d: np.ndarray, send_b: bool =
     return {"time": time_.isoformat(), "x": xs, "d": ds}
 
 
+def sensed(x: np.ndarray, sd: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The climate as sensors with white noise ``sd`` (T [K], C [ppm], RH [%]) report it, inside the physical
+    ranges (C >= 0, RH in [0, 100]); B is the crop model's and passes unchanged."""
+    y = np.asarray(x, float).copy()
+    y[:3] += sd * rng.standard_normal(3)
+    y[1] = max(y[1], 0.0)
+    y[2] = min(max(y[2], 0.0), 100.0)
+    return y
+
+
 def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, client: Any,
-          on_step: Any = None, pace_s: float = 0.0) -> pd.DataFrame:
+          on_step: Any = None, pace_s: float = 0.0, sensor_noise: tuple[float, ...] | None = None) -> pd.DataFrame:
     """Play ``steps`` control steps of ``date`` to ``client``, a request at most every ``pace_s`` seconds of
-    wall time (0: as fast as the controller answers); the trajectory with each answer's latency [ms]."""
+    wall time (0: as fast as the controller answers); the trajectory with each answer's latency [ms].
+
+    ``sensor_noise`` (SD of T [K], C [ppm], RH [%]): the controller is sent the climate with white sensor noise,
+    seeded from (seed, date, draw), and the trajectory gains what it was sent as ``T_measured``, ``C_measured``
+    and ``RH_measured`` beside the plant's state."""
     from ghcli.control.day import day_inputs
     from ghcli.control.rules import spin_up_rules
     from ghcli.plants.factory import evaluation_plant
@@ -148,6 +162,8 @@ def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, c
     if hasattr(sim, "start"):  # GreenLight: its state after a spin-up day, the same evaluate starts from
         x = sim.start(rec, date, x, spin_up_rules(cfg))
     midnight = dt.datetime.combine(date, dt.time())
+    noise = None if sensor_noise is None else (np.asarray(sensor_noise, float), np.random.default_rng(
+        np.random.SeedSequence([cfg.seed, date.toordinal(), draw, 0x73656E73])))
     rows = []
     import gc
 
@@ -159,7 +175,8 @@ def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, c
             time.sleep(max(0.0, next_at - time.perf_counter()))
             next_at = max(next_at + pace_s, time.perf_counter())
         at = midnight + dt.timedelta(seconds=k * cfg.nmpc.dt)
-        req = measurement(at, x, d_act[k])
+        y = x if noise is None else sensed(x, *noise)
+        req = measurement(at, y, d_act[k])
         t0 = time.perf_counter()
         ans = client.send(req)
         latency = (time.perf_counter() - t0) * 1e3
@@ -172,7 +189,8 @@ def drive(ctx: RunContext, date: dt.date, level: float, draw: int, steps: int, c
                      **{n_: u[j] for j, n_ in enumerate(INPUT_NAMES)},
                      **{f"{n_}_next": x_next[j] for j, n_ in enumerate(STATE_NAMES)},
                      "source": ans["source"], "plan": ans.get("plan"), "warnings": "; ".join(ans["warnings"]),
-                     "latency_ms": latency})
+                     "latency_ms": latency,
+                     **({} if noise is None else {f"{n_}_measured": y[j] for j, n_ in enumerate(STATE_NAMES[:3])})})
         x = x_next
         if on_step is not None:
             on_step(k)

@@ -141,3 +141,28 @@ def test_repeated_config_files_apply_in_order_and_name_the_bad_one(tmp_path):
                                    "--cache-dir", str(tmp_path / "c")])
     lines = res.stderr.strip().splitlines()
     assert res.exit_code == 2 and len(lines) == 1 and "model.k_U" in lines[0] and str(bad) in lines[0], res.output
+
+
+@pytest.mark.slow
+def test_plant_sim_logs_what_its_noisy_sensors_sent_and_identify_reads_that(small_toml, shared_store, tmp_path):
+    import subprocess
+    import sys
+
+    from ghcli.control.measurements import read
+
+    out = tmp_path / "rules.parquet"
+    res = subprocess.run([sys.executable, "-m", "stages.cli", "plant-sim", "--date", "2001-07-11", "--controller",
+                          "rules", "--sensor-noise", "0.2,15,1.5", "--config", str(small_toml), "--cache-dir",
+                          str(shared_store.root), "--out", str(out), "--json"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    df = pd.read_parquet(out)
+    noise = {"T": 0.2, "C": 15.0, "RH": 1.5}
+    for ch, sd in noise.items():
+        e = df[f"{ch}_measured"] - df[ch]
+        assert 0.5 * sd < e.std() < 1.5 * sd and abs(e.mean()) < sd, (ch, e.std())
+    seg = read(out)[0]
+    assert np.array_equal(seg.x, df[["T_measured", "C_measured", "RH_measured"]].to_numpy())
+    bad = subprocess.run([sys.executable, "-m", "stages.cli", "plant-sim", "--date", "2001-07-11", "--sensor-noise",
+                          "0.2,15", "--config", str(small_toml), "--cache-dir", str(shared_store.root)],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--sensor-noise" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

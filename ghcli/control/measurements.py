@@ -2,10 +2,11 @@
 commands u applied and the outdoor weather d, split into segments at gaps and time jumps.
 
 Sources (``read``): a ``ghcli control`` run (its folder, or ``run:NAME`` in the store), a ``ghcli plant-sim --out``
-file, ``evaluate``'s ``trajectories.parquet``, or a climate computer's export (CSV or Parquet) with the columns of
-``EXPORT_COLUMNS``, at any regular step; outdoor weather a file lacks is taken from a weather record.  Nothing is
-interpolated: a command holds from its sample to the next, and a gap or a step that is not the file's regular
-step ends a segment.  Every problem is a one-line error naming the file and the column.
+file (with ``--sensor-noise``, its ``*_measured`` columns), ``evaluate``'s ``trajectories.parquet``, or a
+climate computer's export (CSV or Parquet) with the columns of ``EXPORT_COLUMNS``, at any regular step; outdoor
+weather a file lacks is taken from a weather record.  Nothing is interpolated: a command holds from its sample
+to the next, and a gap or a step that is not the file's regular step ends a segment.  Every problem is a
+one-line error naming the file and the column.
 """
 
 from __future__ import annotations
@@ -114,6 +115,12 @@ def _runs(kind: str, df: pd.DataFrame) -> list[pd.DataFrame]:
     return [g.sort_values("step") for _, g in df.groupby(["controller", "uncertainty", "date", "draw"], sort=True)]
 
 
+def measured(df: pd.DataFrame, channel: str) -> str:
+    """The column of what the sensors reported for ``channel``: ``T_measured`` etc. where a plant-sim run added
+    sensor noise (its ``T`` is the plant's true state), else ``T``."""
+    return f"{channel}_measured" if f"{channel}_measured" in df.columns else channel
+
+
 def read(path: Path | str, store_root: Path | None = None, rec: WeatherRecord | None = None, co2_ppm: float = 415.0,
          step_s: float = 60.0) -> list[Segment]:
     """The segments of one source (see the module); ``rec`` gives outdoor weather a file lacks, ``step_s`` the
@@ -128,7 +135,7 @@ def read(path: Path | str, store_root: Path | None = None, rec: WeatherRecord | 
         if np.any(steps <= 0):
             i = int(np.flatnonzero(steps <= 0)[0]) + 1
             raise GhcliError(f"--data {where}: column time is not increasing at row {i + 1} ({t[i]} after {t[i - 1]})")
-        x = np.column_stack([_numbers(run, c, where, *CLIMATE_RANGE[c]) for c in CLIMATE])
+        x = np.column_stack([_numbers(run, measured(run, c), where, *CLIMATE_RANGE[c]) for c in CLIMATE])
         u = np.column_stack([_numbers(run, c, where, 0.0, 1.0) for c in INPUT_NAMES])
         d = _weather(run, t, where, rec, co2_ppm)
         out += split(where, t, x, u, d)

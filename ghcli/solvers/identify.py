@@ -1,17 +1,19 @@
 """``ghcli identify``'s estimator: the model's parameters fitted to a compartment's measured climate.
 
-Multiple shooting on windows of ``identify.segment_s`` (an hour): each window starts from its measured state
-and is simulated with the measured commands and weather by the NMPC's discretisation (RK4 steps of at most
-60 s) of the one model function ``ghcli.model.greenhouse.greenhouse_rhs``; the residuals are the simulated
-minus the measured T, C and RH at every sample, each divided by its measurement noise (``identify.noise``).
-A parameter p is estimated as a factor f of its configured value p0 (p = f p0), bounded by its field's range,
-with a weak Gaussian prior f ~ N(1, ``identify.prior_sd``) so that a parameter the data cannot see stays at
-p0.  IPOPT solves the least-squares problem on CasADi's expression graph (exact Hessian).
+Multiple shooting on windows of ``identify.segment_s`` (an hour): each window starts near its measured state
+(the start is estimated too, weighted by the sensor noise) and is simulated with the measured commands and
+weather by the NMPC's discretisation (RK4 steps of at most 60 s) of the one model function
+``ghcli.model.greenhouse.greenhouse_rhs``; the residuals are the simulated minus the measured T, C and RH at
+every sample, each divided by its measurement noise (``identify.noise``).  A parameter p is estimated as a
+factor f of its configured value p0 (p = f p0), bounded by its field's range, with a weak Gaussian prior
+f ~ N(1, ``identify.prior_sd``) so that a parameter the data cannot see stays at p0.  IPOPT solves the
+least-squares problem with the Gauss-Newton Hessian, from forward sensitivities.
 
 From the Gauss-Newton Hessian H = J' J + I / prior_sd^2 (J: the weighted residuals' Jacobian) come the
-covariance H^-1, scaled by the reduced chi-square where the residuals exceed the assumed noise, the standard
-errors and the correlations.  A parameter whose standard error is not below ``identify.identified_ratio``
-times its prior's is reported as not identified and kept at p0; the others are fitted again without it.
+covariance H^-1 (the window starts eliminated), scaled by the reduced chi-square where the residuals exceed
+the assumed noise, the standard errors and the correlations.  A parameter whose standard error is not below
+``identify.identified_ratio`` times its prior's is reported as not identified and kept at p0; the others are
+fitted again without it.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ class Segment:
 
 
 MAX_SUBSTEP_S = 60.0  # the NMPC's RK4 step: longer sampling steps are integrated in sub-steps of at most this
+THREADS = 2  # the windows are simulated on this many threads
 FACTOR_RANGE = (0.05, 20.0)  # a factor outside this is not an estimate of the same greenhouse
 
 
@@ -98,6 +101,21 @@ def step_function(cfg: Config, names: tuple[str, ...], dt_s: float) -> ca.Functi
         k4 = rhs(z + h * k3)
         z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return ca.Function("F", [x, u, d, f], [z], ["x", "u", "d", "f"], ["x_next"])
+
+
+def sensitivity_step(cfg: Config, names: tuple[str, ...], dt_s: float) -> ca.Function:
+    """z+ = G(z, u, d, f) with z = [x (3,); vec(S_f) (3 n,); vec(S_0) (9,)]: ``step_function``'s x+ and the
+    chained sensitivities of the climate to the factors f (n,), S_f+ = dF/dx S_f + dF/df, and to the window's
+    start state, S_0+ = dF/dx S_0."""
+    F = step_function(cfg, names, dt_s)
+    k = len(names)
+    x, u, d, f = ca.SX.sym("x", 3), ca.SX.sym("u", NU), ca.SX.sym("d", ND), ca.SX.sym("f", k)
+    S_f, S_0 = ca.SX.sym("S_f", 3, k), ca.SX.sym("S_0", 3, 3)
+    x_next = F(x, u, d, f)
+    A = ca.jacobian(x_next, x)
+    z_next = ca.vertcat(x_next, ca.vec(A @ S_f + ca.jacobian(x_next, f)), ca.vec(A @ S_0))
+    return ca.Function("G", [ca.vertcat(x, ca.vec(S_f), ca.vec(S_0)), u, d, f], [z_next],
+                       ["z", "u", "d", "f"], ["z_next"])
 
 
 @dataclass
@@ -161,69 +179,128 @@ class Fit:
                                                  zip(self.names, self.value, self.identified, strict=True) if ok})
 
 
+def _window_blocks(S0: ca.MX, w: Windows) -> list[ca.MX]:
+    """Each window's residual rows' Jacobian to its start state (3 n, 3), from the scaled sensitivities ``S0``
+    (9, n W: the rows of S_0's three columns stacked)."""
+    out = []
+    for j in range(w.X0.shape[1]):
+        cols = S0[:, j * w.n:(j + 1) * w.n]
+        out.append(ca.horzcat(*[ca.vec(cols[3 * i:3 * i + 3, :]) for i in range(3)]))
+    return out
+
+
 class Estimator:
-    """The least-squares problem of ``segments`` for the parameters ``names``, built once, solved by ``fit``."""
+    """The least-squares problem of ``segments`` for the parameters ``names``, built once, solved by ``fit``.
+
+    The unknowns are the factors f and every window's start state s_w = y_w + sigma e_w, with its own residual
+    e_w ~ N(0, 1) against the measured start y_w (so scaled, every unknown is of order 1).  A start taken as
+    exact would put the sensor's error into the whole window, and the fit would bend the parameters to undo it
+    (the errors-in-variables bias).  One pass over every window gives the simulated climate and its forward
+    sensitivities to f and e_w (the RK4 step's Jacobians, chained), so the residuals r and their Jacobian J
+    come together; IPOPT gets the gradient J' r and the Gauss-Newton Hessian J' J (plus the prior's), the
+    standard choice for least squares and far cheaper than the exact second derivatives of a long simulation."""
 
     def __init__(self, cfg: Config, names: tuple[str, ...], segments: list[Segment]) -> None:
         self.cfg, self.names = cfg, names
-        ic = cfg.identify
+        ic = self.ic = cfg.identify
         self.windows = windows(segments, ic.segment_s)
-        f = ca.MX.sym("f", len(names))
-        parts = []
+        k = self.k = len(names)
+        self.n_starts = n_s = sum(w.X0.shape[1] for w in self.windows)
+        v = ca.MX.sym("v", k + 3 * n_s)  # [f; e_1; e_2; ...]: a start s_w = measured + noise SD x e_w
+        f = v[:k]
+        sigma = np.asarray(ic.noise, float)
+        self.sigma = sigma
+        eye3 = ca.DM(np.eye(3).ravel(order="F"))
+        r_parts, jf_parts, s0_parts, o_parts, start_parts = [], [], [], [], []
+        at = k
         for w in self.windows:
-            F = step_function(cfg, names, w.dt)
-            shoot = F.mapaccum("shoot", w.n).map(w.X0.shape[1])  # every window from its measured start
-            Xs = shoot(ca.DM(w.X0), ca.DM(w.U), ca.DM(w.D), ca.repmat(f, 1, w.n * w.X0.shape[1]))
-            sigma = ca.DM(np.asarray(ic.noise, float))
-            parts.append(ca.vec((Xs - ca.DM(w.Y)) / ca.repmat(sigma, 1, Xs.shape[1]) * ca.repmat(ca.DM(w.M).T, 3, 1)))
-        self.r = ca.vertcat(*parts)
-        self.n_res = int(sum(3 * w.M.sum() for w in self.windows))
-        prior = (f - 1) / ic.prior_sd
-        self.f = f
-        self.res = ca.Function("r", [f], [self.r])
-        self.jac = ca.Function("J", [f], [ca.jacobian(self.r, f)])
-        nlp = {"x": f, "f": 0.5 * ca.sumsqr(self.r) + 0.5 * ca.sumsqr(prior)}
-        opts = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-8, "max_iter": 200}}
-        self.solver = ca.nlpsol("identify", "ipopt", nlp, opts)
+            n_w, n_cols = w.X0.shape[1], w.n * w.X0.shape[1]
+            e = ca.reshape(v[at:at + 3 * n_w], 3, n_w)
+            starts = ca.DM(w.X0) + ca.repmat(ca.DM(sigma), 1, n_w) * e
+            at += 3 * n_w
+            shoot = sensitivity_step(cfg, names, w.dt).mapaccum("shoot", w.n).map(n_w, "thread", THREADS)
+            only_x = step_function(cfg, names, w.dt).mapaccum("simulate", w.n).map(n_w, "thread", THREADS)
+            fs = ca.repmat(f, 1, n_cols)
+            Z = shoot(ca.vertcat(starts, ca.MX.zeros(3 * k, n_w), ca.repmat(eye3, 1, n_w)), ca.DM(w.U), ca.DM(w.D), fs)
+            X = only_x(starts, ca.DM(w.U), ca.DM(w.D), fs)
+            scale = ca.DM(np.outer(1 / sigma, w.M))  # noise weights, padding out
+            r_parts.append(ca.vec((Z[:3, :] - ca.DM(w.Y)) * scale))
+            o_parts.append(ca.vec((X - ca.DM(w.Y)) * scale))
+            jf_parts.append(ca.horzcat(*[ca.vec(Z[3 + 3 * i:6 + 3 * i, :] * scale) for i in range(k)]))
+            s0_parts.append(ca.vertcat(*[Z[3 + 3 * k + 3 * i:6 + 3 * k + 3 * i, :] * scale * sigma[i]
+                                         for i in range(3)]))  # to e, not to s
+            start_parts.append(ca.vec(e))
+        r = ca.vertcat(*r_parts, *start_parts)
+        self.n_res = int(sum(3 * w.M.sum() for w in self.windows)) + 3 * n_s
+        sd2 = ic.prior_sd**2
+        prior = 0.5 * ca.sumsqr(f - 1) / sd2
+        obj_x = 0.5 * ca.sumsqr(ca.vertcat(*o_parts, *start_parts)) + prior  # no sensitivities
+        # J = dr/dv: the samples' rows depend on f and their window's start; the starts' rows on the start alone
+        J_f = ca.vertcat(*jf_parts, ca.MX(3 * n_s, k))
+        J_s = ca.vertcat(ca.diagcat(*[blk for w, S0 in zip(self.windows, s0_parts, strict=True)
+                                      for blk in _window_blocks(S0, w)]),
+                         ca.DM.eye(3 * n_s))
+        J = ca.horzcat(J_f, J_s)
+        prior_h = ca.diagcat(ca.DM.eye(k) / sd2, ca.DM(3 * n_s, 3 * n_s))
+        self.residuals = ca.Function("r_J", [v], [r, ca.densify(J_f), ca.horzcat(*s0_parts)])
+        p, lam_f, lam_g = ca.MX.sym("p", 0), ca.MX.sym("lam_f"), ca.MX.sym("lam_g", 0)
+        grad_f = ca.Function("grad_f", [v, p], [0.5 * ca.sumsqr(r) + prior,
+                                                J.T @ r + ca.vertcat((f - 1) / sd2, ca.MX(3 * n_s, 1))])
+        hess = ca.Function("hess_lag", [v, p, lam_f, lam_g], [ca.triu(lam_f * (J.T @ J + prior_h))])
+        opts = {"print_time": False, "grad_f": grad_f, "hess_lag": hess,
+                "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-8, "mu_init": 1e-4, "max_iter": 200}}
+        self.solver = ca.nlpsol("identify", "ipopt", {"x": v, "f": obj_x}, opts)
         self.lo, self.hi = factor_bounds(cfg, names)
 
     def _solve(self, free: np.ndarray) -> tuple[np.ndarray, dict, float]:
-        lbx, ubx = np.where(free, self.lo, 1.0), np.where(free, self.hi, 1.0)
+        lbf, ubf = np.where(free, self.lo, 1.0), np.where(free, self.hi, 1.0)
+        inf = np.full(3 * self.n_starts, np.inf)
         t0 = time.perf_counter()
-        sol = self.solver(x0=np.clip(np.ones(len(self.names)), lbx, ubx), lbx=lbx, ubx=ubx)
+        x0 = np.r_[np.clip(np.ones(self.k), lbf, ubf), np.zeros(3 * self.n_starts)]
+        sol = self.solver(x0=x0, lbx=np.r_[lbf, -inf], ubx=np.r_[ubf, inf])
         return np.asarray(sol["x"]).ravel(), self.solver.stats(), time.perf_counter() - t0
 
-    def covariance(self, f: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, float]:
-        """The factors' covariance at ``f`` (the free ones; fixed ones at the prior's variance) and the reduced
-        chi-square of the residuals."""
-        r = np.asarray(self.res(f)).ravel()
-        J = np.asarray(self.jac(f))[:, free]
+    def covariance(self, v: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, float]:
+        """The factors' covariance at ``v`` (the free ones; fixed ones at the prior's variance), the starts
+        eliminated window by window (Schur complement), and the reduced chi-square of the residuals."""
+        r, J_f, S0 = (np.asarray(a) for a in self.residuals(v))
+        r = r.ravel()
         k = int(free.sum())
-        chi2 = float(r @ r) / max(1, self.n_res - k)
-        sd = self.cfg.identify.prior_sd
-        cov = np.diag(np.full(len(f), sd * sd))
+        chi2 = float(r @ r) / max(1, self.n_res - k - 3 * self.n_starts)
+        sd = self.ic.prior_sd
+        cov = np.diag(np.full(self.k, sd * sd))
         if k:
-            H = J.T @ J + np.eye(k) / sd**2
+            J_f = J_f[:, free]
+            H = J_f.T @ J_f + np.eye(k) / sd**2
+            row, col = 0, 0
+            start_h = np.eye(3)
+            for w in self.windows:
+                for _ in range(w.X0.shape[1]):
+                    A = S0[:, col:col + w.n].reshape(3, 3, w.n, order="F")  # [channel, start component, step]
+                    A = A.transpose(2, 0, 1).reshape(3 * w.n, 3)  # rows as r's: step-major, channel-minor
+                    B = J_f[row:row + 3 * w.n]
+                    H -= (A.T @ B).T @ np.linalg.solve(A.T @ A + start_h, A.T @ B)
+                    row, col = row + 3 * w.n, col + w.n
             cov[np.ix_(free, free)] = np.linalg.inv(H) * max(1.0, chi2)
         return cov, chi2
 
     def fit(self) -> Fit:
         """Solve with every parameter free; keep at their prior those the data do not identify and solve again."""
-        ic = self.cfg.identify
+        ic = self.ic
         free = np.ones(len(self.names), bool)
-        f, st, solve_s = self._solve(free)
-        cov, chi2 = self.covariance(f, free)
+        v, st, solve_s = self._solve(free)
+        cov, chi2 = self.covariance(v, free)
         std_f = np.sqrt(np.diag(cov))
         identified = std_f < ic.identified_ratio * ic.prior_sd
         iterations = int(st.get("iter_count", 0))
         if st["success"] and not identified.all():
-            f, st, extra = self._solve(identified)
+            v, st, extra = self._solve(identified)
             solve_s += extra
             iterations += int(st.get("iter_count", 0))
-            cov_i, chi2 = self.covariance(f, identified)
+            cov_i, chi2 = self.covariance(v, identified)
             std_f = np.where(identified, np.sqrt(np.diag(cov_i)), std_f)
             cov = np.where(np.outer(identified, identified), cov_i, cov)
-        d = np.sqrt(np.diag(cov))
+        f, d = v[:self.k], np.sqrt(np.diag(cov))
         prior = np.array([getattr(self.cfg.model, n) for n in self.names])
         return Fit(self.names, prior, np.where(identified, f, 1.0) * prior, std_f * prior, ic.prior_sd * prior,
                    identified, cov / np.outer(d, d), bool(st["success"]), str(st["return_status"]), iterations,
@@ -235,14 +312,18 @@ def simulate(cfg: Config, segments: list[Segment], params: GreenhouseParams, res
     (``restart_s``: restarted from the measured state that often, as the NMPC sees it): (n+1, 3) each."""
     model_cfg = dataclasses.replace(cfg, model=params)
     out = []
+    steps: dict[tuple[float, int], ca.Function] = {}
     for s in segments:
-        F = step_function(model_cfg, (), s.dt)
-        every = None if restart_s is None else max(1, round(restart_s / s.dt))
+        n = len(s.u)
+        every = n if restart_s is None else max(1, round(restart_s / s.dt))
         xs = np.empty_like(s.x)
         xs[0] = s.x[0]
-        for k in range(len(s.u)):
-            start = s.x[k] if every is not None and k % every == 0 else xs[k]
-            xs[k + 1] = np.asarray(F(start, s.u[k], s.d[k], ca.DM.zeros(0))).ravel()
+        for a in range(0, n, every):
+            m = min(every, n - a)
+            if (s.dt, m) not in steps:
+                steps[s.dt, m] = step_function(model_cfg, (), s.dt).mapaccum("simulate", m)
+            X = steps[s.dt, m](s.x[a], s.u[a:a + m].T, s.d[a:a + m].T, ca.DM.zeros(0, m))
+            xs[a + 1:a + m + 1] = np.asarray(X).T
         out.append(xs)
     return out
 

@@ -45,6 +45,10 @@ def plant_sim(
                                                                         "http://...")] = None,
     out: Annotated[str | None, typer.Option("--out", help="Write the trajectory (state, command, source, latency per "
                                                           "step) to this .parquet file.")] = None,
+    sensor_noise: Annotated[str | None, typer.Option(
+        "--sensor-noise", metavar="T,C,RH", help="Send the controller the climate with white sensor noise of these "
+                                                  "SDs [K, ppm, %], e.g. 0.2,15,1.5 (seeded; logged as "
+                                                  "T_measured, C_measured, RH_measured).")] = None,
     pace: Annotated[float, typer.Option("--pace", help="Seconds of wall time between requests, at least (60 = real "
                                                        "time; 0 = as fast as the controller answers).")] = 0.0,
     background_planning: Annotated[bool, typer.Option(
@@ -94,6 +98,20 @@ def child_args(p: dict[str, Any]) -> list[str]:
     return args
 
 
+def sensor_noise_of(text: str | None) -> tuple[float, float, float] | None:
+    """``--sensor-noise T,C,RH`` as three non-negative SDs [K, ppm, %]."""
+    if text is None:
+        return None
+    try:
+        sd = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        sd = ()
+    if len(sd) != 3 or not all(0 <= v <= lim for v, lim in zip(sd, (5.0, 500.0, 20.0), strict=True)):
+        raise GhcliError(f"--sensor-noise {text!r}: expected three SDs T,C,RH in K, ppm and % "
+                         "(at most 5, 500 and 20), e.g. 0.2,15,1.5")
+    return sd  # type: ignore[return-value]
+
+
 def _plant_sim(p: dict[str, Any]) -> dict[str, Any]:
     from stages import plant_sim as stage
     from stages.control.serve import read_token
@@ -105,6 +123,7 @@ def _plant_sim(p: dict[str, Any]) -> dict[str, Any]:
         raise GhcliError(f"--out {p['out']!r}: expected a .parquet file name")
     if not 0 <= p["pace"] <= 3600:
         raise GhcliError(f"--pace {p['pace']}: expected 0 to 3600 s")
+    noise = sensor_noise_of(p["sensor_noise"])
     ctx = context(plant_sim, p)
     n = p["steps"] if p["steps"] is not None else ctx.config.dataset.steps_per_day
     if p["connect"] == "stdio":
@@ -113,7 +132,7 @@ def _plant_sim(p: dict[str, Any]) -> dict[str, Any]:
     else:
         client = stage.HttpClient(p["connect"], read_token(p["token_file"]) if p["token_file"] else None)
     try:
-        df = stage.drive(ctx, day, level, p["draw"], n, client, pace_s=p["pace"])
+        df = stage.drive(ctx, day, level, p["draw"], n, client, pace_s=p["pace"], sensor_noise=noise)
     finally:
         client.close()
     if target is not None:
