@@ -12,8 +12,10 @@ with ``ghcli identify --data ... --validate ... --json``; the sensors add white 
 * ``greenlight``: GreenLight's greenhouse (``[plant] model = "greenlight"``) in Greensboro and Bleiswijk, 3
   fitted days and 5 validation days each; the identified and the default model's open-loop validation RMSE.
 
-    python benchmarks/bench_identify.py recovery --cache-dir bench-cache [--out bench-out/identify.json]
+    python benchmarks/bench_identify.py recovery --cache-dir bench-cache \
+        [--out benchmarks/results/identify_recovery.json]
     python benchmarks/bench_identify.py greenlight --cache-dir bench-cache --greenlight-python PY
+    python benchmarks/bench_identify.py greenlight ... --model-config floor.toml --params ...,k_floor,T_floor
 
 Prints Markdown tables and writes the figures as JSON.  The time of each ``ghcli identify`` is its wall time as
 a subprocess (import, reading, the fit, the validation).
@@ -26,7 +28,6 @@ import dataclasses
 import datetime as dt
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -54,15 +55,10 @@ def cli(*args: str, env: dict | None = None) -> tuple[dict, float]:
 
 
 def machine() -> str:
-    name = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{name}, {os.cpu_count()} cores"
+    from ghcli.bench import machine as cpu
+
+    m = cpu()
+    return f"{m['cpu']}, {m['cores']} cores"
 
 
 def log_days(days: tuple[str, ...], common: list[str], folder: Path) -> list[Path]:
@@ -143,9 +139,11 @@ def greenlight(args: argparse.Namespace) -> dict:
         fit = log_days(fit_days, [*common, "--config", str(toml)], root / record)
         val = log_days(val_days, [*common, "--config", str(toml)], root / record)
         extra = ["--config", args.model_config] if args.model_config else []
-        res, wall = identify(fit, val, [*common, *extra, "--write", str(root / f"{record}.toml")])
+        extra += ["--params", args.params] if args.params else []
+        label = Path(args.model_config).stem if args.model_config else "default"
+        res, wall = identify(fit, val, [*common, *extra, "--write", str(root / f"{record}-{label}.toml")])
         m = res["metrics"]
-        out.append({"record": record, "wall_s": wall, "params": m["params"], "fit_rmse": m["fit_rmse"],
+        out.append({"record": record, "model": label, "wall_s": wall, "params": m["params"], "fit_rmse": m["fit_rmse"],
                     "validation": m["validation"]})
         v = m["validation"]
         print(f"{record}: identify {wall:.1f} s; validation T {v['before']['T']:.2f} -> {v['after']['T']:.2f} K, "
@@ -169,12 +167,13 @@ def markdown(res: dict) -> str:
                          f"{wz['z']:+.2f} | {v['T']:.3f} K, {v['C']:.1f} ppm, {v['RH']:.2f} % | {t['T']:.3f} K, "
                          f"{t['C']:.1f} ppm, {t['RH']:.2f} % | {r['wall_s']:.1f} |")
     else:
-        lines += ["| record | T [K] default -> identified | RH [%] | CO2 [ppm] | hourly restarts T, RH, CO2 | "
-                  "identify [s] |", "|---|---|---|---|---|---|"]
+        lines += ["| record | model | T [K] default -> identified | RH [%] | CO2 [ppm] | hourly restarts T, RH, CO2 | "
+                  "identify [s] |", "|---|---|---|---|---|---|---|"]
         for r in res["records"]:
             v, h = r["validation"], r["validation"]["hourly"]
-            lines.append(f"| {r['record']} | {v['before']['T']:.2f} -> {v['after']['T']:.2f} | {v['before']['RH']:.1f}"
-                         f" -> {v['after']['RH']:.1f} | {v['before']['C']:.0f} -> {v['after']['C']:.0f} | "
+            lines.append(f"| {r['record']} | {r['model']} | {v['before']['T']:.2f} -> {v['after']['T']:.2f} | "
+                         f"{v['before']['RH']:.1f} -> {v['after']['RH']:.1f} | "
+                         f"{v['before']['C']:.0f} -> {v['after']['C']:.0f} | "
                          f"{h['after']['T']:.2f} K, {h['after']['RH']:.1f} %, {h['after']['C']:.0f} ppm | "
                          f"{r['wall_s']:.1f} |")
     return "\n".join(lines)
@@ -187,6 +186,7 @@ def main() -> None:
     ap.add_argument("--work", default="bench-out/identify", help="folder of the logged days and configurations")
     ap.add_argument("--greenlight-python", default=os.environ.get("GHCLI_GREENLIGHT_PYTHON", ""))
     ap.add_argument("--model-config", default=None, help="a model configuration (e.g. flagged terms) to fit with")
+    ap.add_argument("--params", default=None, help="the parameters to fit (default: identify.params)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.experiment == "greenlight" and not args.greenlight_python:

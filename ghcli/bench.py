@@ -108,17 +108,27 @@ def bench_policy(cfg: Config, calls: int = 20000) -> dict[str, dict[str, float]]
 
 
 def machine() -> dict[str, Any]:
-    """The CPU model and the number of cores a timing was taken on (every timing names its machine)."""
+    """The CPU a timing was taken on: its model name, family and model numbers (the name alone, e.g. "AMD
+    EPYC", does not tell one generation from another), widest vector extension and cores."""
     import os
     import platform
 
-    model = platform.processor() or platform.machine()
+    info = {"model name": platform.processor() or platform.machine()}
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as fh:
             for line in fh:
-                if line.lower().startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
+                key, _, value = line.partition(":")
+                key = key.strip().lower()
+                if key in ("model name", "cpu family", "model", "flags") and key not in info.get("_seen", ()):
+                    info[key] = value.strip()
+                    info.setdefault("_seen", set()).add(key)
+                if not line.strip() and "_seen" in info:
+                    break  # the first processor is enough
     except OSError:
         pass
-    return {"cpu": model, "cores": os.cpu_count() or 1}
+    flags = set(info.get("flags", "").split())
+    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "SSE" if flags else "unknown"
+    cpu = info["model name"]
+    if "cpu family" in info:
+        cpu += f" (family {info['cpu family']} model {info.get('model', '?')}, {isa})"
+    return {"cpu": cpu, "cores": os.cpu_count() or 1}

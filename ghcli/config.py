@@ -90,6 +90,10 @@ class GreenhouseParams:
                              "transpiration's 2 LAI (docs/model.md, Crop photosynthesis)", "R",
                              lo=1.0, hi=2.0)
     gamma: float = par(1e-4, "-", "smooth-max parameter (paper)", "E", **POS, hi=1.0)
+    k_floor: float = par(0.0, "W m-2 K-1", "heat exchange of the air with a floor and structure held at T_floor (0: none, the "
+                         "paper's; docs/model.md, Floor exchange)", "A", **NONNEG, hi=100.0, legacy=0.0)
+    T_floor: float = par(15.0, "degC", "temperature of the floor and structure the air exchanges heat with (k_floor > 0)", "A",
+                         lo=-10.0, hi=40.0, legacy=15.0)
 
 
 @dataclass(frozen=True)

@@ -112,8 +112,8 @@ def toml_text(art: Artifact) -> str:
     for name, p in m["params"].items():
         if p["identified"]:
             lines.append(f"{name} = {p['value']!r}  # +- {p['std']:.3g} (configured {p['prior']:.6g})")
-        else:
-            lines.append(f"# {name} not identified from these data: kept at {p['prior']:.6g}")
+        else:  # written all the same, so that the file alone is the model that was fitted
+            lines.append(f"{name} = {p['prior']!r}  # not identified from these data: the configured value")
     return "\n".join(lines) + "\n"
 
 

@@ -166,3 +166,14 @@ def test_plant_sim_logs_what_its_noisy_sensors_sent_and_identify_reads_that(smal
                           "0.2,15", "--config", str(small_toml), "--cache-dir", str(shared_store.root)],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--sensor-noise" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("params,words", [("k_floor", "is 0 in the configuration"), ("k_U,k_U", "distinct"),
+                                           ("heater", "not a numeric"), ("k_nope", "not a numeric")])
+def test_bad_parameter_lists_are_refused_in_one_line(short, tmp_path, params, words):
+    p = tmp_path / "ok.csv"
+    short.to_csv(p, index=False)
+    res = CliRunner().invoke(app, ["identify", "--data", str(p), "--params", params, "--cache-dir",
+                                   str(tmp_path / "c")])
+    lines = res.stderr.strip().splitlines()
+    assert res.exit_code == 2 and len(lines) == 1 and words in lines[0], res.output

@@ -239,3 +239,15 @@ def test_full_heat_response_within_the_effective_capacity_range():
     assert 0.95 * net * 600 / 7.4e4 <= rise <= net * 600 / 3.3e4, (rise, net)
     free = float(np.asarray(build_rk4(P, 3600.0, 60)(x0, [0, 0, 0, 0], d)).ravel()[0]) - 18.0
     assert -6.0 < free < -1.0  # unheated night cooling [K h-1]: GreenLight gives 1.5-6.2 on the compared days
+
+
+def test_floor_exchange_is_off_by_default_and_pulls_the_air_toward_the_floor():
+    u = [0.2, 0.0, 0.3, 0.0]
+    base = np.asarray(greenhouse_rhs(X, u, D, P), float).ravel()
+    assert "k_floor" not in str(greenhouse_rhs(ca.SX.sym("x", 4), u, D, P))  # off: not in the expression graph
+    for T_floor in (10.0, 30.0):
+        q = dataclasses.replace(P, k_floor=4.0, T_floor=T_floor)
+        got = np.asarray(greenhouse_rhs(X, u, D, q), float).ravel()
+        assert got[0] - base[0] == pytest.approx(4.0 * (T_floor - X[0]) / P.k_C_gh, rel=1e-9)
+        assert got[1] == base[1] and got[3] == base[3]  # CO2 and the crop do not see it
+        assert got[2] - base[2] == pytest.approx(-X[2] * 0.0572 * (got[0] - base[0]), rel=1e-9)  # RH via dT

@@ -43,6 +43,11 @@ LEWIS = 0.84  # Lewis number of water vapour in air [-]
 GAUSS3 = ((0.1127, 0.2778), (0.5, 0.4444), (0.8873, 0.2778))
 
 
+def _is_zero(v: Any) -> bool:
+    """A parameter at exactly 0 (a float, not a symbol): its term is left out of the expression graph."""
+    return isinstance(v, (int, float)) and v == 0.0
+
+
 def smooth_max(a: Any, b: Any, gamma: float) -> Any:
     """Paper's smooth max (a + b + sqrt((a-b)^2 + gamma)) / 2; apply to scaled arguments."""
     return (a + b + ca.sqrt((a - b) ** 2 + gamma)) / 2
@@ -217,7 +222,10 @@ def greenhouse_rhs(x: Any, u: Any, d: Any, p: GreenhouseParams) -> Any:
     """dx/dt = f(x, u, d) [degC s-1, ppm s-1, % s-1, kg m-2 s-1] (paper eqs. 1-4)."""
     q = greenhouse_fluxes(x, u, d, p)
     T, RH = x[0], x[2]
-    dT = (q["Q_sun"] + q["Q_vent"] + q["Q_cov"] + q["Q_trans"] + q["Q_heat"] - q["Q_cool"]) / p.k_C_gh
+    Q = q["Q_sun"] + q["Q_vent"] + q["Q_cov"] + q["Q_trans"] + q["Q_heat"] - q["Q_cool"]
+    if not _is_zero(p.k_floor):
+        Q = Q + p.k_floor * (p.T_floor - T)
+    dT = Q / p.k_C_gh
     dC_gm3 = (q["C_inj"] + q["C_heat"] + q["C_vent"] - q["C_phot"]) / p.h_gh
     dH_a = (q["H_trans"] - q["H_vent"] - q["H_cov"] + q["H_heat"] - q["H_cool"]) / p.h_gh
     dC = dC_gm3 / ppm_to_gm3(T)

@@ -62,6 +62,10 @@ def parameter_names(cfg: Config, text: str | None = None) -> tuple[str, ...]:
     for n in names:
         if n not in fields or not isinstance(getattr(cfg.model, n), float):
             raise GhcliError(f"--params {n!r}: not a numeric [model] parameter (e.g. k_U, k_C_gh, P_h_max)")
+    zero = [n for n in names if getattr(cfg.model, n) == 0]
+    if zero:
+        raise GhcliError(f"--params {zero[0]}: is 0 in the configuration, and a fit scales the configured value; "
+                         f"set a starting value first (e.g. [model] {zero[0]} = ...)")
     if not names or len(set(names)) != len(names):
         raise GhcliError(f"--params {text!r}: expected distinct [model] parameters, comma-separated")
     return names
