@@ -310,6 +310,16 @@ class IdentifyConfig:
 
 
 @dataclass(frozen=True)
+class ControlConfig:
+    """``ghcli control`` and ``ghcli bridge``: what a running controller trusts (docs/control.md)."""
+
+    max_jump: tuple[float, ...] = par((5.0, 1500.0, 60.0), "[K, ppm, %] per minute", "a measured T, C or RH that moved further "
+                                      "than this since the last plausible measurement is a sensor fault: the last command is held. "
+                                      "The model's largest rates in a plausible climate are 1.1 K, 700 ppm and 49 % per minute "
+                                      "(full ventilation)", "A", **POS)
+
+
+@dataclass(frozen=True)
 class Config:
     """The effective configuration; one root seed."""
 
@@ -326,6 +336,7 @@ class Config:
     replan: ReplanConfig = field(default_factory=ReplanConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
 
     @functools.cached_property
     def _canonical(self) -> str:

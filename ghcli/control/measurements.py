@@ -1,7 +1,8 @@
 """Measured trajectories of a compartment, as ``ghcli identify`` reads them: time, climate x = [T, C, RH], the
 commands u applied and the outdoor weather d, split into segments at gaps and time jumps.
 
-Sources (``read``): a ``ghcli control`` run (its folder, or ``run:NAME`` in the store), a ``ghcli plant-sim --out``
+Sources (``read``): a ``ghcli control`` or ``ghcli bridge`` run (its folder, or ``run:NAME`` in the store; a
+bridge's dry run gives the climate computer's actuator positions as the commands), a ``ghcli plant-sim --out``
 file (with ``--sensor-noise``, its ``*_measured`` columns), ``evaluate``'s ``trajectories.parquet``, or a
 climate computer's export (CSV or Parquet) with the columns of ``EXPORT_COLUMNS``, at any regular step; outdoor
 weather a file lacks is taken from a weather record.  Nothing is interpolated: a command holds from its sample
@@ -121,6 +122,15 @@ def measured(df: pd.DataFrame, channel: str) -> str:
     return f"{channel}_measured" if f"{channel}_measured" in df.columns else channel
 
 
+def applied(df: pd.DataFrame, command: str) -> str:
+    """The column of the command that acted on the greenhouse: in a bridge's read-only dry run (nothing written),
+    the climate computer's own actuator positions ``applied_u_V`` etc., else the controller's ``u_V``."""
+    col = f"applied_{command}"
+    if col in df.columns and "written" in df.columns and not df["written"].astype(bool).any():
+        return col
+    return command
+
+
 def read(path: Path | str, store_root: Path | None = None, rec: WeatherRecord | None = None, co2_ppm: float = 415.0,
          step_s: float = 60.0) -> list[Segment]:
     """The segments of one source (see the module); ``rec`` gives outdoor weather a file lacks, ``step_s`` the
@@ -136,7 +146,7 @@ def read(path: Path | str, store_root: Path | None = None, rec: WeatherRecord | 
             i = int(np.flatnonzero(steps <= 0)[0]) + 1
             raise GhcliError(f"--data {where}: column time is not increasing at row {i + 1} ({t[i]} after {t[i - 1]})")
         x = np.column_stack([_numbers(run, measured(run, c), where, *CLIMATE_RANGE[c]) for c in CLIMATE])
-        u = np.column_stack([_numbers(run, c, where, 0.0, 1.0) for c in INPUT_NAMES])
+        u = np.column_stack([_numbers(run, applied(run, c), where, 0.0, 1.0) for c in INPUT_NAMES])
         d = _weather(run, t, where, rec, co2_ppm)
         out += split(where, t, x, u, d)
     return out

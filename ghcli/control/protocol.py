@@ -153,12 +153,12 @@ SOURCES = ("network", "nmpc", "rules", "fallback", "guard", "band", "hold")
 def answer(time: dt.datetime | str | None, step: int | None, u: np.ndarray, source: str, plan: str | None,
            estimated: list[str] | None = None, warnings: list[str] | None = None, error: str | None = None,
            **facts: Any) -> dict[str, Any]:
-    """The answer object; ``u`` is clipped to [0, 1] and any non-finite entry replaced by 0; ``source`` is
-    one of ``SOURCES``."""
+    """The answer object; ``u`` is clipped to [0, 1], rounded to 1e-6 and any non-finite entry replaced by 0;
+    ``source`` is one of ``SOURCES``."""
     if source not in SOURCES:
         raise ValueError(f"answer: unknown source {source!r}")
     u = np.asarray(u, float)
-    u = np.where(np.isfinite(u), np.clip(u, 0.0, 1.0), 0.0)
+    u = np.round(np.where(np.isfinite(u), np.clip(u, 0.0, 1.0), 0.0), 6)  # to 1e-6: no 9.99e-147 on the wire
     out: dict[str, Any] = {"time": time.isoformat() if isinstance(time, dt.datetime) else time, "step": step,
                            "u": {n: float(v) for n, v in zip(INPUT_NAMES, u, strict=True)}, "source": source,
                            "plan": plan, "estimated": list(estimated or []), "warnings": list(warnings or [])}

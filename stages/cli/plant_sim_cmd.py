@@ -23,6 +23,7 @@ from stages.cli.common import (
     SeedOpt,
     WeatherOpt,
     context,
+    echo,
     one_level,
     one_line_errors,
     settings_of,
@@ -49,6 +50,12 @@ def plant_sim(
         "--sensor-noise", metavar="T,C,RH", help="Send the controller the climate with white sensor noise of these "
                                                   "SDs [K, ppm, %], e.g. 0.2,15,1.5 (seeded; logged as "
                                                   "T_measured, C_measured, RH_measured).")] = None,
+    opcua: Annotated[str | None, typer.Option(
+        "--opcua", metavar="HOST:PORT", help="Serve the greenhouse as an OPC UA server here instead (a stand-in "
+                                             "climate computer for ghcli bridge opcua; nodes in docs/control.md)."
+    )] = None,
+    answer_timeout: Annotated[float, typer.Option(
+        "--answer-timeout", help="With --opcua: seconds to wait for a command before holding the last one.")] = 120.0,
     pace: Annotated[float, typer.Option("--pace", help="Seconds of wall time between requests, at least (60 = real "
                                                        "time; 0 = as fast as the controller answers).")] = 0.0,
     background_planning: Annotated[bool, typer.Option(
@@ -112,6 +119,27 @@ def sensor_noise_of(text: str | None) -> tuple[float, float, float] | None:
     return sd  # type: ignore[return-value]
 
 
+def _over_opcua(ctx: Any, p: dict[str, Any], day: Any, level: float, n: int, target: Path | None) -> dict[str, Any]:
+    import asyncio
+    import logging
+
+    from stages import plant_opcua
+    from stages import plant_sim as stage
+
+    logging.getLogger("asyncua").setLevel(logging.ERROR)  # its session notices are not ours to print
+    host, port = plant_opcua.opcua_address(p["opcua"])
+    if not 0.1 <= p["answer_timeout"] <= 86400:
+        raise GhcliError(f"--answer-timeout {p['answer_timeout']}: expected 0.1 to 86400 s")
+    echo(f"ghcli: plant-sim: serving OPC UA on opc.tcp://{host}:{port}/ (namespace {plant_opcua.NAMESPACE})",
+         err=True)
+    df = asyncio.run(plant_opcua.serve(ctx, day, level, p["draw"], n, host, port, p["answer_timeout"]))
+    if target is not None:
+        stage.write(df, target)
+    return {"date": day.isoformat(), "uncertainty": level, "draw": p["draw"], **stage.latency(df),
+            "sources": {str(k): int(v) for k, v in df["source"].value_counts().items()},
+            "out": str(target) if target else None}
+
+
 def _plant_sim(p: dict[str, Any]) -> dict[str, Any]:
     from stages import plant_sim as stage
     from stages.control.serve import read_token
@@ -126,6 +154,8 @@ def _plant_sim(p: dict[str, Any]) -> dict[str, Any]:
     noise = sensor_noise_of(p["sensor_noise"])
     ctx = context(plant_sim, p)
     n = p["steps"] if p["steps"] is not None else ctx.config.dataset.steps_per_day
+    if p["opcua"] is not None:
+        return _over_opcua(ctx, p, day, level, n, target)
     if p["connect"] == "stdio":
         args = ["--date", day.isoformat(), "--run", f"plant-sim-{os.getpid()}-{os.urandom(3).hex()}", *child_args(p)]
         client = stage.StdioClient(args if p["background_planning"] else [*args, "--wait-for-plans"])

@@ -93,6 +93,10 @@ class Runtime:
         self._last_d: np.ndarray | None = None
         self._x_used: np.ndarray | None = None
         self.last_time: dt.datetime | None = None
+        self._plausible: tuple[dt.datetime, np.ndarray] | None = None  # the last measurement taken as true
+        self.extra: dict[str, Any] = {}  # columns a caller adds to every row (the bridge's), with their defaults
+        self._extra_now: dict[str, Any] = {}
+        self.recent: list[dict[str, Any]] = []  # the current day's rows, for the live page
         self.steps = 0  # requests answered (the log's row index)
         self.plans: dict[dt.date, DayPlan] = {}
         self.day: dt.date | None = None
@@ -288,6 +292,11 @@ class Runtime:
         seconds_left = 86400 - (m.time - dt.datetime.combine(date, dt.time())).total_seconds()
         if seconds_left <= PREPLAN_S and self.session is not None:  # tomorrow's plan, from tonight's reference
             self.request_plan(date + dt.timedelta(days=1), self._midnight_state(date + dt.timedelta(days=1)))
+        fault = self._implausible(m)
+        if fault is not None:  # a sensor fault, not the greenhouse: hold the last command, leave the controller be
+            self.warnings.append(fault)
+            self._x_used = m.x.copy()
+            return answer(m.time, k, self.last_u, "hold", self.session_plan, m.estimated, self.warnings)
         x = m.x.copy()
         if np.isnan(x[3]):  # carry the crop forward from the last step with the model's crop equation
             if self._crop_step is not None:
@@ -316,11 +325,29 @@ class Runtime:
             self.warnings.append(
                 f"NMPC solve failed ({getattr(res, 'status', '?')}): the shifted previous solution is applied"
             )
-        u = np.clip(u, 0.0, 1.0)
+        u = np.round(np.clip(u, 0.0, 1.0), 6)  # a valve has no use for 1e-147: the answer's resolution
         self.last_u = u
         self._crop_step = (x, u, m.d)  # B of the next step, if it is not measured
         return answer(m.time, k, u, source, self.session_plan, m.estimated, self.warnings,
                       solve_ms=float(getattr(res, "wall_ms", float("nan"))))
+
+    def _implausible(self, m: Measurement) -> str | None:
+        """Why ``m`` cannot be the greenhouse (T, C or RH moved further than ``control.max_jump`` per minute
+        allows since the last plausible measurement), or None; a plausible one becomes the reference."""
+        limits = np.asarray(self.cfg.control.max_jump, float)
+        if self._plausible is not None:
+            t0, x0 = self._plausible
+            minutes = max(1.0, (m.time - t0).total_seconds() / 60.0)
+            jump = np.abs(m.x[:3] - x0)
+            bad = np.flatnonzero(jump > limits * minutes)
+            if bad.size:
+                j = int(bad[0])
+                n, un = ("T", "C", "RH")[j], ("K", "ppm", "%")[j]
+                return (f"implausible measurement: x.{n} moved {x0[j]:g} -> {m.x[j]:g} {un} in {minutes:g} min "
+                        f"(more than control.max_jump {limits[j]:g} {un} per minute): a sensor fault? holding the "
+                        "last command")
+        self._plausible = (m.time, m.x[:3].copy())
+        return None
 
     def _midnight_state(self, date: dt.date) -> tuple[float, ...] | None:
         """The state a plan of ``date`` starts from: the current plan's reference at midnight, in the hard box
@@ -355,8 +382,30 @@ class Runtime:
              "warnings": "; ".join(out.get("warnings", [])), "estimated": ",".join(out.get("estimated", [])),
              "solve_ms": float(out.get("solve_ms", float("nan"))), "answer_ms": (time.perf_counter() - t0) * 1e3}
         )
+        row.update(self.extra)
         self._row = row
         self.steps += 1
+        if row["day"] is not None:
+            if self.recent and self.recent[-1]["day"] != row["day"]:
+                self.recent = []
+            self.recent.append(row)
+
+    def annotate(self, **columns: Any) -> None:
+        """Set columns of the step just answered (before it is logged); each must be one of ``extra``."""
+        unknown = set(columns) - set(self.extra)
+        if unknown:
+            raise KeyError(f"annotate: {sorted(unknown)} are not declared in Runtime.extra")
+        if getattr(self, "_row", None) is not None:
+            self._row.update(columns)
+
+    def refuse(self, reason: str) -> dict[str, Any]:
+        """Log a step that could not be asked (a failed read, say): the last command held, ``reason`` as its
+        error; the answer a request would have had."""
+        self.after()
+        t0 = time.perf_counter()
+        out = answer(None, None, self.last_u, "hold", self.session_plan, error=reason)
+        self._log(None, None, out, t0, error=reason)
+        return out
 
     def plan_json(self) -> dict[str, Any]:
         """Today's references as JSON (``GET /v1/plan``)."""
