@@ -64,6 +64,9 @@ def control(
     report_run: Annotated[str | None, typer.Option("--report", help="Print S, L, V [EUR], violation minutes and "
                                                                     "sources of run NAME, as evaluate scores them, and "
                                                                     "exit.")] = None,
+    html_file: Annotated[str | None, typer.Option("--html", metavar="FILE", help="With --report: write the run's "
+                                                                               "last day as the grower's page (the "
+                                                                               "page --http serves at /).")] = None,
     wait_for_plans: Annotated[bool, typer.Option("--wait-for-plans", help="An answer that is due a plan waits for it "
                                                                           "(the evaluated controller, for simulation); "
                                                                           "default: plans are solved in the background "
@@ -118,8 +121,12 @@ def _control(p: dict[str, Any]) -> int:
     from ghcli.control.runlog import report
 
     ctx = context(control, p, quiet=True)
+    if p["html_file"] is not None and p["report_run"] is None:
+        raise GhcliError("--html FILE: only with --report RUN (a running controller serves the page at GET /)")
     if p["report_run"] is not None:
         out = report(ctx.store, p["report_run"], ctx.config)
+        if p["html_file"] is not None:
+            out["html"] = str(_write_page(ctx, p["report_run"], p["html_file"]))
         print_json(out) if p["as_json"] else _print_report(out)
         return 0
     kind = controller_kind(p["controller_kind"], p["model"])
@@ -176,6 +183,34 @@ def _serve(ctx: Any, p: dict[str, Any], kind: str, weights: Any, train_key: str 
     return serve_stdio(rt, facts=facts) if host is None else serve_http(rt, host, port, token)
 
 
+def _write_page(ctx: Any, name: str, path: str) -> Any:
+    """The grower's page of run ``name``'s last day, with the plan it started the day with, into ``path``."""
+    import os
+    from pathlib import Path
+
+    from ghcli.control.page import render, view_of_rows
+    from ghcli.control.runlog import RunLog
+    from stages import plan as plan_stage
+
+    target = Path(path)
+    if target.suffix.lower() not in (".html", ".htm"):
+        raise GhcliError(f"--html {path!r}: expected an .html file name")
+    log = RunLog.open(ctx.store, name)
+    df = log.table()
+    day = str(df["day"].dropna().iloc[-1])
+    art = ctx.store.get(plan_stage.STAGE, log.about.get("plans", {}).get(day, "")) \
+        if log.about.get("plans", {}).get(day) else None
+    x_ref = plan_stage.from_artifact(art).x if art is not None else None
+    facts = {"controller": log.about.get("controller"), "run": name, "plan": log.about.get("plans", {}).get(day)}
+    view = view_of_rows(df[df["day"].isna() | (df["day"] == day)], ctx.config, "ghcli control", facts, x_ref,
+                        ctx.config.plan.dt)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp")
+    tmp.write_text(render(view), encoding="utf-8")
+    os.replace(tmp, target)
+    return target
+
+
 def _print_report(out: dict[str, Any]) -> None:
     t = Table(title=Text(f"control run {out['run']} ({out['controller']}): {out['first']} to {out['last']}"),
               caption=Text("S = V - L, L, V [EUR/day]; soft, hard: minutes outside the bounds; refused: "
@@ -188,3 +223,5 @@ def _print_report(out: dict[str, Any]) -> None:
                   " ".join(f"{k} {v}" for k, v in m["sources"].items()), f"{m['answer_ms_p99']:.2f}")
     Console().print(t, markup=False)
     echo(f"refused requests: {out['refused']}")
+    if out.get("html"):
+        echo(f"page: {out['html']}")

@@ -385,10 +385,10 @@ class Runtime:
         row.update(self.extra)
         self._row = row
         self.steps += 1
-        if row["day"] is not None:
-            if self.recent and self.recent[-1]["day"] != row["day"]:
-                self.recent = []
-            self.recent.append(row)
+        days = [r["day"] for r in self.recent if r["day"] is not None]
+        if row["day"] is not None and days and days[-1] != row["day"]:
+            self.recent = []  # a new day: the page shows today
+        self.recent.append(row)
 
     def annotate(self, **columns: Any) -> None:
         """Set columns of the step just answered (before it is logged); each must be one of ``extra``."""
@@ -417,6 +417,14 @@ class Runtime:
         return {"date": self.day.isoformat(), "plan": self.session_plan, "holding": self.holding, "time": t,
                 **{f"{n}_ref": x_ref[:-1, j].tolist() for j, n in enumerate(STATE_NAMES)},
                 **{f"{n}_ref": u_ref[:, j].tolist() for j, n in enumerate(INPUT_NAMES)}}
+
+    def page_view(self) -> Any:
+        """The grower's page of today (``ghcli.control.page``): plan, climate, commands, sources, S, L, V."""
+        from ghcli.control.page import view_of_rows
+
+        x_ref = None if self.session is None else self.session.references()[0]
+        facts = {"controller": self.kind, "run": self.log.path.name, "plan": self.session_plan}
+        return view_of_rows(self.recent, self.cfg, "ghcli control", facts, x_ref, self.dt_c, steps=self.steps)
 
     def health(self) -> dict[str, Any]:
         return {"status": "ok", "version": __version__, "controller": self.kind, "day": str(self.day),

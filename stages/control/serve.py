@@ -5,9 +5,10 @@ stderr only; end of input ends the run (exit 0) after the log is flushed.
 
 Protocol 1 over HTTP (FastAPI on uvicorn: a maintained ASGI stack whose request parsing, limits and
 keep-alive are well tested, with the same JSON bodies): ``POST /v1/step``, ``GET /v1/plan``,
-``GET /v1/health``.  It binds to 127.0.0.1 by default; any other address needs a token file, and then
-every request without ``Authorization: Bearer <token>`` gets 401 and changes nothing.  Bodies over
-64 kB get 413.  No endpoint reads or writes a path a request names.
+``GET /v1/health``; the grower's page at ``GET /``, which polls ``GET /v1/live`` (with a token, both take it
+as ``?token=`` too, since a browser sends no header).  It binds to 127.0.0.1 by default; any other address
+needs a token file, and then every request without ``Authorization: Bearer <token>`` gets 401 and changes
+nothing.  Bodies over 64 kB get 413.  No endpoint reads or writes a path a request names.
 """
 
 # no ``from __future__ import annotations`` here: FastAPI reads the endpoints' annotations as objects
@@ -80,10 +81,12 @@ def make_app(runtime: Any, token: str | None) -> Any:
     app = FastAPI(title="ghcli control", version="1", docs_url=None, redoc_url=None, openapi_url=None)
     lock = threading.Lock()
 
-    def authorised(request: Request) -> bool:
+    def authorised(request: Request, page: bool = False) -> bool:
         if token is None:
             return True
         given = request.headers.get("authorization", "")
+        if page and not given:  # a browser opening the page: ?token=... (its script passes it on)
+            given = f"Bearer {request.query_params.get('token', '')}"
         return hmac.compare_digest(given.encode(), f"Bearer {token}".encode())
 
     def denied() -> JSONResponse:
@@ -116,6 +119,30 @@ def make_app(runtime: Any, token: str | None) -> Any:
             return denied()
         with lock:
             return JSONResponse(runtime.plan_json())
+
+    @app.get("/")
+    def page(request: Request) -> Any:
+        from fastapi.responses import HTMLResponse
+
+        from ghcli.control.page import render
+
+        if not authorised(request, page=True):
+            return denied()
+        with lock:
+            view = runtime.page_view()
+        return HTMLResponse(render(view, live=True), headers={"Cache-Control": "no-store"})
+
+    @app.get("/v1/live")
+    def live(request: Request) -> Any:
+        from fastapi.responses import Response
+
+        from ghcli.control.page import live_json
+
+        if not authorised(request, page=True):
+            return denied()
+        with lock:
+            view = runtime.page_view()
+        return Response(live_json(view), media_type="application/json", headers={"Cache-Control": "no-store"})
 
     @app.get("/v1/health")
     def health(request: Request) -> JSONResponse:
