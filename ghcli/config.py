@@ -313,10 +313,8 @@ class IdentifyConfig:
 class ControlConfig:
     """``ghcli control`` and ``ghcli bridge``: what a running controller trusts (docs/control.md)."""
 
-    max_jump: tuple[float, ...] = par((5.0, 1500.0, 60.0), "[K, ppm, %] per minute", "a measured T, C or RH that moved further "
-                                      "than this since the last plausible measurement is a sensor fault: the last command is held. "
-                                      "The model's largest rates in a plausible climate are 1.1 K, 700 ppm and 49 % per minute "
-                                      "(full ventilation)", "A", **POS)
+    max_jump: tuple[float, ...] = par((5.0, 1500.0, 60.0), "[K, ppm, %] per minute", "T, C, RH moved further since the last plausible "
+                                      "measurement: a sensor fault, the last command held (docs/control.md)", "A", **POS)
 
 
 @dataclass(frozen=True)
