@@ -313,6 +313,8 @@ class IdentifyConfig:
 class ControlConfig:
     """``ghcli control`` and ``ghcli bridge``: what a running controller trusts (docs/control.md)."""
 
+    command_decimals: int = par(0, "-", "answers' commands rounded to this many decimals (6: to 1e-6); 0: as computed. evaluate "
+                                "rounds alike, so it stays the deployed controller", "A", lo=0, hi=12, legacy=0)
     max_jump: tuple[float, ...] = par((5.0, 1500.0, 60.0), "[K, ppm, %] per minute", "T, C, RH moved further since the last plausible "
                                       "measurement: a sensor fault, the last command held (docs/control.md)", "A", **POS)
 

@@ -38,7 +38,7 @@ STAGE = "evaluate"
 VERSION = STAGE_VERSIONS[STAGE]
 READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", "weather.error_tau_s",
          "weather.error_T_floor", "seed", "dataset.steps_per_day", "evaluate", "replan", "plant.model", "plant.error",
-         "plant.overrides")
+         "plant.overrides", "control.command_decimals")
 UPSTREAM = ("train", "weather")
 
 

@@ -45,12 +45,15 @@ def test_the_bridge_is_the_evaluated_controller(small_toml, shared_store, tmp_pa
     from tests.test_control import _evaluated
 
     root = shared_store.root
-    want = _evaluated(small_toml, root, "nmpc")
+    rounded = tmp_path / "rounded.toml"  # answers to 1e-6, and evaluate applying them so
+    rounded.write_text(small_toml.read_text() + "\n[control]\ncommand_decimals = 6\n")
+    want = _evaluated(rounded, root, "nmpc")
+    assert np.array_equal(want[list(INPUT_NAMES)], np.round(want[list(INPUT_NAMES)], 6))
     port = free_port()
     bmap = tmp_path / "sim.toml"
     bmap.write_text(plant_opcua.map_text(f"opc.tcp://127.0.0.1:{port}/", period_s=0.02, max_age_s=30.0))
     out = tmp_path / "traj.parquet"
-    common = ["--config", str(small_toml), "--cache-dir", str(root)]
+    common = ["--config", str(rounded), "--cache-dir", str(root)]
     sim = _popen("plant-sim", "--opcua", f"127.0.0.1:{port}", "--date", DATE, "--uncertainty", "0.1", *common,
                  "--out", str(out), "--json")
     bridge = _popen("bridge", "opcua", "--map", str(bmap), "--controller", "nmpc", "--date", DATE, "--wait-for-plans",
@@ -74,7 +77,7 @@ def test_the_bridge_is_the_evaluated_controller(small_toml, shared_store, tmp_pa
     log = _log(root, "bridge-nmpc")
     assert log["time"].is_unique and (log["step"] >= 0).all() and log["written"].all()
     u = log[list(INPUT_NAMES)].to_numpy()
-    assert np.array_equal(u, np.round(u, 6))  # the answers' resolution: no 9.99e-147
+    assert np.array_equal(u, np.round(u, 6))  # control.command_decimals = 6: no 9.99e-147 on the wire
 
 
 def _values(T: float = 20.0, C: float = 600.0, RH: float = 75.0) -> dict[str, float]:

@@ -607,7 +607,11 @@ def test_ctrl_c_during_the_nmpc_loop_exits_130(tmp_path):
     cache = tmp_path / "c"
     subprocess.run([sys.executable, "-m", "stages.cli", "plan", "--date", "2001-07-15", "--cache-dir", str(cache)],
                    check=True, capture_output=True)
-    res = _interrupt_when(["nmpc", "--date", "2001-07-15", "--uncertainty", "0.1"], "closed loop of", cache, 1.0)
+    # IPOPT's NMPC (tens of ms a step) outlasts the delay; the compiled SQP can finish within it
+    slow = tmp_path / "ipopt.toml"
+    slow.write_text('[nmpc]\nsolver = "ipopt"\n')
+    res = _interrupt_when(["nmpc", "--date", "2001-07-15", "--uncertainty", "0.1", "--config", str(slow)],
+                          "closed loop of", cache, 1.0)
     assert res.returncode == 130, res.stderr
     assert "interrupted" in res.stderr and "Traceback" not in res.stderr and "RuntimeError" not in res.stderr
     assert not (cache / "nmpc").exists() or not any((cache / "nmpc").iterdir())

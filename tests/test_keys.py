@@ -78,7 +78,8 @@ CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activati
            "evaluate.min_input": 0.05, "plan.start": "cold", "plan.n_steps": 282, "plan.coarse_factor": 4,
            "plan.ordering": "amd", "plant.model": "greenlight", "plant.greenlight_python": "/usr/bin/python3",
            "plant.overrides": {"k_U": 7.0}, "nmpc.disturbance": "estimated", "plant.error": 0.1,
-           "train.dagger_replan_share": 0.5, "train.dagger_plant_error": 0.1, "nmpc.disturbance_target": "none"}
+           "train.dagger_replan_share": 0.5, "train.dagger_plant_error": 0.1, "nmpc.disturbance_target": "none",
+           "identify.params": "k_U,k_leak"}
 # fields that act only together with another setting: varied, and compared, with it in place
 ACTIVE_WITH = {"nmpc.disturbance_tau_s": {"nmpc": {"disturbance": "estimated"}},
                "nmpc.disturbance_target": {"nmpc": {"disturbance": "estimated"}},

@@ -75,7 +75,7 @@ class DayRun:
 def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray,
                  ctrl: Controller, level: float, draw: int, n: int, x_start: np.ndarray | None = None,
                  kicks: dict[int, np.ndarray] | None = None, on_step: Callable[[int], None] | None = None,
-                 replanner: DayPlanner | None = None, plant: Any = None) -> DayRun:
+                 replanner: DayPlanner | None = None, plant: Any = None, as_answered: bool = False) -> DayRun:
     """``n`` control steps of ``date`` under ``ctrl`` on a plant.
 
     The plan (x (N+1, 4), u (N, 4)) gives the references; the plant sees the forecast plus the seeded error
@@ -85,7 +85,8 @@ def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndar
     the measured state (``ghcli.control.replan``); ``DayRun.replan`` has its facts.  ``plant`` (default
     ``ghcli.plants.factory.cvodes_plant`` of (date, draw): the model with the ``[plant]`` overrides and the
     random plant) may be ``evaluation_plant``'s GreenLight plant, which starts the day from its own spun-up
-    state (``GreenLightPlant.start``, under the grower's rules) and takes no kicks.
+    state (``GreenLightPlant.start``, under the grower's rules) and takes no kicks.  ``as_answered``: the
+    plant gets the commands as ``ghcli control`` answers them (``run_loop``).
     """
     refs, d_fc, d_act = day_inputs(cfg, rec, date, plan_x, plan_u, level, draw, n)
     kick = None
@@ -108,7 +109,8 @@ def simulate_day(cfg: Config, rec: WeatherRecord, date: dt.date, plan_x: np.ndar
         _, d_plan = day_weather(rec, date, cfg.plan.dt, cfg.plan.n_steps)
         rp = Replanner(cfg, replanner, date, np.asarray(plan_x), np.asarray(plan_u), d_plan, n,
                        disturbance=disturbance_source(ctrl))
-    res = run_loop(cfg, sim, ctrl, refs, d_fc, d_act, x0, n, kick=kick, on_step=on_step, replan=rp)
+    res = run_loop(cfg, sim, ctrl, refs, d_fc, d_act, x0, n, kick=kick, on_step=on_step, replan=rp,
+                   as_answered=as_answered)
     if rp is not None:  # the references the loop tracked
         refs = References(x_ref=res.x_ref, u_ref=res.u_ref, d_forecast=refs.d_forecast)
     return DayRun(res, refs, d_fc, d_act, rp.summary() if rp is not None else {})

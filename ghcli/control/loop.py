@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ghcli.config import Config
+from ghcli.control.protocol import as_sent
 from ghcli.control.session import Controller, ControlSession, Replan
 from ghcli.model.signals import INPUT_NAMES, N_W, NU, NX, STATE_NAMES, W_NAMES
 
@@ -57,13 +58,16 @@ def run_loop(cfg: Config, plant: Any, controller: Controller, refs: References, 
              d_actual_ext: np.ndarray, x0: np.ndarray, n: int,
              kick: Callable[[int, np.ndarray], np.ndarray] | None = None,
              on_step: Callable[[int], None] | None = None,
-             replan: Replan | None = None) -> LoopResult:
+             replan: Replan | None = None, as_answered: bool = False) -> LoopResult:
     """Simulate ``n`` control steps from ``x0``: the plant drives a ``ControlSession``.
 
     ``d_forecast_ext`` and ``d_actual_ext`` hold n + N rows (the horizon reaches past the
     last step).  ``kick(k, x)`` may return a perturbed plant state (dataset coverage).
     ``replan(k, x_k, d_k, forecast_k)`` may return new references (x_ref (n-k+1, 4), u_ref (n-k, 4))
-    from step k on (``ghcli.replan``), which the controller tracks from this step.
+    from step k on (``ghcli.replan``), which the controller tracks from this step.  ``as_answered``: the plant
+    gets each command as ``ghcli control`` answers it (``ghcli.control.protocol.as_sent``, rounded to
+    ``control.command_decimals``), which is how ``evaluate`` scores the deployed controller; labelling keeps the
+    controller's own.
     """
     x = np.empty((n + 1, NX))
     x_next = np.empty((n, NX))
@@ -72,11 +76,12 @@ def run_loop(cfg: Config, plant: Any, controller: Controller, refs: References, 
     x[0] = x0
     info: dict[str, list[Any]] = {}
     session = ControlSession(cfg, controller, refs.x_ref, refs.u_ref, d_forecast_ext, n, replan=replan)
+    decimals = cfg.control.command_decimals if as_answered else 0
     for k in range(n):
         if kick is not None:
             x[k] = kick(k, x[k])
         w[k], res = session.step(k, x[k], d_actual_ext[k])
-        u[k] = res.u
+        u[k] = as_sent(res.u, decimals) if decimals else res.u
         for name, value in vars(res).items():
             if name != "u":
                 info.setdefault(name, []).append(value)

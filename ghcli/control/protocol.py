@@ -35,11 +35,17 @@ from ghcli.model.signals import INPUT_NAMES
 PROTOCOL = 1
 SCHEMA = data_file("control_protocol_v1.schema.json")
 MAX_REQUEST_BYTES = 64 * 1024
-
 # Physically possible ranges of each measured value (a wider box than any climate's, narrower than nonsense).
 STATE_RANGE = {"T": (-30.0, 70.0), "C": (0.0, 10000.0), "RH": (0.0, 100.0), "B": (0.0, 100.0)}
 WEATHER_RANGE = {"T_out": (-60.0, 60.0), "C_out": (0.0, 10000.0), "RH_out": (0.0, 100.0), "H_out": (0.0, 100.0),
                  "Q_rad": (-50.0, 1500.0)}
+
+
+def as_sent(u: np.ndarray, decimals: int = 0) -> np.ndarray:
+    """A command as an answer carries it: within [0, 1], rounded to ``decimals`` (``control.command_decimals``;
+    0: as computed)."""
+    u = np.clip(np.asarray(u, float), 0.0, 1.0)
+    return np.round(u, decimals) if decimals > 0 else u
 
 
 class ProtocolError(ValueError):
@@ -152,13 +158,13 @@ SOURCES = ("network", "nmpc", "rules", "fallback", "guard", "band", "hold")
 
 def answer(time: dt.datetime | str | None, step: int | None, u: np.ndarray, source: str, plan: str | None,
            estimated: list[str] | None = None, warnings: list[str] | None = None, error: str | None = None,
-           **facts: Any) -> dict[str, Any]:
-    """The answer object; ``u`` is clipped to [0, 1], rounded to 1e-6 and any non-finite entry replaced by 0;
-    ``source`` is one of ``SOURCES``."""
+           decimals: int = 0, **facts: Any) -> dict[str, Any]:
+    """The answer object; ``u`` is clipped to [0, 1], rounded to ``decimals`` (0: not) and any non-finite entry
+    replaced by 0; ``source`` is one of ``SOURCES``."""
     if source not in SOURCES:
         raise ValueError(f"answer: unknown source {source!r}")
     u = np.asarray(u, float)
-    u = np.round(np.where(np.isfinite(u), np.clip(u, 0.0, 1.0), 0.0), 6)  # to 1e-6: no 9.99e-147 on the wire
+    u = as_sent(np.where(np.isfinite(u), u, 0.0), decimals)
     out: dict[str, Any] = {"time": time.isoformat() if isinstance(time, dt.datetime) else time, "step": step,
                            "u": {n: float(v) for n, v in zip(INPUT_NAMES, u, strict=True)}, "source": source,
                            "plan": plan, "estimated": list(estimated or []), "warnings": list(warnings or [])}

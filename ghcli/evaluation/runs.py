@@ -118,7 +118,7 @@ def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u:
             for name, ctrl, planner in todo:
                 t_day = time.perf_counter()
                 day = simulate_day(cfg, rec, date, plan_x, plan_u, ctrl, level, draw, n, on_step=on_step,
-                                   replanner=planner, plant=sim)
+                                   replanner=planner, plant=sim, as_answered=True)
                 m = run_metrics(cfg, day, sim, time.perf_counter() - t_day)
                 runs.append({"uncertainty": level, "date": date.isoformat(), "draw": draw, "controller": name, **m})
                 trajs.append(trajectory(day, level, date, draw, name))

@@ -11,6 +11,7 @@ variable) and ``--json`` (one JSON object on stdout, nothing else there).  Bad i
 
 from __future__ import annotations
 
+import signal
 from typing import Annotated
 
 import typer
@@ -66,4 +67,7 @@ for name, fn in (("ls", tools_cmd.cache_ls), ("verify", tools_cmd.cache_verify),
 
 def main() -> None:
     """Console-script entry point."""
-    app()
+    try:
+        app()
+    finally:  # the work is done and reported: a Ctrl-C during interpreter shutdown must not turn the exit into a kill
+        signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -27,7 +27,7 @@ from joblib.externals.loky.process_executor import ProcessPoolExecutor
 
 from ghcli import __version__
 from ghcli.control.assembly import evaluated_controllers, policy_extension
-from ghcli.control.protocol import Measurement, ProtocolError, answer, parse_request
+from ghcli.control.protocol import Measurement, ProtocolError, answer, as_sent, parse_request
 from ghcli.control.runlog import RunLog
 from ghcli.control.session import ControlSession, disturbance_source
 from ghcli.errors import GhcliError
@@ -325,7 +325,7 @@ class Runtime:
             self.warnings.append(
                 f"NMPC solve failed ({getattr(res, 'status', '?')}): the shifted previous solution is applied"
             )
-        u = np.round(np.clip(u, 0.0, 1.0), 6)  # a valve has no use for 1e-147: the answer's resolution
+        u = as_sent(u, self.cfg.control.command_decimals)  # the answer's resolution, as evaluate applies it
         self.last_u = u
         self._crop_step = (x, u, m.d)  # B of the next step, if it is not measured
         return answer(m.time, k, u, source, self.session_plan, m.estimated, self.warnings,
