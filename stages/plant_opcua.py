@@ -4,7 +4,9 @@ asyncua's server publishes the measurement of each step (nodes of ``NODES``, the
 fresh source timestamp, refreshed while it waits as a climate computer's sensors are), then waits for a
 command on all four command nodes (in %, 0-100) written after it; the plant steps with that command, which
 also becomes the actuators' positions.  A command that does not come within ``answer_timeout_s`` is the last
-one held, as a climate computer keeps its last value.  ``map_text`` is the bridge's map for these nodes.
+one held, as a climate computer keeps its last value.  With ``[control] command_decimals`` set, a command
+is read back at that resolution, so that the % on the wire (x 100, / 100) adds no rounding of its own and
+the plant steps on exactly what the controller sent.  ``map_text`` is the bridge's map for these nodes.
 """
 
 from __future__ import annotations
@@ -165,6 +167,8 @@ async def serve(ctx: RunContext, date: dt.date, level: float, draw: int, steps: 
             t0 = time.perf_counter()
             u, answered = await server.command(t0, answer_timeout_s, meas)
             latency = (time.perf_counter() - t0) * 1e3
+            if cfg.control.command_decimals:  # undo the % scaling's rounding: the command at its sent resolution
+                u = np.round(u, cfg.control.command_decimals)
             u = np.clip(u, 0.0, 1.0)
             x_next = sim.step(x, u, d_act[k])
             await server.set({ACTUATORS[n_]: 100.0 * u[j] for j, n_ in enumerate(INPUT_NAMES)})

@@ -71,9 +71,9 @@ def test_the_bridge_is_the_evaluated_controller(small_toml, shared_store, tmp_pa
     assert summary["answered"] == summary["written"] == 60 and summary["held"] == 0, summary
     got = pd.read_parquet(out)
     assert len(got) == len(want) == 60 and (got["source"] == "opcua").all()
-    for col in (*STATE_NAMES, *INPUT_NAMES):
+    for col in (*STATE_NAMES, *INPUT_NAMES):  # to the bit: the same plant, commands and order of arithmetic
         a, b = want[col].to_numpy(), got[col].to_numpy()
-        assert np.all(np.abs(a - b) <= 1e-6 * np.maximum(1.0, np.abs(a))), (col, np.max(np.abs(a - b)))
+        assert np.array_equal(a, b), (col, np.max(np.abs(a - b)))
     log = _log(root, "bridge-nmpc")
     assert log["time"].is_unique and (log["step"] >= 0).all() and log["written"].all()
     u = log[list(INPUT_NAMES)].to_numpy()
