@@ -3,6 +3,7 @@
     python scripts/tables.py --cache-dir cache KEY [--independent KEY2]
     python scripts/tables.py --cache-dir cache --plant-error KEY0,KEY1,KEY2,KEY3   # one per plant error
     python scripts/tables.py --cache-dir cache --greenlight GLKEY --own KEY       # GreenLight's plant and ghcli's
+    python scripts/tables.py --headline benchmarks/results/evaluate_headline_runs.parquet   # README's figures
 
 KEY (a prefix of at least 6 hex digits) is an ``ghcli evaluate`` artifact; KEY2, if given, the same
 network evaluated with ``weather.error_model = "independent"``.  Prints the main table (S, L, V,
@@ -271,6 +272,43 @@ def greenlight_table(gl: pd.DataFrame, own: pd.DataFrame) -> str:
     return "\n".join(out)
 
 
+def readme_table(df: pd.DataFrame) -> str:
+    """The README's table: S, L, V, violation minutes and step time per level and controller."""
+    out = ["| forecast error | controller | S (± 95 % CI) | L | V | soft [min] | hard [min] | step |",
+           "|---|---|---|---|---|---|---|---|"]
+    for level, g in df.groupby("uncertainty"):
+        if round(level * 100) not in (1, 10, 30):
+            continue
+        for name in ("rules", "nmpc", "network"):
+            s = g[g["controller"] == name]
+            ci = ci95(s["S_eur"].to_numpy())
+            out.append(f"| {level * 100:g} % | {LABEL[name]} | {s['S_eur'].mean():.2f} ± {ci:.2f} | "
+                       f"{s['L_eur'].mean():.2f} | {s['V_eur'].mean():.2f} | {s['soft_violation_min'].mean():.1f} | "
+                       f"{s['hard_violation_min'].mean():.1f} | {step(s['step_ms_mean'].mean())} |")
+    return "\n".join(out)
+
+
+def headline(df: pd.DataFrame, level: float = 0.01) -> dict[str, str]:
+    """The README's headline figures at ``level``, each as the text the README prints."""
+    g = df[np.isclose(df["uncertainty"], level)]
+    gain = _pair(g, "rules", "nmpc", "S_eur")
+    cash = {n: g[g["controller"] == n].sort_values(["date", "draw"]) for n in ("rules", "nmpc")}
+    cash_gain = ((cash["nmpc"]["V_eur"] - cash["nmpc"]["L_eur"] + cash["nmpc"]["L_penalty"]).to_numpy()
+                 - (cash["rules"]["V_eur"] - cash["rules"]["L_eur"] + cash["rules"]["L_penalty"]).to_numpy())
+    gp = imitation_gap(g, "nmpc", "network", Config().model.k_A_gh)
+    nm, nw = (g[g["controller"] == n]["step_ms_mean"].mean() for n in ("nmpc", "network"))
+    g10 = df[np.isclose(df["uncertainty"], 0.1)]
+    gain10 = _pair(g10, "rules", "nmpc", "S_eur") if len(g10) else np.zeros(2)
+    return {"gain": f"{gain.mean():+.0f} ± {ci95(gain):.0f} EUR a day",
+            "gain_10": f"{gain10.mean():+.0f} ± {ci95(gain10):.0f} EUR a day",
+            "worst": f"{gp['pct_L_worst_run']:.2f} % of that day's L",
+            "cash": f"{cash_gain.mean():+.0f} EUR",
+            "penalty": f"{gain.mean() - cash_gain.mean():+.0f} EUR",
+            "shortfall": f"{gp['eur_day']:.2f} ± {gp['eur_day_ci95']:.2f} EUR a day",
+            "shortfall_pct": f"{gp['pct_L']:.2f} % of the NMPC's L",
+            "speedup": f"{nm / nw:.0f}x faster"}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("key", nargs="?")
@@ -279,7 +317,15 @@ def main() -> None:
     ap.add_argument("--greenlight", help="an evaluation on GreenLight's plant (with --own: the same on ghcli's)")
     ap.add_argument("--own")
     ap.add_argument("--cache-dir", default="cache")
+    ap.add_argument("--headline", help="an evaluation's runs.parquet: the README's table and headline figures")
     args = ap.parse_args()
+    if args.headline:
+        df = pd.read_parquet(args.headline)
+        print(readme_table(df), "\n")
+        print(main_table(df), "\n")
+        for name, text in headline(df).items():
+            print(f"{name}: {text}")
+        return
     store = Store(args.cache_dir)
     if args.plant_error:
         print(plant_error_table([runs(store, k) for k in args.plant_error.split(",")]))

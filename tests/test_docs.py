@@ -4,10 +4,14 @@ figure and heading exists, and the README stays a front page (at most 250 lines)
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import re
 import shlex
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 import typer
 
@@ -210,3 +214,53 @@ def test_version_is_the_one_in_pyproject(runner) -> None:
     res = runner.invoke(app, ["--version"])
     assert res.exit_code == 0 and res.stdout.strip() == f"ghcli {version}", res.output
     assert f"## [{version}]" in (ROOT / "CHANGELOG.md").read_text(encoding="utf-8")
+
+
+# ---------------------------------------------------------------- figures rendered from result files
+HEADLINE_RUNS = ROOT / "benchmarks" / "results" / "evaluate_headline_runs.parquet"
+
+
+def _tables_module():
+    spec = importlib.util.spec_from_file_location("ghcli_doc_tables", ROOT / "scripts" / "tables.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def stale_figures(readme: str, results_md: str, runs: pd.DataFrame) -> list[str]:
+    """What in the README and docs/results.md differs from the figures rendered from the headline
+    evaluation's result file (``python scripts/tables.py --headline FILE``)."""
+    tables = _tables_module()
+    problems = []
+    if tables.readme_table(runs) not in readme:
+        problems.append("README: the results table differs from scripts/tables.py's readme_table")
+    if tables.main_table(runs) not in results_md:
+        problems.append("docs/results.md: the main table differs from scripts/tables.py's main_table")
+    for name, text in tables.headline(runs).items():
+        if text not in readme:
+            problems.append(f"README: headline figure {name} {text!r} not found")
+    return problems
+
+
+def test_headline_figures_are_those_of_their_result_file() -> None:
+    runs = pd.read_parquet(HEADLINE_RUNS)
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    results_md = (ROOT / "docs" / "results.md").read_text(encoding="utf-8")
+    assert stale_figures(readme, results_md, runs) == []
+    # the check bites: one cent changed in either page, or a figure restated, is found
+    s_nmpc = f"{runs[(runs['controller'] == 'nmpc') & np.isclose(runs['uncertainty'], 0.01)]['S_eur'].mean():.2f}"
+    assert s_nmpc in readme and s_nmpc in results_md
+    bumped = f"{float(s_nmpc) + 0.01:.2f}"
+    assert stale_figures(readme.replace(s_nmpc, bumped), results_md, runs)
+    assert stale_figures(readme, results_md.replace(s_nmpc, bumped), runs)
+    assert stale_figures(readme.replace("+55 EUR", "+56 EUR"), results_md, runs)
+    meta = json.loads((HEADLINE_RUNS.parent / "evaluate_headline.json").read_text())
+    assert meta["command"] in readme and meta["machine"] and meta["version"]
+
+
+def test_pages_name_only_the_current_version() -> None:
+    import tomllib
+
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    for m in re.finditer(r"\bversion (\d+\.\d+\.\d+)", (ROOT / "README.md").read_text(encoding="utf-8")):
+        assert m.group(1) == version, f"README names version {m.group(1)}, pyproject.toml {version}"
