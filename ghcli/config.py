@@ -310,6 +310,25 @@ class IdentifyConfig:
 
 
 @dataclass(frozen=True)
+class TuneConfig:
+    """The rules' set-points tuned per month by CMA-ES on days the evaluation does not use (``ghcli tune``,
+    ``ghcli.control.tuning``): the ``rules`` row of every evaluation; the set-points as written stay ``rules
+    (untuned)``."""
+
+    rules: bool = par(True, "-", "tune the rules per month (the rules row); off: the rules as written, no untuned row",
+                      legacy=False)
+    days: int = par(2, "-", "days of each month the rules are tuned on, spread over it (never an evaluated or test day)",
+                    lo=1, hi=31)
+    draws: int = par(1, "-", "forecast-error draws per tuning day", lo=1, hi=20)
+    uncertainty: float = par(0.01, "-", "forecast error the tuning days are simulated at (the rules see only the actual "
+                             "weather)", **NONNEG, hi=1.0)
+    popsize: int = par(8, "-", "CMA-ES population: candidate set-points per generation", lo=2, hi=200)
+    generations: int = par(4, "-", "CMA-ES generations; the rules as written are the first generation's first candidate",
+                           lo=1, hi=1000)
+    sigma: float = par(0.25, "-", "CMA-ES initial step, a share of each set-point's range", **POS, hi=1.0)
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     """``ghcli control`` and ``ghcli bridge``: what a running controller trusts (docs/control.md)."""
 
@@ -337,6 +356,7 @@ class Config:
     plant: PlantConfig = field(default_factory=PlantConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
+    tune: TuneConfig = field(default_factory=TuneConfig)
 
     @functools.cached_property
     def _canonical(self) -> str:
@@ -370,6 +390,8 @@ class Config:
         if self.nmpc.disturbance == "none":  # they act on the offset-free NMPC alone (evaluate's key adds them)
             for name in ("disturbance_tau_s", "disturbance_target"):
                 data["nmpc"].pop(name, None)
+        if not self.tune.rules:  # the tuning's settings do nothing without it
+            data["tune"] = {}
         if not self.evaluate.band:  # the band check's settings do nothing without it
             for name in ("band_eur_h", "band_c_soft"):
                 data["evaluate"].pop(name, None)

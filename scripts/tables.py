@@ -43,7 +43,8 @@ def step(ms: float) -> str:
     return f"{ms:.2f} ms" if ms >= 0.1 else f"{ms * 1e3:.2f} us"
 
 
-LABEL = {"rules": "rules", "nmpc": "NMPC", "nmpc_of": "offset-free NMPC", "network": "network",
+LABEL = {"rules": "rules", "rules_untuned": "rules as written", "nmpc": "NMPC", "nmpc_of": "offset-free NMPC",
+         "network": "network",
          "nmpc_replan": "re-planned NMPC", "nmpc_of_replan": "re-planned offset-free NMPC",
          "network_replan": "re-planned network"}
 
@@ -279,10 +280,14 @@ def readme_table(df: pd.DataFrame) -> str:
     for level, g in df.groupby("uncertainty"):
         if round(level * 100) not in (1, 10, 30):
             continue
-        for name in ("rules", "nmpc", "network"):
+        tuned = (g["controller"] == "rules_untuned").any()  # the rules row is then the tuned rules
+        for name in ("rules", "rules_untuned", "nmpc", "network"):
             s = g[g["controller"] == name]
+            if s.empty:
+                continue
             ci = ci95(s["S_eur"].to_numpy())
-            out.append(f"| {level * 100:g} % | {LABEL[name]} | {s['S_eur'].mean():.2f} ± {ci:.2f} | "
+            label = "tuned rules" if name == "rules" and tuned else LABEL[name]
+            out.append(f"| {level * 100:g} % | {label} | {s['S_eur'].mean():.2f} ± {ci:.2f} | "
                        f"{s['L_eur'].mean():.2f} | {s['V_eur'].mean():.2f} | {s['soft_violation_min'].mean():.1f} | "
                        f"{s['hard_violation_min'].mean():.1f} | {step(s['step_ms_mean'].mean())} |")
     return "\n".join(out)
@@ -299,7 +304,12 @@ def headline(df: pd.DataFrame, level: float = 0.01) -> dict[str, str]:
     nm, nw = (g[g["controller"] == n]["step_ms_mean"].mean() for n in ("nmpc", "network"))
     g10 = df[np.isclose(df["uncertainty"], 0.1)]
     gain10 = _pair(g10, "rules", "nmpc", "S_eur") if len(g10) else np.zeros(2)
-    return {"gain": f"{gain.mean():+.0f} ± {ci95(gain):.0f} EUR a day",
+    untuned = {}
+    if (g["controller"] == "rules_untuned").any():  # the rules row is the tuned rules; beside them as written
+        gu, tg = _pair(g, "rules_untuned", "nmpc", "S_eur"), _pair(g, "rules_untuned", "rules", "S_eur")
+        untuned = {"gain_untuned": f"{gu.mean():+.0f} ± {ci95(gu):.0f} EUR a day",
+                   "tuning_gain": f"{tg.mean():+.0f} ± {ci95(tg):.0f} EUR a day"}
+    return {"gain": f"{gain.mean():+.0f} ± {ci95(gain):.0f} EUR a day", **untuned,
             "gain_10": f"{gain10.mean():+.0f} ± {ci95(gain10):.0f} EUR a day",
             "worst": f"{gp['pct_L_worst_run']:.2f} % of that day's L",
             "cash": f"{cash_gain.mean():+.0f} EUR",

@@ -8,6 +8,7 @@ means with 95 % confidence intervals and the paired differences (``ghcli.evaluat
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 from pathlib import Path
@@ -18,6 +19,7 @@ import pandas as pd
 import pyarrow as pa
 
 from ghcli.control.assembly import offset_free_config, policy_extension
+from ghcli.control.rules import RuleSettings
 from ghcli.evaluation.runs import eval_date
 from ghcli.evaluation.summary import summarise
 from ghcli.evaluation.table import markdown
@@ -33,18 +35,21 @@ from ghcli.store.progress import stage_progress
 from ghcli.weather.records import WeatherRecord, with_absolute_source
 from stages import STAGE_VERSIONS
 from stages.plan import Plan
+from stages.work import workers
 
 STAGE = "evaluate"
 VERSION = STAGE_VERSIONS[STAGE]
 READS = ("model", "economics", "bounds", "plan", "nmpc", "weather.error_model", "weather.error_tau_s",
          "weather.error_T_floor", "seed", "dataset.steps_per_day", "evaluate", "replan", "plant.model", "plant.error",
-         "plant.overrides", "control.command_decimals")
+         "plant.overrides", "control.command_decimals", "tune")
 UPSTREAM = ("train", "weather")
 
 
 def key(ctx: RunContext, train_key: str, weather_key: str, levels: list[float], dates: list[dt.date],
-        policy_override: Any = None) -> str:
+        policy_override: Any = None, tune_key: str | None = None) -> str:
     extra = {"levels": levels, "dates": [d.isoformat() for d in dates], "override": repr(policy_override)}
+    if tune_key is not None:  # the tuned rules' artifact (``stages.tune``): its days and settings
+        extra["tuned_rules"] = tune_key
     if ctx.config.evaluate.offset_free:  # the offset-free NMPC beside the plain one: its estimator's settings
         extra["offset_free"] = offset_free_config(ctx.config).key_dict()["nmpc"]
     if ctx.config.plant.model == "greenlight":  # GreenLight's version, ghcli's actuators on it, the exporter
@@ -65,8 +70,10 @@ def record_days(rec: WeatherRecord) -> list[dt.date]:
 
 def evaluate(ctx: RunContext, rec: WeatherRecord, plans: dict[dt.date, Plan], levels: list[float],
              weights: PolicyWeights, train_art: Artifact, k: str, record_key: str, policy_override: Any = None,
-             jobs: int = 1) -> Artifact:
-    """Every controller on the days of ``plans`` x ``levels`` x ``evaluate.seeds`` draws, stored under ``k``."""
+             jobs: int = 1, tuned: dict[int, RuleSettings] | None = None, backend: str = "loky",
+             address: str | None = None) -> Artifact:
+    """Every controller on the days of ``plans`` x ``levels`` x ``evaluate.seeds`` draws, stored under ``k``;
+    ``tuned``: the tuned rules' set-points by month (the ``rules`` row; the untuned are ``rules_untuned``)."""
     cfg = with_absolute_source(ctx.config)
     dates, seeds = list(plans), cfg.evaluate.seeds
     compile_solvers(cfg, ctx.store, ("nmpc", "replan") if cfg.replan.every_s > 0 else ("nmpc",),
@@ -76,7 +83,7 @@ def evaluate(ctx: RunContext, rec: WeatherRecord, plans: dict[dt.date, Plan], le
     ext, path = (
         (None, "override") if policy_override is not None else policy_extension(ctx.store, weights, train_art.key)
     )
-    out = _run_days(ctx, cfg, plans, levels, weights, ext, policy_override, jobs)
+    out = _run_days(ctx, cfg, plans, levels, weights, ext, policy_override, jobs, tuned, backend, address)
     order = {d: i for i, d in enumerate(dates)}
     runs = [r for d in dates for r in out[d][0]]
     runs.sort(key=lambda r: (r["uncertainty"], order[dt.date.fromisoformat(r["date"])]))  # stable: draw, controller
@@ -88,7 +95,9 @@ def evaluate(ctx: RunContext, rec: WeatherRecord, plans: dict[dt.date, Plan], le
     summary["min_input"] = cfg.evaluate.min_input
     payload = {"version": VERSION, "levels": levels, "dates": [d.isoformat() for d in dates], "seeds": seeds,
                "weather": rec.name, "weather_key": record_key, "trained_on": train_art.meta["payload"].get("weather"),
-               "trained_on_key": train_art.meta["payload"].get("weather_key"), "replan_every_s": cfg.replan.every_s}
+               "trained_on_key": train_art.meta["payload"].get("weather_key"), "replan_every_s": cfg.replan.every_s,
+               "tuned_rules": None if tuned is None else {str(m): dataclasses.asdict(r)
+                                                          for m, r in sorted(tuned.items())}}
     tables = {"runs.parquet": pa.Table.from_pandas(runs_df, preserve_index=False),
               "trajectories.parquet": pa.Table.from_pandas(pd.concat(trajs, ignore_index=True), preserve_index=False)}
     files = {"results.md": markdown(summary, runs_df).encode(),
@@ -97,26 +106,32 @@ def evaluate(ctx: RunContext, rec: WeatherRecord, plans: dict[dt.date, Plan], le
 
 
 def _run_days(ctx: RunContext, cfg: Any, plans: dict[dt.date, Plan], levels: list[float], weights: PolicyWeights,
-              ext: str | None, policy_override: Any, jobs: int) -> dict[dt.date, tuple[list[dict], list[pd.DataFrame]]]:
+              ext: str | None, policy_override: Any, jobs: int, tuned: dict[int, RuleSettings] | None = None,
+              backend: str = "loky", address: str | None = None
+              ) -> dict[dt.date, tuple[list[dict], list[pd.DataFrame]]]:
     """``eval_date`` of every day: in this process (one job, one day, or a policy that cannot be pickled),
-    else one worker process per day."""
-    from joblib import Parallel, delayed, parallel_config
+    else one worker per day (``stages.work.workers``: joblib's processes or a Dask cluster)."""
+    from joblib import delayed
 
     root = str(ctx.store.root.resolve())
     seeds = cfg.evaluate.seeds
     out: dict[dt.date, tuple[list[dict], list[pd.DataFrame]]] = {}
+
+    def rules_of(d: dt.date) -> RuleSettings | None:
+        return None if tuned is None else tuned[d.month]
+
     with stage_progress(ctx.console, "evaluate", disable=ctx.quiet) as prog, interruptible() as flag:
         task = prog.add_task(f"closed loops ({len(plans)} days x {len(levels)} levels x {seeds} draws)",
                              total=len(plans), unit="days")
-        if jobs <= 1 or len(plans) == 1 or policy_override is not None:
+        if backend == "loky" and (jobs <= 1 or len(plans) == 1 or policy_override is not None):
             for d, p in plans.items():
                 out[d] = eval_date(cfg, root, d, p.x, p.u, levels, seeds, weights, ext, policy_override,
-                                   on_step=lambda _k: flag.check())
+                                   on_step=lambda _k: flag.check(), tuned_rules=rules_of(d))
                 prog.advance(task)
         else:
-            with parallel_config(backend="loky", n_jobs=min(jobs, len(plans))):
-                par = Parallel(return_as="generator_unordered")
-                for d, res in par(delayed(_eval_date_job)(cfg, root, d, p.x, p.u, levels, seeds, weights, ext)
+            with workers(min(jobs, len(plans)), backend, address) as par:
+                for d, res in par(delayed(_eval_date_job)(cfg, root, d, p.x, p.u, levels, seeds, weights, ext,
+                                                          rules_of(d))
                                   for d, p in plans.items()):
                     out[d] = res
                     prog.advance(task)
@@ -124,8 +139,10 @@ def _run_days(ctx: RunContext, cfg: Any, plans: dict[dt.date, Plan], levels: lis
 
 
 def _eval_date_job(cfg: Any, root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray, levels: list[float],
-                   seeds: int, weights: PolicyWeights, ext: str | None) -> tuple[dt.date, Any]:
-    return date, eval_date(cfg, root, date, plan_x, plan_u, levels, seeds, weights, ext, None)
+                   seeds: int, weights: PolicyWeights, ext: str | None,
+                   tuned_rules: RuleSettings | None) -> tuple[dt.date, Any]:
+    return date, eval_date(cfg, root, date, plan_x, plan_u, levels, seeds, weights, ext, None,
+                           tuned_rules=tuned_rules)
 
 
 def figures(ctx: RunContext, art: Artifact, out_dir: Path) -> list[str]:

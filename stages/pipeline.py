@@ -17,6 +17,7 @@ from typing import Any
 
 import pandas as pd
 
+from ghcli.control.tuning import NAMES as TUNED_NAMES
 from ghcli.errors import GhcliError
 from ghcli.store.artifacts import Artifact
 from ghcli.store.context import RunContext, StageResult
@@ -28,6 +29,7 @@ from stages import identify as identify_stage
 from stages import nmpc as nmpc_stage
 from stages import plan as plan_stage
 from stages import train as train_stage
+from stages import tune as tune_stage
 from stages import weather as weather_stage
 from stages.work import check_args
 
@@ -173,7 +175,8 @@ def export(ctx: RunContext, fmt: str, out: Path, model: str | None = None) -> St
 
 # ---------------------------------------------------------------- the evaluation
 def evaluation(ctx: RunContext, levels: list[float], date: str | None = None, plot: Path | None = None, jobs: int = 1,
-               model: str | None = None, window: bool = False, policy_override: Any = None) -> StageResult:
+               model: str | None = None, window: bool = False, policy_override: Any = None, backend: str = "loky",
+               address: str | None = None) -> StageResult:
     """``ghcli evaluate``: every controller on ``evaluate.days`` days (or ``date``) x ``evaluate.seeds`` draws.
 
     Without ``model``: the configured pipeline (dataset and network on ``weather.source``, generated and trained if
@@ -182,19 +185,21 @@ def evaluation(ctx: RunContext, levels: list[float], date: str | None = None, pl
     ``dataset.months`` window if ``window`` (the user gave one), else over the network's held-out test days if
     this is the record it was trained on, else over the whole record.  Every input is checked before any work.
     """
-    check_args(jobs)
+    check_args(jobs, backend, address)
     if ctx.config.plant.model == "greenlight":  # GreenLight's interpreter and its export, before any work
         from ghcli.plants.factory import greenlight_export
 
         greenlight_export(ctx.config, ctx.store)
     rec, train_art, dates = _evaluation_days(ctx, model, window, date, jobs)
-    k = evaluate_stage.key(ctx, train_art.key, weather_key(ctx, rec), levels, dates, policy_override)
+    days, tune_key = rules_tuning(ctx, rec, train_art, dates, model)
+    k = evaluate_stage.key(ctx, train_art.key, weather_key(ctx, rec), levels, dates, policy_override, tune_key)
     art = ctx.store.get(evaluate_stage.STAGE, k) if policy_override is None else None
     cached = art is not None
+    tuned = tuned_rules(ctx, rec, days, tune_key, jobs, backend, address) if tune_key is not None else None
     if art is None:
         plans = {d: plan(ctx, rec, d)[0] for d in dates}
         art = evaluate_stage.evaluate(ctx, rec, plans, levels, train_stage.load_weights(train_art), train_art, k,
-                                      record_key(ctx, rec), policy_override, jobs)
+                                      record_key(ctx, rec), policy_override, jobs, tuned, backend, address)
     artifacts = [str(art.file(n)) for n in ("runs.parquet", "trajectories.parquet", "results.md", "results.json")]
     if plot is not None:
         artifacts += evaluate_stage.figures(ctx, art, plot)
@@ -203,7 +208,65 @@ def evaluation(ctx: RunContext, levels: list[float], date: str | None = None, pl
              "seeds": p.get("seeds")}
     metrics = {**art.meta["metrics"], "weather": about["weather"], "trained_on": about["trained_on"],
                "dates": about["dates"]}
+    if tuned is not None:
+        metrics["tuned_rules"] = {str(m): {n: getattr(s, n) for n in TUNED_NAMES} for m, s in sorted(tuned.items())}
+        artifacts.append(str(ctx.store.get(tune_stage.STAGE, tune_key).file("settings.parquet")))
     return StageResult(evaluate_stage.STAGE, k, cached, artifacts, metrics, {"about": about})
+
+
+def tuning(ctx: RunContext, model: str | None = None, window: bool = False, jobs: int = 1, backend: str = "loky",
+           address: str | None = None) -> StageResult:
+    """``ghcli tune``: the rules tuned for the months ``ghcli evaluate`` with the same options evaluates, from the
+    store or tuned now.  Without ``model`` no network is trained: its test days come from the split ``train``
+    makes of the configured season."""
+    check_args(jobs, backend, address)
+    if not ctx.config.tune.rules:
+        raise GhcliError("tune.rules is off: there is nothing to tune (set [tune] rules = true)")
+    if model is None:
+        rec, days = season(ctx)
+        val, test = tune_stage.split_of(ctx, days)
+        dates = evaluate_stage.spread(sorted(dt.date.fromisoformat(d) for d in test), ctx.config.evaluate.days)
+        tdays = tune_stage.tuning_days(ctx, rec, val, test, dates)
+        k = tune_stage.key(ctx, record_key(ctx, rec), tdays)
+    else:
+        rec, train_art, dates = _evaluation_days(ctx, model, window, None, jobs)
+        tdays, k = rules_tuning(ctx, rec, train_art, dates, model)
+        assert k is not None
+    art = ctx.store.get(tune_stage.STAGE, k)
+    cached = art is not None
+    if art is None:
+        art = tune_stage.tune(ctx, tdays, k, record_key(ctx, rec), jobs, backend, address)
+    settings = tune_stage.settings_of(ctx.config, art)
+    metrics = {**art.meta["metrics"],
+               "tuned_rules": {str(m): {n: getattr(v, n) for n in TUNED_NAMES} for m, v in sorted(settings.items())},
+               "days": art.meta["payload"]["days"]}
+    files = [str(art.file("settings.parquet")), str(art.file("history.parquet"))]
+    return StageResult(tune_stage.STAGE, k, cached, files, metrics)
+
+
+def rules_tuning(ctx: RunContext, rec: WeatherRecord, train_art: Artifact, dates: list[dt.date],
+                 model: str | None) -> tuple[dict[int, list[dt.date]], str | None]:
+    """The tuning days of every evaluated month and the tune artifact's key (None: ``tune.rules`` off).  On
+    the record the network was trained on, its validation days come first and its test days never."""
+    if not ctx.config.tune.rules:
+        return {}, None
+    val: set[str] = set()
+    test = set(train_art.meta["metrics"].get("test_days", []))
+    if model is None:
+        val, test = tune_stage.split_of(ctx, season(ctx)[1])
+    elif train_art.meta["payload"].get("weather_key") != record_key(ctx, rec):
+        test = set()  # another record: only the evaluated days are kept out
+    days = tune_stage.tuning_days(ctx, rec, val, test, dates)
+    return days, tune_stage.key(ctx, record_key(ctx, rec), days)
+
+
+def tuned_rules(ctx: RunContext, rec: WeatherRecord, days: dict[int, list[dt.date]], k: str, jobs: int = 1,
+                backend: str = "loky", address: str | None = None) -> dict[int, Any]:
+    """The tuned rules' set-points of every month of ``days`` (``RuleSettings``), from the store or tuned now."""
+    art = ctx.store.get(tune_stage.STAGE, k)
+    if art is None:
+        art = tune_stage.tune(ctx, days, k, record_key(ctx, rec), jobs, backend, address)
+    return tune_stage.settings_of(ctx.config, art)
 
 
 def _evaluation_days(ctx: RunContext, model: str | None, window: bool, date: str | None,

@@ -36,6 +36,11 @@ patience = 8
 
 [evaluate]
 days = 1
+
+[tune]
+days = 1
+popsize = 4
+generations = 2
 """
 
 

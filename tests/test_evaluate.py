@@ -20,7 +20,8 @@ def result(small_ctx, small_policy):
 
 def test_table_and_s_equals_v_minus_l(result):
     runs = pd.read_parquet(result.artifacts[0])
-    assert len(runs) == 2 * 3  # 2 levels x 1 day x 3 controllers (the rules, the NMPC, the network)
+    assert len(runs) == 2 * 4  # 2 levels x 1 day x 4 controllers (the rules tuned and as written, NMPC, network)
+    assert set(runs["controller"]) == {"rules", "rules_untuned", "nmpc", "network"}
     # every run's S, L and V recomputed from its trajectory, independently of ghcli.economics
     from ghcli.config import Config
 
@@ -42,13 +43,14 @@ def test_table_and_s_equals_v_minus_l(result):
         assert row["L_eur"] == pytest.approx(L, rel=1e-9) and row["V_eur"] == pytest.approx(V, rel=1e-9, abs=1e-9)
         assert row["S_eur"] == pytest.approx(V - L, rel=1e-9, abs=1e-9)
     for level in ("0.01", "0.1"):
-        for name in ("rules", "nmpc", "network"):
+        for name in ("rules", "rules_untuned", "nmpc", "network"):
             s = result.metrics[level][name]
             assert {"S_eur", "L_eur", "V_eur", "step_ms_mean", "step_ms_sd", "hard_violation_min", "soft_violation_min",
                     "fallbacks"} <= set(s)
     md = open(result.artifacts[2]).read()
     assert "| 1 % | nmpc |" in md and "| 10 % | network |" in md and "| 1 % | rules |" in md
-    assert set(result.metrics["0.01"]["paired_vs_rules"]) == {"nmpc", "network"}
+    assert "| 1 % | rules_untuned |" in md
+    assert set(result.metrics["0.01"]["paired_vs_rules"]) == {"nmpc", "network", "rules_untuned"}
 
 
 def test_same_seed_same_table(small_ctx, small_policy, result):
@@ -122,7 +124,7 @@ def test_cli_json(runner, small_ctx, small_policy, small_toml):
         runner,
         ["evaluate", "--uncertainty", "0.1", "--config", str(small_toml), "--cache-dir", str(small_ctx.store.root)],
     )
-    assert out["stage"] == "evaluate" and len(out["artifacts"]) == 4
+    assert out["stage"] == "evaluate" and len(out["artifacts"]) == 5  # runs, trajectories, results, tuned rules
     assert set(out["metrics"]["0.1"]) >= {"nmpc", "network", "paired_S_diff_eur"}
 
 

@@ -22,10 +22,11 @@ from ghcli.solvers import compiled
 from ghcli.store.artifacts import Store
 from ghcli.store.context import RunContext
 from ghcli.weather.records import load_weather
-from stages import evaluate, generate, nmpc, plan, train, weather
+from stages import evaluate, generate, nmpc, plan, train, tune, weather
 
 DAY = dt.date(2001, 5, 1)  # inside the labelled days of every variation below
-MODULES = {"weather": weather, "plan": plan, "nmpc": nmpc, "generate": generate, "train": train, "evaluate": evaluate}
+MODULES = {"weather": weather, "plan": plan, "nmpc": nmpc, "generate": generate, "train": train, "evaluate": evaluate,
+           "tune": tune}
 READS = {name: m.READS for name, m in MODULES.items()} | {"shard": generate.SHARD_READS, "solver": compiled.READS}
 UPSTREAM = {name: m.UPSTREAM for name, m in MODULES.items()} | {"shard": generate.SHARD_UPSTREAM, "solver": ()}
 
@@ -58,7 +59,8 @@ def all_keys(cfg: Config) -> dict[str, str]:
     tk = train.key(ctx, dk, 0)
     return {"weather": weather.key(ctx, rec, 300), "plan": pk, "nmpc": nmpc.key(ctx, pk, DAY, 0.1),
             "shard": generate.shard_key(ctx, wk, DAY), "generate": dk, "train": tk,
-            "evaluate": evaluate.key(ctx, tk, wk, [0.1], [DAY]), "solver": compiled.key(cfg, "cc (test) 1.0")}
+            "evaluate": evaluate.key(ctx, tk, wk, [0.1], [DAY]), "solver": compiled.key(cfg, "cc (test) 1.0"),
+            "tune": tune.key(ctx, weather.key(ctx, rec, 300), {DAY.month: [DAY]})}
 
 
 def leaf_fields(cfg: Config) -> list[str]:

@@ -11,7 +11,7 @@ import numpy as np
 
 from ghcli.config import Config
 from ghcli.control.network import NetworkController
-from ghcli.control.rules import RulesController
+from ghcli.control.rules import RulesController, RuleSettings
 from ghcli.control.session import Controller
 from ghcli.learning.export import ExtensionPolicy, compile_extension
 from ghcli.learning.policy import NumpyPolicy, PolicyWeights
@@ -95,6 +95,7 @@ def evaluated_controllers(cfg: Config, store: Store, weights: PolicyWeights | No
     return Controllers(with_minimum(cfg, tracking_nmpc(cfg, store)), with_minimum(cfg, net))
 
 
-def rules_controller(cfg: Config) -> Any:
-    """The grower's rules inside the soft band (``ghcli.control.rules``), with the actuators' minimum."""
-    return with_minimum(cfg, RulesController(cfg))
+def rules_controller(cfg: Config, settings: RuleSettings | None = None) -> Any:
+    """The grower's rules (``ghcli.control.rules``; default: the set-points inside the soft band), with the
+    actuators' minimum."""
+    return with_minimum(cfg, RulesController(cfg, settings))

@@ -13,6 +13,7 @@ from ghcli.config import Config
 from ghcli.control.assembly import evaluated_controllers, offset_free_config, rules_controller, with_minimum
 from ghcli.control.day import DayRun, simulate_day
 from ghcli.control.loop import timing_stats, tracking_rmse
+from ghcli.control.rules import RuleSettings
 from ghcli.learning.policy import PolicyWeights
 from ghcli.model.economics import score
 from ghcli.model.signals import INPUT_NAMES, STATE_NAMES
@@ -49,15 +50,19 @@ def greenlight_costs(m: dict[str, float], cfg: Config) -> dict[str, float]:
 
 
 def variants(cfg: Config, store: Store, weights: PolicyWeights | None, ext: str | None,
-             policy_override: Any = None) -> list[tuple[str, Any, Any]]:
-    """(name, controller, re-planner or None) of every run of a day: the rules, the NMPC, the offset-free NMPC
+             policy_override: Any = None, tuned_rules: RuleSettings | None = None) -> list[tuple[str, Any, Any]]:
+    """(name, controller, re-planner or None) of every run of a day: the rules (tuned, with ``tuned_rules``,
+    and then the rules as written beside them as ``rules_untuned``), the NMPC, the offset-free NMPC
     (``evaluate.offset_free``) and the network on the static plan and, with ``replan.every_s`` > 0, the
     model-based ones again re-planning (``nmpc_replan``, ``network_replan``, ...)."""
     nmpc, net = evaluated_controllers(cfg, store, weights, ext, policy_override)
     tracking = [("nmpc", nmpc), ("network", net)]
     if cfg.evaluate.offset_free:
         tracking.insert(1, ("nmpc_of", with_minimum(cfg, tracking_nmpc(offset_free_config(cfg), store))))
-    out = [("rules", rules_controller(cfg), None), *[(name, ctrl, None) for name, ctrl in tracking]]
+    rules = [("rules", rules_controller(cfg), None)]
+    if tuned_rules is not None:
+        rules = [("rules", rules_controller(cfg, tuned_rules), None), ("rules_untuned", rules_controller(cfg), None)]
+    out = [*rules, *[(name, ctrl, None) for name, ctrl in tracking]]
     if cfg.replan.every_s > 0:
         rp = replanner(cfg, store)
         out += [(f"{name}_replan", ctrl, rp) for name, ctrl in tracking]
@@ -104,14 +109,14 @@ def trajectory(day: DayRun, level: float, date: dt.date, draw: int, name: str) -
 
 def eval_date(cfg: Config, root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray, levels: list[float],
               seeds: int, weights: PolicyWeights | None, ext: str | None, policy_override: Any = None,
-              on_step: Any = None) -> tuple[list[dict], list[pd.DataFrame]]:
+              on_step: Any = None, tuned_rules: RuleSettings | None = None) -> tuple[list[dict], list[pd.DataFrame]]:
     """Every level x draw x controller (``variants``) of one day, in a worker process or in-process: rows and
     trajectories, all on the same plant and actual weather."""
     store = Store(root)
     n = cfg.dataset.steps_per_day
     rec = cached_record(cfg.weather.source, cfg.weather.co2_out_ppm, cfg.weather.max_gap_s)
     runs, trajs = [], []
-    todo = variants(cfg, store, weights, ext, policy_override)
+    todo = variants(cfg, store, weights, ext, policy_override, tuned_rules)
     for level in levels:
         for draw in range(seeds):
             sim = evaluation_plant(cfg, store, date, draw)  # the same plant for every controller and level

@@ -14,7 +14,8 @@ from ghcli.evaluation.runs import REPLAN_REPORT
 from ghcli.model.economics import PART_NAMES
 
 # nmpc_of: the offset-free NMPC (evaluate.offset_free); *_replan with replan.every_s > 0
-CONTROLLERS = ("rules", "nmpc", "nmpc_of", "network", "nmpc_replan", "nmpc_of_replan", "network_replan")
+CONTROLLERS = ("rules", "rules_untuned", "nmpc", "nmpc_of", "network", "nmpc_replan", "nmpc_of_replan",
+               "network_replan")
 PAIRED_VS_NMPC = ("S_eur", "rmse_T", "rmse_C", "rmse_RH", "hard_violation_min")
 GREENLIGHT_REPORT = ("gl_heat_kWh", "gl_co2_kg", "gl_cool_el_kWh", "gl_ch2o_g_m2", "gl_transpiration_kg_m2")
 REPORT = ("S_eur", "L_eur", "V_eur", *PART_NAMES, "biomass_kg_m2", "heat_kWh", "cool_kWh", "co2_kg",
@@ -92,7 +93,7 @@ def summarise(runs: pd.DataFrame, area_m2: float = 1000.0) -> dict[str, Any]:
                 col: dict(zip(("mean", "ci95"), _paired(g, "nmpc", name, col), strict=True)) for col in PAIRED_VS_NMPC
             }
             for name in present
-            if name not in ("nmpc", "rules")
+            if name not in ("nmpc", "rules", "rules_untuned")
         }
         if "rules" in present:  # what optimal control gains over the grower's rules, paired
             entry["paired_vs_rules"] = {

@@ -13,17 +13,29 @@ from rich.text import Text
 from ghcli.evaluation.summary import CONTROLLERS
 
 # short names of the controllers on the terminal (results.md and results.json keep the run names)
-LABELS = {"rules": "rules", "nmpc": "NMPC", "nmpc_of": "NMPC of", "network": "net", "nmpc_replan": "NMPC re",
+LABELS = {"rules": "rules", "rules_untuned": "rules untuned",
+          "nmpc": "NMPC", "nmpc_of": "NMPC of", "network": "net", "nmpc_replan": "NMPC re",
           "nmpc_of_replan": "NMPC of re", "network_replan": "net re"}
+
+
+def level_entries(summary: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """The per-level entries of an evaluation summary (its keys that are uncertainty levels)."""
+    out = []
+    for level, entry in summary.items():
+        try:
+            float(level)
+        except ValueError:
+            continue
+        if isinstance(entry, dict):
+            out.append((level, entry))
+    return out
 
 
 def markdown(summary: dict[str, Any], runs: pd.DataFrame) -> str:
     """Tables I and II of the paper, as measured here (and static against re-planned, if run)."""
     lines = ["| uncertainty | controller | S [EUR] | L [EUR] | V [EUR] | soft viol. [min] | hard viol. [min] | "
              "step mean [ms] | step SD [ms] | fallbacks | runs |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for level, entry in summary.items():
-        if not isinstance(entry, dict):
-            continue
+    for level, entry in level_entries(summary):
         for name in CONTROLLERS:
             if name not in entry:
                 continue
@@ -35,22 +47,21 @@ def markdown(summary: dict[str, Any], runs: pd.DataFrame) -> str:
     lines.append("")
     lines.append("| uncertainty | controller | paired S - rules' S [EUR] |")
     lines.append("|---|---|---|")
-    for level, entry in summary.items():
-        for name, d in (entry.get("paired_vs_rules", {}) if isinstance(entry, dict) else {}).items():
+    for level, entry in level_entries(summary):
+        for name, d in entry.get("paired_vs_rules", {}).items():
             lines.append(f"| {float(level) * 100:g} % | {name} | {d['mean']:+.2f} ± {d['ci95']:.2f} |")
     lines.append("")
     lines.append("| uncertainty | paired S diff network - NMPC [EUR] | S ratio network/NMPC | speed-up per step |")
     lines.append("|---|---|---|---|")
-    for level, entry in summary.items():
-        if isinstance(entry, dict):
-            lines.append(f"| {float(level) * 100:g} % | {entry['paired_S_diff_eur']:.2f} ± "
-                         f"{entry['paired_S_diff_ci95']:.2f} | {entry['S_ratio']:.4f} | {entry['speedup']:.0f}x |")
-    if any(isinstance(e, dict) and "replan_gain" in e for e in summary.values()):
+    for level, entry in level_entries(summary):
+        lines.append(f"| {float(level) * 100:g} % | {entry['paired_S_diff_eur']:.2f} ± "
+                     f"{entry['paired_S_diff_ci95']:.2f} | {entry['S_ratio']:.4f} | {entry['speedup']:.0f}x |")
+    if any("replan_gain" in e for _, e in level_entries(summary)):
         lines += ["",
                   "| uncertainty | controller | re-planned - static: S [EUR] | soft viol. [min] | hard viol. [min] | "
                   "re-plans/day | re-plan time [s/day] |", "|---|---|---|---|---|---|---|"]
-        for level, entry in summary.items():
-            if not (isinstance(entry, dict) and "replan_gain" in entry):
+        for level, entry in level_entries(summary):
+            if "replan_gain" not in entry:
                 continue
             for name, gain in entry["replan_gain"].items():
                 r = entry[f"{name}_replan"]
@@ -88,9 +99,7 @@ def terminal(metrics: dict[str, Any], about: dict[str, Any], key: str, cached: b
     for col in ("unc.", "ctrl", "S ± CI", "L", "V", "soft", "hard", "step", "fb"):
         t.add_column(col, justify="right", no_wrap=True)
     label = LABELS
-    for level, entry in metrics.items():
-        if not isinstance(entry, dict):
-            continue
+    for level, entry in level_entries(metrics):
         for name in CONTROLLERS:
             if name not in entry:
                 continue

@@ -16,7 +16,16 @@ from typing import Annotated
 
 import typer
 
-from stages.cli import bridge_cmd, control_cmd, evaluate_cmd, identify_cmd, plant_sim_cmd, stages_cmd, tools_cmd
+from stages.cli import (
+    bridge_cmd,
+    control_cmd,
+    evaluate_cmd,
+    identify_cmd,
+    plant_sim_cmd,
+    stages_cmd,
+    tools_cmd,
+    tune_cmd,
+)
 from stages.cli.common import Group, echo
 
 app = typer.Typer(
@@ -53,7 +62,7 @@ def _root(
 
 for name, fn in (("weather", stages_cmd.weather_command), ("plan", stages_cmd.plan), ("nmpc", stages_cmd.nmpc),
                  ("generate", stages_cmd.generate), ("train", stages_cmd.train), ("export", stages_cmd.export),
-                 ("evaluate", evaluate_cmd.evaluate), ("identify", identify_cmd.identify),
+                 ("tune", tune_cmd.tune), ("evaluate", evaluate_cmd.evaluate), ("identify", identify_cmd.identify),
                  ("control", control_cmd.control), ("plant-sim", plant_sim_cmd.plant_sim), ("bench", tools_cmd.bench)):
     app.command(name)(fn)
 app.add_typer(cache_app, name="cache")

@@ -184,6 +184,9 @@ SafetyOpt = setting(bool | None, "--safety/--no-safety", "evaluate.safety",
 MonthsOpt = setting(float | None, "--months", "dataset.months",
                     "Months of days to label (30.44 d each, at most the record's length)")
 StartOpt = setting(str | None, "--start", "dataset.start", "First day, MM-DD or YYYY-MM-DD")
+BackendOpt = Annotated[str, typer.Option("--backend",
+                                         help="loky (local processes) or dask (a cluster, with --address).")]
+AddressOpt = Annotated[str | None, typer.Option("--address", help="Dask scheduler, tcp://host:port.")]
 
 
 def parse_levels(text: str) -> list[float]:

@@ -9,10 +9,13 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
+from ghcli.control.tuning import lines as tuned_lines
 from ghcli.errors import GhcliError
 from ghcli.evaluation.table import terminal
 from stages import pipeline
 from stages.cli.common import (
+    AddressOpt,
+    BackendOpt,
     BandOpt,
     CacheOpt,
     ConfigOpt,
@@ -72,6 +75,8 @@ def evaluate(
     jobs: Annotated[int | None, typer.Option("--jobs", help="Worker processes for the closed loops (one day each) "
                                                        "and, if it must be generated, the dataset [default: all "
                                                        "cores].")] = None,
+    backend: BackendOpt = "loky",
+    address: AddressOpt = None,
     replan_every: ReplanOpt = None,
     plant_error: Annotated[
         str | None,
@@ -90,10 +95,12 @@ def evaluate(
 ) -> None:
     """Compare the rules, the NMPC and the network in closed loop (the paper's Tables I and II).
 
-    Finds or computes plan, dataset and network through the store (on --weather, the whole pipeline
-    runs on that climate). Reports per level and controller S, L, V [EUR], minutes outside the
-    soft/hard bounds, time per control step [ms] and fallbacks, with 95 % confidence intervals and
-    the paired difference network - NMPC; --json has every figure.
+    Finds or computes plan, dataset, network and the tuned rules through the store (on --weather, the
+    whole pipeline runs on that climate). The rules row is the grower's rules tuned per month on days the
+    evaluation does not use (ghcli tune; the rules as written: rules_untuned). Reports per level and
+    controller S, L, V [EUR], minutes outside the soft/hard bounds, time per control step [ms] and
+    fallbacks, with 95 % confidence intervals and the paired difference network - NMPC; --json has every
+    figure.
     """
     params = dict(locals())
 
@@ -114,9 +121,11 @@ def evaluate(
         n_jobs = (os.cpu_count() or 1) if jobs is None else jobs
         window = start is not None or months is not None
         if plot is None:
-            return pipeline.evaluation(ctx, levels, date, None, n_jobs, model=model, window=window)
+            return pipeline.evaluation(ctx, levels, date, None, n_jobs, model=model, window=window, backend=backend,
+                                       address=address)
         with out_dir(plot, "--plot") as figures:
-            return pipeline.evaluation(ctx, levels, date, figures, n_jobs, model=model, window=window)
+            return pipeline.evaluation(ctx, levels, date, figures, n_jobs, model=model, window=window,
+                                       backend=backend, address=address)
 
     for error in one_line_errors(checked):
         res = one_line_errors(lambda e=error: go(e))
@@ -124,5 +133,8 @@ def evaluate(
             emit(res, True, "evaluate")
             continue
         Console().print(terminal(res.metrics, res.tables.get("about", {}), res.key, res.cached), markup=False)
+        if res.metrics.get("tuned_rules"):
+            for line in tuned_lines(res.metrics["tuned_rules"]):
+                echo(line)
         for a in res.artifacts:
             echo(f"artifact: {a}")

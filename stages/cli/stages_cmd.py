@@ -13,6 +13,8 @@ from ghcli.weather.records import parse_date
 from stages import pipeline
 from stages import weather as weather_stage
 from stages.cli.common import (
+    AddressOpt,
+    BackendOpt,
     CacheOpt,
     ConfigOpt,
     DateOpt,
@@ -99,11 +101,8 @@ def nmpc(date: DateOpt,
           "replan_s"])
 
 
-def generate(months: MonthsOpt = None, jobs: JobsOpt = 1, start: StartOpt = None,
-             backend: Annotated[
-                 str, typer.Option("--backend", help="loky (local processes) or dask (a cluster, with --address).")
-             ] = "loky",
-             address: Annotated[str | None, typer.Option("--address", help="Dask scheduler, tcp://host:port.")] = None,
+def generate(months: MonthsOpt = None, jobs: JobsOpt = 1, start: StartOpt = None, backend: BackendOpt = "loky",
+             address: AddressOpt = None,
              weather: WeatherOpt = None, seed: SeedOpt = None, config: ConfigOpt = None, cache_dir: CacheOpt = None,
              as_json: JsonOpt = False) -> None:
     """Label months of NMPC closed loops as pairs w = [x, x_ref, u_ref, d] -> u (one row per 60 s).
