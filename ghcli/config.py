@@ -270,6 +270,17 @@ class EvalConfig:
                                          legacy=(0.0, 0.0, 0.0))
     offset_free: bool = par(False, "-", "also run the offset-free NMPC (nmpc.disturbance = estimated) beside the plain one",
                             legacy=False)
+    controllers: str = par("rules,nmpc,network", "-", "the controllers evaluated, any subset of rules, nmpc, network "
+                           "(comma-separated); without network nothing is labelled or trained", legacy="rules,nmpc,network")
+
+    @property
+    def controller_set(self) -> tuple[str, ...]:
+        """``controllers`` as names, in ``EVALUATED`` order."""
+        names = {c.strip() for c in self.controllers.split(",") if c.strip()}
+        return tuple(c for c in EVALUATED if c in names)
+
+
+EVALUATED = ("rules", "nmpc", "network")  # what evaluate.controllers chooses from
 
 
 @dataclass(frozen=True)
@@ -500,6 +511,9 @@ def _validate(cfg: Config) -> None:
         (len(nc.c_soft) == 3, f"nmpc.c_soft must list 3 weights (T, C, RH), got {len(nc.c_soft)}"),
         (len(cfg.evaluate.band_c_soft) == 3, f"evaluate.band_c_soft must list 3 weights (T, C, RH), got {len(cfg.evaluate.band_c_soft)}"),
         (bool(cfg.weather.source.strip()), "weather.source must not be empty"),
+        (not (unknown := {c.strip() for c in cfg.evaluate.controllers.split(",")} - set(EVALUATED) - {""}),
+         f"evaluate.controllers: unknown controller {', '.join(sorted(unknown))} (use {', '.join(EVALUATED)})"),
+        (bool(cfg.evaluate.controller_set), f"evaluate.controllers must name at least one of {', '.join(EVALUATED)}"),
         (all(a < c for a, c in zip(b.x_soft_min, b.x_soft_max, strict=True)), "bounds: x_soft_min must be below x_soft_max"),
         (all(a < c for a, c in zip(b.x_hard_min, b.x_hard_max, strict=True)), "bounds: x_hard_min must be below x_hard_max"),
         (all(h <= s for h, s in zip(b.x_hard_min, b.x_soft_min, strict=False)) and all(s <= h for s, h in zip(b.x_soft_max, b.x_hard_max, strict=False)),  # no soft band on B

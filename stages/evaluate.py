@@ -69,20 +69,24 @@ def record_days(rec: WeatherRecord) -> list[dt.date]:
 
 
 def evaluate(ctx: RunContext, rec: WeatherRecord, plans: dict[dt.date, Plan], levels: list[float],
-             weights: PolicyWeights, train_art: Artifact, k: str, record_key: str, policy_override: Any = None,
-             jobs: int = 1, tuned: dict[int, RuleSettings] | None = None, backend: str = "loky",
-             address: str | None = None) -> Artifact:
+             weights: PolicyWeights | None, train_art: Artifact | None, k: str, record_key: str,
+             policy_override: Any = None, jobs: int = 1, tuned: dict[int, RuleSettings] | None = None,
+             backend: str = "loky", address: str | None = None) -> Artifact:
     """Every controller on the days of ``plans`` x ``levels`` x ``evaluate.seeds`` draws, stored under ``k``;
-    ``tuned``: the tuned rules' set-points by month (the ``rules`` row; the untuned are ``rules_untuned``)."""
+    ``tuned``: the tuned rules' set-points by month (the ``rules`` row; the untuned are ``rules_untuned``);
+    ``evaluate.controllers`` chooses the rows (``weights`` None: no network)."""
     cfg = with_absolute_source(ctx.config)
     dates, seeds = list(plans), cfg.evaluate.seeds
     compile_solvers(cfg, ctx.store, ("nmpc", "replan") if cfg.replan.every_s > 0 else ("nmpc",),
                     ctx.store.notice)  # once here, side by side, not in every worker
     if cfg.evaluate.offset_free:
         compile_solvers(offset_free_config(cfg), ctx.store, ("nmpc",), ctx.store.notice)
-    ext, path = (
-        (None, "override") if policy_override is not None else policy_extension(ctx.store, weights, train_art.key)
-    )
+    if weights is None or train_art is None:  # no network evaluated (evaluate.controllers)
+        ext, path = None, None
+    elif policy_override is not None:
+        ext, path = None, "override"
+    else:
+        ext, path = policy_extension(ctx.store, weights, train_art.key)
     out = _run_days(ctx, cfg, plans, levels, weights, ext, policy_override, jobs, tuned, backend, address)
     order = {d: i for i, d in enumerate(dates)}
     runs = [r for d in dates for r in out[d][0]]
@@ -93,9 +97,10 @@ def evaluate(ctx: RunContext, rec: WeatherRecord, plans: dict[dt.date, Plan], le
     summary = summarise(runs_df, cfg.model.k_A_gh)
     summary["policy_path"] = path
     summary["min_input"] = cfg.evaluate.min_input
+    trained = {} if train_art is None else train_art.meta["payload"]
     payload = {"version": VERSION, "levels": levels, "dates": [d.isoformat() for d in dates], "seeds": seeds,
-               "weather": rec.name, "weather_key": record_key, "trained_on": train_art.meta["payload"].get("weather"),
-               "trained_on_key": train_art.meta["payload"].get("weather_key"), "replan_every_s": cfg.replan.every_s,
+               "weather": rec.name, "weather_key": record_key, "trained_on": trained.get("weather"),
+               "trained_on_key": trained.get("weather_key"), "replan_every_s": cfg.replan.every_s,
                "tuned_rules": None if tuned is None else {str(m): dataclasses.asdict(r)
                                                           for m, r in sorted(tuned.items())}}
     tables = {"runs.parquet": pa.Table.from_pandas(runs_df, preserve_index=False),
@@ -156,10 +161,11 @@ def figures(ctx: RunContext, art: Artifact, out_dir: Path) -> list[str]:
         runs = {}
         for name, sub in g.groupby("controller"):
             runs[name] = (sub[list(STATE_NAMES)].to_numpy(), sub[list(INPUT_NAMES)].to_numpy())
-        xr = g[g["controller"] == "nmpc"][[f"{s}_ref" for s in STATE_NAMES]].to_numpy()
+        first = next(iter(runs))  # every run of a day follows the same plan
+        xr = g[g["controller"] == first][[f"{s}_ref" for s in STATE_NAMES]].to_numpy()
         hours = np.arange(len(xr)) * cfg.nmpc.dt / 3600
         p = Path(out_dir) / f"evaluate_{date}_u{float(level) * 100:g}.png"
-        plot_day(p, cfg, hours, runs, xr, hours, f"NMPC vs network, {date}, uncertainty {float(level) * 100:g} %")
+        plot_day(p, cfg, hours, runs, xr, hours, f"{' vs '.join(runs)}, {date}, uncertainty {float(level) * 100:g} %")
         paths.append(str(p))
         if len(paths) >= 8:
             break

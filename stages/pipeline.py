@@ -192,13 +192,15 @@ def evaluation(ctx: RunContext, levels: list[float], date: str | None = None, pl
         greenlight_export(ctx.config, ctx.store)
     rec, train_art, dates = _evaluation_days(ctx, model, window, date, jobs)
     days, tune_key = rules_tuning(ctx, rec, train_art, dates, model)
-    k = evaluate_stage.key(ctx, train_art.key, weather_key(ctx, rec), levels, dates, policy_override, tune_key)
+    train_key = "none" if train_art is None else train_art.key
+    k = evaluate_stage.key(ctx, train_key, weather_key(ctx, rec), levels, dates, policy_override, tune_key)
     art = ctx.store.get(evaluate_stage.STAGE, k) if policy_override is None else None
     cached = art is not None
     tuned = tuned_rules(ctx, rec, days, tune_key, jobs, backend, address) if tune_key is not None else None
     if art is None:
         plans = {d: plan(ctx, rec, d)[0] for d in dates}
-        art = evaluate_stage.evaluate(ctx, rec, plans, levels, train_stage.load_weights(train_art), train_art, k,
+        weights = None if train_art is None else train_stage.load_weights(train_art)
+        art = evaluate_stage.evaluate(ctx, rec, plans, levels, weights, train_art, k,
                                       record_key(ctx, rec), policy_override, jobs, tuned, backend, address)
     artifacts = [str(art.file(n)) for n in ("runs.parquet", "trajectories.parquet", "results.md", "results.json")]
     if plot is not None:
@@ -244,15 +246,16 @@ def tuning(ctx: RunContext, model: str | None = None, window: bool = False, jobs
     return StageResult(tune_stage.STAGE, k, cached, files, metrics)
 
 
-def rules_tuning(ctx: RunContext, rec: WeatherRecord, train_art: Artifact, dates: list[dt.date],
+def rules_tuning(ctx: RunContext, rec: WeatherRecord, train_art: Artifact | None, dates: list[dt.date],
                  model: str | None) -> tuple[dict[int, list[dt.date]], str | None]:
-    """The tuning days of every evaluated month and the tune artifact's key (None: ``tune.rules`` off).  On
-    the record the network was trained on, its validation days come first and its test days never."""
-    if not ctx.config.tune.rules:
+    """The tuning days of every evaluated month and the tune artifact's key (None: ``tune.rules`` off or the
+    rules not evaluated).  On the record the network was (or would be) trained on, its validation days come
+    first and its test days never."""
+    if not ctx.config.tune.rules or "rules" not in ctx.config.evaluate.controller_set:
         return {}, None
     val: set[str] = set()
-    test = set(train_art.meta["metrics"].get("test_days", []))
-    if model is None:
+    test = set() if train_art is None else set(train_art.meta["metrics"].get("test_days", []))
+    if model is None or train_art is None:
         val, test = tune_stage.split_of(ctx, season(ctx)[1])
     elif train_art.meta["payload"].get("weather_key") != record_key(ctx, rec):
         test = set()  # another record: only the evaluated days are kept out
@@ -270,8 +273,9 @@ def tuned_rules(ctx: RunContext, rec: WeatherRecord, days: dict[int, list[dt.dat
 
 
 def _evaluation_days(ctx: RunContext, model: str | None, window: bool, date: str | None,
-                     jobs: int) -> tuple[WeatherRecord, Artifact, list[dt.date]]:
-    """The record, the network and the days an evaluation runs on (``evaluation``'s rules)."""
+                     jobs: int) -> tuple[WeatherRecord, Artifact | None, list[dt.date]]:
+    """The record, the network (None: not evaluated, not trained) and the days an evaluation runs on
+    (``evaluation``'s rules)."""
     cfg = ctx.config
     if model is not None:
         rec = record(ctx)
@@ -287,6 +291,10 @@ def _evaluation_days(ctx: RunContext, model: str | None, window: bool, date: str
     if date is not None:
         dates = [parse_date(date)]
         resolve_day(rec, dates[0])
+    if train_art is None and "network" not in cfg.evaluate.controller_set:  # nothing trained: the days it would test on
+        _val, test = tune_stage.split_of(ctx, days)
+        return rec, None, dates or evaluate_stage.spread(sorted(dt.date.fromisoformat(d) for d in test),
+                                                         cfg.evaluate.days)
     if train_art is None:
         nominal = ctx  # random plants are an evaluation's: the network is trained on the configured plant without them
         if cfg.plant.error > 0:

@@ -206,3 +206,25 @@ def test_model_at_home_uses_its_held_out_days(runner, small_ctx, small_policy, s
     )
     assert out["metrics"]["dates"] == small_policy.meta["metrics"]["test_days"][:1]
     assert out["metrics"]["trained_on"] == out["metrics"]["weather"] == "greensboro"
+
+
+def test_a_subset_of_controllers_trains_nothing(runner, small_toml, tmp_path):
+    """--controllers rules,nmpc on an empty store: no dataset, no network, only those rows (the rules tuned)."""
+    from tests.conftest import invoke_json
+
+    store = tmp_path / "store"
+    out = invoke_json(runner, ["evaluate", "--controllers", "rules,nmpc", "--uncertainty", "0.01", "--config",
+                               str(small_toml), "--cache-dir", str(store), "--jobs", "1"])
+    assert not (store / "generate").exists() and not (store / "train").exists()
+    runs = pd.read_parquet(out["artifacts"][0])
+    assert set(runs["controller"]) == {"rules", "rules_untuned", "nmpc"}
+    assert "network" not in out["metrics"]["0.01"] and "paired_S_diff_eur" not in out["metrics"]["0.01"]
+    assert set(out["metrics"]["0.01"]["paired_vs_rules"]) == {"rules_untuned", "nmpc"}
+    # the NMPC alone: the rules are not tuned either, and the key differs
+    alone = invoke_json(runner, ["evaluate", "--controllers", "nmpc", "--uncertainty", "0.01", "--config",
+                                 str(small_toml), "--cache-dir", str(tmp_path / "alone"), "--jobs", "1"])
+    assert not (tmp_path / "alone" / "tune").exists() and alone["key"] != out["key"]
+    assert set(pd.read_parquet(alone["artifacts"][0])["controller"]) == {"nmpc"}
+    nmpc = runs[runs["controller"] == "nmpc"]["S_eur"].to_numpy()
+    assert pd.read_parquet(alone["artifacts"][0])["S_eur"].to_numpy() == pytest.approx(nmpc, abs=0)  # same run
+

@@ -81,7 +81,7 @@ CHOICES = {"plan.discretisation": "rk4", "nmpc.solver": "ipopt", "train.activati
            "plan.ordering": "amd", "plant.model": "greenlight", "plant.greenlight_python": "/usr/bin/python3",
            "plant.overrides": {"k_U": 7.0}, "nmpc.disturbance": "estimated", "plant.error": 0.1,
            "train.dagger_replan_share": 0.5, "train.dagger_plant_error": 0.1, "nmpc.disturbance_target": "none",
-           "identify.params": "k_U,k_leak"}
+           "identify.params": "k_U,k_leak", "evaluate.controllers": "rules,nmpc"}
 # fields that act only together with another setting: varied, and compared, with it in place
 ACTIVE_WITH = {"nmpc.disturbance_tau_s": {"nmpc": {"disturbance": "estimated"}},
                "nmpc.disturbance_target": {"nmpc": {"disturbance": "estimated"}},

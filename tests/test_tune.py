@@ -110,3 +110,11 @@ def test_tuning_off_is_refused(runner, tmp_path):
     cfg.write_text("[tune]\nrules = false\n")
     res = runner.invoke(app, ["tune", "--config", str(cfg), "--cache-dir", str(tmp_path / "s")])
     assert res.exit_code == 2 and "tune.rules is off" in res.output
+
+
+@pytest.mark.parametrize(("value", "message"), [("rules,foo", "unknown controller foo"),
+                                                (",", "must name at least one"), ("", "must name at least one")])
+def test_bad_controller_subsets_exit_2(runner, tmp_path, value, message):
+    res = runner.invoke(app, ["evaluate", "--controllers", value, "--cache-dir", str(tmp_path)])
+    assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output
+    assert not tmp_path.exists() or not any(tmp_path.iterdir())

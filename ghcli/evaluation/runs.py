@@ -54,13 +54,15 @@ def variants(cfg: Config, store: Store, weights: PolicyWeights | None, ext: str 
     """(name, controller, re-planner or None) of every run of a day: the rules (tuned, with ``tuned_rules``,
     and then the rules as written beside them as ``rules_untuned``), the NMPC, the offset-free NMPC
     (``evaluate.offset_free``) and the network on the static plan and, with ``replan.every_s`` > 0, the
-    model-based ones again re-planning (``nmpc_replan``, ``network_replan``, ...)."""
-    nmpc, net = evaluated_controllers(cfg, store, weights, ext, policy_override)
-    tracking = [("nmpc", nmpc), ("network", net)]
-    if cfg.evaluate.offset_free:
+    model-based ones again re-planning (``nmpc_replan``, ``network_replan``, ...); only those of
+    ``evaluate.controllers``."""
+    chosen = cfg.evaluate.controller_set
+    nmpc, net = evaluated_controllers(cfg, store, weights if "network" in chosen else None, ext, policy_override)
+    tracking = [(name, ctrl) for name, ctrl in (("nmpc", nmpc), ("network", net)) if name in chosen]
+    if cfg.evaluate.offset_free and "nmpc" in chosen:
         tracking.insert(1, ("nmpc_of", with_minimum(cfg, tracking_nmpc(offset_free_config(cfg), store))))
-    rules = [("rules", rules_controller(cfg), None)]
-    if tuned_rules is not None:
+    rules = [("rules", rules_controller(cfg), None)] if "rules" in chosen else []
+    if tuned_rules is not None and rules:
         rules = [("rules", rules_controller(cfg, tuned_rules), None), ("rules_untuned", rules_controller(cfg), None)]
     out = [*rules, *[(name, ctrl, None) for name, ctrl in tracking]]
     if cfg.replan.every_s > 0:

@@ -87,8 +87,10 @@ def summarise(runs: pd.DataFrame, area_m2: float = 1000.0) -> dict[str, Any]:
                     stats[f"{col}_ci95"] = ci
             stats["runs"] = len(sub)
             entry[name] = stats
-        entry["paired_S_diff_eur"], entry["paired_S_diff_ci95"] = _paired(g, "nmpc", "network", "S_eur")
-        entry["paired_vs_nmpc"] = {
+        both = "nmpc" in present and "network" in present
+        if both:
+            entry["paired_S_diff_eur"], entry["paired_S_diff_ci95"] = _paired(g, "nmpc", "network", "S_eur")
+        entry["paired_vs_nmpc"] = {} if "nmpc" not in present else {
             name: {
                 col: dict(zip(("mean", "ci95"), _paired(g, "nmpc", name, col), strict=True)) for col in PAIRED_VS_NMPC
             }
@@ -101,19 +103,21 @@ def summarise(runs: pd.DataFrame, area_m2: float = 1000.0) -> dict[str, Any]:
                 for name in present
                 if name != "rules"
             }
-        entry["gap"] = imitation_gap(g, "nmpc", "network", area_m2)
-        if "network_replan" in present:
+        if both:
+            entry["gap"] = imitation_gap(g, "nmpc", "network", area_m2)
+            a, b = entry["nmpc"]["S_eur"], entry["network"]["S_eur"]
+            entry["S_ratio"] = float(b / a) if a != 0 else float("nan")
+            entry["speedup"] = entry["nmpc"]["step_ms_mean"] / entry["network"]["step_ms_mean"]
+        if "nmpc_replan" in present and "network_replan" in present:
             entry["gap_replan"] = imitation_gap(g, "nmpc_replan", "network_replan", area_m2)
-        a, b = entry["nmpc"]["S_eur"], entry["network"]["S_eur"]
-        entry["S_ratio"] = float(b / a) if a != 0 else float("nan")
-        entry["speedup"] = entry["nmpc"]["step_ms_mean"] / entry["network"]["step_ms_mean"]
-        if "nmpc_replan" in present:
             entry["paired_S_diff_replan_eur"], entry["paired_S_diff_replan_ci95"] = _paired(g, "nmpc_replan",
                                                                                             "network_replan", "S_eur")
+        replanned = [name for name in ("nmpc", "network") if name in present and f"{name}_replan" in present]
+        if replanned:
             entry["replan_gain"] = {
                 name: {col: dict(zip(("mean", "ci95"), _paired(g, name, f"{name}_replan", col), strict=True))
                        for col in ("S_eur", "soft_violation_min", "hard_violation_min")}
-                for name in ("nmpc", "network")
+                for name in replanned
             }
         out[f"{level:g}"] = entry
     return out

@@ -54,6 +54,8 @@ def markdown(summary: dict[str, Any], runs: pd.DataFrame) -> str:
     lines.append("| uncertainty | paired S diff network - NMPC [EUR] | S ratio network/NMPC | speed-up per step |")
     lines.append("|---|---|---|---|")
     for level, entry in level_entries(summary):
+        if "paired_S_diff_eur" not in entry:  # the NMPC or the network not evaluated
+            continue
         lines.append(f"| {float(level) * 100:g} % | {entry['paired_S_diff_eur']:.2f} ± "
                      f"{entry['paired_S_diff_ci95']:.2f} | {entry['S_ratio']:.4f} | {entry['speedup']:.0f}x |")
     if any("replan_gain" in e for _, e in level_entries(summary)):
@@ -82,15 +84,20 @@ def terminal(metrics: dict[str, Any], about: dict[str, Any], key: str, cached: b
     if about.get("trained_on") and about.get("trained_on") != about.get("weather"):
         where += f", network trained on {about.get('trained_on')}"
     n_days = len(about.get("dates") or [])
+    entries = level_entries(metrics)
+    shown = [w for n, w in (("rules", "rules"), ("nmpc", "NMPC"), ("network", "network"))
+             if entries and n in entries[0][1]]
+    title = " and ".join([", ".join(shown[:-1]), shown[-1]] if len(shown) > 1 else shown)
     t = Table(
-        title=Text(f"Rules, NMPC and network {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
+        title=Text(f"{title[:1].upper()}{title[1:]} {where}, {n_days} day(s) x {about.get('seeds')} draw(s)  "
                    f"evaluate/{key[:12]}{' (cached)' if cached else ''}"),
         box=box.SIMPLE_HEAD,
         padding=(0, 1, 0, 0),
         caption=Text(
             "S = V - L, L, V [EUR/day, mean ± 95 % CI]; soft, hard: minutes/day outside the bounds; "
             "step: time per control step [ms]; fb: fallbacks/day (network: safety/guard[/band]); net-NMPC: "
-            "paired difference of S and the speed-up of the step; NMPC-rules, net-rules: paired S against the rules'; "
+            "paired difference of S and the speed-up of the step; NMPC-rules, net-rules: paired S against the rules' "
+            "(tuned; rules untuned-rules: what the tuning gained, negated); "
             "re: re-planning every replan.every_s; re-st: paired "
             "re-planned - static (step column: re-planning solve time per day [s])"
         ),
@@ -111,15 +118,19 @@ def terminal(metrics: dict[str, Any], about: dict[str, Any], key: str, cached: b
                       + "".join(f"/{s[c]:.1f}"
                                 for c in ("guard_fallbacks", "band_fallbacks")
                                 if name.startswith("network") and c in s and (c == "guard_fallbacks" or s[c] > 0)))
-        for name in ("nmpc", "network"):
+        for name in ("rules_untuned", "nmpc", "network"):
             vs = entry.get("paired_vs_rules", {}).get(name)
             if vs is not None:
                 t.add_row("", f"{label[name]}-rules", f"{vs['mean']:.1f}±{vs['ci95']:.1f}", "", "", "", "", "", "")
-        t.add_row("", "net-NMPC", f"{entry['paired_S_diff_eur']:.1f}±{entry['paired_S_diff_ci95']:.1f}", "", "", "", "",
-                  f"/{entry['speedup']:.0f}", "", end_section="replan_gain" not in entry)
+        if "paired_S_diff_eur" in entry:
+            t.add_row("", "net-NMPC", f"{entry['paired_S_diff_eur']:.1f}±{entry['paired_S_diff_ci95']:.1f}", "", "", "",
+                      "", f"/{entry['speedup']:.0f}", "", end_section="replan_gain" not in entry)
+        else:
+            t.add_section()
         for name, gain in entry.get("replan_gain", {}).items():
             g = {c: gain[c] for c in ("S_eur", "soft_violation_min", "hard_violation_min")}
             t.add_row("", f"{label[name]} re-st", f"{g['S_eur']['mean']:+.1f}±{g['S_eur']['ci95']:.1f}", "", "",
                       f"{g['soft_violation_min']['mean']:+.0f}", f"{g['hard_violation_min']['mean']:+.1f}",
-                      f"{entry[name + '_replan']['replan_s']:.0f}s", "", end_section=name == "network")
+                      f"{entry[name + '_replan']['replan_s']:.0f}s", "",
+                      end_section=name == list(entry["replan_gain"])[-1])
     return t

@@ -43,6 +43,9 @@ SeedsOpt = setting(int | None, "--seeds", "evaluate.seeds", "Noise draws per day
 MinInputOpt = setting(float | None, "--min-input", "evaluate.min_input",
                       "Actuator minimum for both controllers, a fraction of full scale: commands below it are applied "
                       "as 0; 0 = the raw commands")
+ControllersOpt = setting(str | None, "--controllers", "evaluate.controllers",
+                         "Controllers to run, any subset of rules,nmpc,network: without network nothing is labelled "
+                         "or trained, without rules nothing is tuned")
 OffsetFreeOpt = setting(bool | None, "--offset-free/--no-offset-free", "evaluate.offset_free",
                         "Also run the offset-free NMPC (disturbance estimated)")
 
@@ -85,6 +88,7 @@ def evaluate(
                      "0.1 or a list 0,0.1,0.2,0.3 (one evaluation each) " + from_config("plant.error")),
     ] = None,
     offset_free: OffsetFreeOpt = None,
+    controllers: ControllersOpt = None,
     months: MonthsOpt = None,
     start: StartOpt = None,
     weather: WeatherOpt = None,
