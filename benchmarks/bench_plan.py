@@ -1,12 +1,14 @@
 """Plan every day of a record and report status counts and solve times (Must-show of the planner).
 
-Usage:  python benchmarks/bench_plan.py [greensboro|bleiswijk|all] [--jobs 2] [--start cold|coarse]
+Usage:  python benchmarks/bench_plan.py [greensboro|bleiswijk|all] [--jobs 2] [--start cold|coarse] [--labelling]
         [--compare-cold] [--warm] [--in-process] [--out FILE]
 The planner is compiled once (in a temporary store) and loaded by every worker (``--in-process``: each
 worker builds the SX solver instead); each worker solves its share of days; times are IPOPT wall times.
 ``--start coarse`` solves each day from its own coarse solution (``plan.start``; the time includes the
 coarse solve); ``--compare-cold`` then also solves it cold and reports how the two optima differ.
 ``--warm`` also solves each day from the previous day's cold solution and reports how the two optima differ.
+Every summary has a ``profile``: shares of the solve time in the coarser solves, in CasADi's function and
+derivative evaluations of the full-grid solve, and in the rest of it (IPOPT's linear algebra and bookkeeping).
 """
 
 from __future__ import annotations
@@ -22,6 +24,20 @@ from joblib import Parallel, delayed
 
 from ghcli.config import Config
 from ghcli.weather.records import day_weather, load_weather
+
+FUNCS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_grad", "nlp_hess_l")  # CasADi's callbacks to IPOPT
+
+
+def _profile(planner, sol) -> dict[str, float]:
+    """Where the full-grid solve's wall time went: CasADi's function and derivative evaluations against the
+    rest (IPOPT's linear algebra, MUMPS, its own bookkeeping), and the coarser solves' total [s]."""
+    final = planner._from_coarse if sol.start == "coarse" else planner.solver
+    st = final.stats() if final is not None else {}
+    total = float(st.get("t_wall_total", float("nan")))
+    evals = {f: float(st.get(f"t_wall_{f}", 0.0)) for f in FUNCS}
+    return {"full_total_s": total, "full_eval_s": sum(evals.values()), **{f"full_{f}_s": v for f, v in evals.items()},
+            "full_iterations": int(st.get("iter_count", 0)),
+            "coarse_s": float(sol.solve_s - total) if sol.start == "coarse" else 0.0}
 
 
 def _solve(source: str, dates: list[str], library: dict[str, str | None], warm: bool, start: str = "cold",
@@ -51,7 +67,7 @@ def _solve(source: str, dates: list[str], library: dict[str, str | None], warm: 
         prev = planner.last
         row.update({"status": sol.status, "success": sol.success, "solve_s": sol.solve_s, "iterations": sol.iterations,
                     "objective": sol.objective, "max_slack": float(sol.slack.max()), "start": sol.start,
-                    "coarse_iterations": sol.coarse_iterations})
+                    "coarse_iterations": sol.coarse_iterations, **_profile(planner, sol)})
         if cold is not None:
             cs = cold.solve(x0, w)
             row.update({"cold_status": cs.status, "cold_solve_s": cs.solve_s, "cold_iterations": cs.iterations,
@@ -79,6 +95,8 @@ def main() -> None:
     ap.add_argument("--mid-factor", type=int, default=Config().plan.mid_factor,
                     help="plan.mid_factor with --start coarse (1: coarse grid refined straight onto the full grid)")
     ap.add_argument("--compare-cold", action="store_true", help="with --start coarse, also solve every day cold")
+    ap.add_argument("--labelling", action="store_true",
+                    help="only the days the default dataset labels (dataset.start, dataset.months: 244 in Greensboro)")
     args = ap.parse_args()
     library: dict[str, str | None] = {}
     if not args.in_process:
@@ -100,6 +118,11 @@ def main() -> None:
         days = [
             (rec.first_day + dt.timedelta(days=i)).isoformat() for i in range((rec.last_day - rec.first_day).days + 1)
         ]
+        if args.labelling:
+            from stages.generate import days as season_days
+
+            ds = Config().dataset
+            days = [d.isoformat() for d in season_days(rec, ds.start, ds.months)]
         n_chunks = args.jobs * 4
         if args.warm:  # consecutive days per chunk, so that each day's neighbour is the day before
             size = -(-len(days) // n_chunks)
@@ -123,6 +146,15 @@ def main() -> None:
                    "days_with_hard_slack": sum(r["max_slack"] > 1e-4 for r in rows), "wall_s": wall,
                    "compiled": library.get("plan") is not None, "start": args.start,
                    "starts": dict(collections.Counter(r["start"] for r in rows))}
+        tot = {k: float(np.nansum([r[k] for r in rows])) for k in rows[0] if k.startswith(("full_", "coarse_s"))}
+        summary["profile"] = {  # shares of the summed solve time over the days
+            "coarse_share": tot["coarse_s"] / float(s.sum()),
+            "full_eval_share": tot["full_eval_s"] / float(s.sum()),
+            "full_other_share": (tot["full_total_s"] - tot["full_eval_s"]) / float(s.sum()),
+            **{f"{f}_share": tot[f"full_{f}_s"] / float(s.sum()) for f in FUNCS},
+            "full_ms_per_iteration_median": float(np.median([1e3 * r["full_total_s"] / max(r["full_iterations"], 1)
+                                                             for r in rows])),
+        }
         cold = [r for r in rows if "cold_status" in r]
         if cold:
             cs = np.array([r["cold_solve_s"] for r in cold])

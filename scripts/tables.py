@@ -16,6 +16,7 @@ all four controllers under both error models next to Table I.
 from __future__ import annotations
 
 import argparse
+import calendar
 
 import numpy as np
 import pandas as pd
@@ -61,10 +62,12 @@ def main_table(df: pd.DataFrame) -> str:
     out = ["| uncertainty | controller | S [EUR] (± 95 % CI) | L [EUR] | V [EUR] | soft viol. [min] | hard viol. [min] "
            "| fallbacks (safety, guard) | step mean (SD) |", "|---|---|---|---|---|---|---|---|---|"]
     for level, g in df.groupby("uncertainty"):
+        tuned = (g["controller"] == "rules_untuned").any()  # the rules row is then the tuned rules
         for name, label in LABEL.items():
             s = g[g["controller"] == name]
             if s.empty:
                 continue
+            label = "tuned rules" if name == "rules" and tuned else label
             fb = fallbacks(s, name)
             out.append(f"| {level * 100:g} % | {label} | {s['S_eur'].mean():.2f} ± {ci95(s['S_eur'].to_numpy()):.2f} | "
                        f"{s['L_eur'].mean():.2f} | {s['V_eur'].mean():.2f} | {s['soft_violation_min'].mean():.1f} | "
@@ -273,6 +276,18 @@ def greenlight_table(gl: pd.DataFrame, own: pd.DataFrame) -> str:
     return "\n".join(out)
 
 
+def tune_table(settings: pd.DataFrame) -> str:
+    """A tune artifact's set-points per month with the mean S of the rules as written and tuned on its days."""
+    out = ["| month | tuning days | heat [degC] | vent [degC] (+ band) | cool [degC] (+ band) | RH vent [%] (+ band) "
+           "| CO2 by day [ppm] | S as written [EUR] | S tuned [EUR] |", "|---|---|---|---|---|---|---|---|---|"]
+    for _, r in settings.sort_values("month").iterrows():
+        days = ", ".join(d[5:] for d in r["days"].split(","))
+        out.append(f"| {calendar.month_abbr[int(r['month'])]} | {days} | {r['T_heat']:.1f} | {r['T_vent']:.1f} "
+                   f"(+{r['vent_band']:.1f}) | {r['T_cool']:.1f} (+{r['cool_band']:.1f}) | {r['RH_vent']:.0f} "
+                   f"(+{r['rh_band']:.0f}) | {r['CO2_day']:.0f} | {r['S_untuned']:.1f} | {r['S_tuned']:.1f} |")
+    return "\n".join(out)
+
+
 def readme_table(df: pd.DataFrame) -> str:
     """The README's table: S, L, V, violation minutes and step time per level and controller."""
     out = ["| forecast error | controller | S (± 95 % CI) | L | V | soft [min] | hard [min] | step |",
@@ -327,6 +342,7 @@ def main() -> None:
     ap.add_argument("--greenlight", help="an evaluation on GreenLight's plant (with --own: the same on ghcli's)")
     ap.add_argument("--own")
     ap.add_argument("--cache-dir", default="cache")
+    ap.add_argument("--tune", help="a tune artifact's key: its set-points per month")
     ap.add_argument("--headline", help="an evaluation's runs.parquet: the README's table and headline figures")
     args = ap.parse_args()
     if args.headline:
@@ -337,6 +353,10 @@ def main() -> None:
             print(f"{name}: {text}")
         return
     store = Store(args.cache_dir)
+    if args.tune:
+        art = store.get("tune", store.resolve("tune", args.tune, "--tune"))
+        print(tune_table(art.table("settings.parquet").to_pandas()))
+        return
     if args.plant_error:
         print(plant_error_table([runs(store, k) for k in args.plant_error.split(",")]))
         return

@@ -220,7 +220,7 @@ def test_version_is_the_one_in_pyproject(runner) -> None:
 HEADLINE_RUNS = ROOT / "benchmarks" / "results" / "evaluate_headline_runs.parquet"
 
 
-def _tables_module():
+def tables_module():
     spec = importlib.util.spec_from_file_location("ghcli_doc_tables", ROOT / "scripts" / "tables.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -230,7 +230,7 @@ def _tables_module():
 def stale_figures(readme: str, results_md: str, runs: pd.DataFrame) -> list[str]:
     """What in the README and docs/results.md differs from the figures rendered from the headline
     evaluation's result file (``python scripts/tables.py --headline FILE``)."""
-    tables = _tables_module()
+    tables = tables_module()
     problems = []
     if tables.readme_table(runs) not in readme:
         problems.append("README: the results table differs from scripts/tables.py's readme_table")
@@ -253,7 +253,9 @@ def test_headline_figures_are_those_of_their_result_file() -> None:
     bumped = f"{float(s_nmpc) + 0.01:.2f}"
     assert stale_figures(readme.replace(s_nmpc, bumped), results_md, runs)
     assert stale_figures(readme, results_md.replace(s_nmpc, bumped), runs)
-    assert stale_figures(readme.replace("+55 EUR", "+56 EUR"), results_md, runs)
+    cash = tables_module().headline(runs)["cash"]  # e.g. "+49 EUR"
+    assert cash in readme
+    assert stale_figures(readme.replace(cash, f"{int(cash.split()[0]) + 1:+d} EUR"), results_md, runs)
     meta = json.loads((HEADLINE_RUNS.parent / "evaluate_headline.json").read_text())
     assert meta["command"] in readme and meta["machine"] and meta["version"]
 
