@@ -281,6 +281,9 @@ class EvalConfig:
 
 
 EVALUATED = ("rules", "nmpc", "network")  # what evaluate.controllers chooses from
+# what GreenLight's greenhouse takes from GreenhouseParams (ghcli.plants.factory.greenlight_params)
+GREENLIGHT_ACTUATORS = ("P_h_max", "C_max_area", "P_c_max", "T_cool", "k_A_pipe", "k_cool", "k_L", "gamma",
+                        "k_c_air", "k_rho_air")
 
 
 @dataclass(frozen=True)
@@ -292,7 +295,8 @@ class PlantConfig:
     greenlight_python: str = par("", "-", "interpreter of GreenLight's own environment (it pins numpy < 2); not in any key")
     error: float = par(0.0, "-", "random plants: each day and draw, the uncertain parameters deviate by about this fraction "
                        "(docs/model.md, Plant uncertainty); 0 = the model itself", lo=0.0, hi=0.5, legacy=0.0)
-    overrides: tuple = par((), "-", "model parameters of the plant alone, as [plant] NAME = value entries (any [model] name)",
+    overrides: tuple = par((), "-", "model parameters of the plant alone, as [plant] NAME = value entries (any [model] name; "
+                           "on GreenLight's greenhouse its actuators only)",
                            legacy=())
 
 
@@ -497,6 +501,8 @@ def _validate(cfg: Config) -> None:
     """Every field's own range, then the relations between fields."""
     _check_fields(cfg, "")
     b, pc, nc, ds = cfg.bounds, cfg.plan, cfg.nmpc, cfg.dataset
+    unknown = {c.strip() for c in cfg.evaluate.controllers.split(",")} - set(EVALUATED) - {""}
+    bad = sorted(set(dict(cfg.plant.overrides)) - set(GREENLIGHT_ACTUATORS))  # not GreenLight's actuators
     checks = [
         (86400 % nc.dt == 0, "nmpc.dt must divide a day (86400 s)"),
         (pc.dt % nc.dt == 0, "plan.dt must be a multiple of nmpc.dt"),
@@ -511,7 +517,7 @@ def _validate(cfg: Config) -> None:
         (len(nc.c_soft) == 3, f"nmpc.c_soft must list 3 weights (T, C, RH), got {len(nc.c_soft)}"),
         (len(cfg.evaluate.band_c_soft) == 3, f"evaluate.band_c_soft must list 3 weights (T, C, RH), got {len(cfg.evaluate.band_c_soft)}"),
         (bool(cfg.weather.source.strip()), "weather.source must not be empty"),
-        (not (unknown := {c.strip() for c in cfg.evaluate.controllers.split(",")} - set(EVALUATED) - {""}),
+        (not unknown,
          f"evaluate.controllers: unknown controller {', '.join(sorted(unknown))} (use {', '.join(EVALUATED)})"),
         (bool(cfg.evaluate.controller_set), f"evaluate.controllers must name at least one of {', '.join(EVALUATED)}"),
         (all(a < c for a, c in zip(b.x_soft_min, b.x_soft_max, strict=True)), "bounds: x_soft_min must be below x_soft_max"),
@@ -523,8 +529,11 @@ def _validate(cfg: Config) -> None:
         (all(lo <= v <= hi for v, lo, hi in zip(pc.x0, b.x_hard_min, b.x_hard_max, strict=True)),
          f"plan.x0 {list(pc.x0)} must lie inside the hard box {list(b.x_hard_min)}..{list(b.x_hard_max)}"),
         (cfg.model.k_A_pipe * cfg.model.k_cool == 0 or cfg.model.P_c_max > 0, "model: a cooling exchanger needs P_c_max > 0"),
-        (cfg.plant.model == "ghcli" or (cfg.plant.error == 0 and not cfg.plant.overrides),
-         "plant.error and [plant] parameter overrides apply to plant.model = ghcli (GreenLight's greenhouse is its own)"),
+        (cfg.plant.model == "ghcli" or cfg.plant.error == 0,
+         "plant.error applies to plant.model = ghcli (GreenLight's greenhouse is its own)"),
+        (cfg.plant.model == "ghcli" or not bad,
+         f"[plant] overrides on GreenLight's greenhouse name only its actuators ({', '.join(GREENLIGHT_ACTUATORS)}), "
+         f"not {', '.join(bad)}"),
     ]
     for ok, message in checks:
         if not ok:

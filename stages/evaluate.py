@@ -26,6 +26,7 @@ from ghcli.evaluation.table import markdown
 from ghcli.learning.policy import PolicyWeights
 from ghcli.model.signals import INPUT_NAMES, STATE_NAMES
 from ghcli.plants import greenlight
+from ghcli.plants.factory import greenlight_params
 from ghcli.solvers.factories import compile_solvers
 from ghcli.store.artifacts import Artifact
 from ghcli.store.context import RunContext
@@ -53,7 +54,8 @@ def key(ctx: RunContext, train_key: str, weather_key: str, levels: list[float], 
     if ctx.config.evaluate.offset_free:  # the offset-free NMPC beside the plain one: its estimator's settings
         extra["offset_free"] = offset_free_config(ctx.config).key_dict()["nmpc"]
     if ctx.config.plant.model == "greenlight":  # GreenLight's version, ghcli's actuators on it, the exporter
-        extra["greenlight"] = greenlight.model_key(greenlight.plant_mods(ctx.config.model, ctx.config.economics))
+        extra["greenlight"] = greenlight.model_key(greenlight.plant_mods(greenlight_params(ctx.config),
+                                                                         ctx.config.economics))
     return stage_key(STAGE, VERSION, ctx.config, READS, extra, {"train": train_key, "weather": weather_key})
 
 

@@ -22,6 +22,7 @@ from ghcli.control import tuning
 from ghcli.control.rules import RuleSettings
 from ghcli.learning.fit import split_days
 from ghcli.plants import greenlight
+from ghcli.plants.factory import greenlight_params
 from ghcli.store.artifacts import Artifact
 from ghcli.store.context import RunContext
 from ghcli.store.keys import stage_key
@@ -73,7 +74,8 @@ def key(ctx: RunContext, weather_key: str, days: dict[int, list[dt.date]]) -> st
     """The tuning's key; ``weather_key``: the record's weather artifact at 300 s (``pipeline.record_key``)."""
     extra: dict[str, Any] = {"days": {str(m): [d.isoformat() for d in ds] for m, ds in sorted(days.items())}}
     if ctx.config.plant.model == "greenlight":
-        extra["greenlight"] = greenlight.model_key(greenlight.plant_mods(ctx.config.model, ctx.config.economics))
+        extra["greenlight"] = greenlight.model_key(greenlight.plant_mods(greenlight_params(ctx.config),
+                                                                         ctx.config.economics))
     return stage_key(STAGE, VERSION, ctx.config, READS, extra, {"weather": weather_key})
 
 

@@ -43,3 +43,24 @@ def test_bad_config(tmp_path, runner, text, words):
     assert res.exit_code == 2 and "Traceback" not in res.output
     assert res.exception is None or isinstance(res.exception, SystemExit), res.exception  # CliRunner keeps tracebacks
     assert not (tmp_path / "c").exists()
+
+
+def test_greenlight_actuators_come_from_the_plant_not_the_model(tmp_path):
+    """An identified [model] (capacity factors fitted to GreenLight's response) leaves GreenLight's boiler,
+    CO2 supply and cooler as logged; [plant] overrides set them, and only them."""
+    from ghcli.plants import greenlight
+    from ghcli.plants.factory import greenlight_params
+
+    def mods(text: str) -> str:
+        path = tmp_path / "c.toml"
+        path.write_text('[plant]\nmodel = "greenlight"\n' + text)
+        cfg = load_config(path)
+        return greenlight.model_key(greenlight.plant_mods(greenlight_params(cfg), cfg.economics))
+
+    base = Config()
+    default = greenlight.model_key(greenlight.plant_mods(base.model, base.economics))
+    assert mods("") == default
+    assert mods("[model]\nP_h_max = 29.0\nk_U = 0.3\n") == default  # the controllers' model only
+    assert mods("P_h_max = 300.0\n") != default  # the plant's boiler
+    with pytest.raises(GhcliError, match="actuators"):
+        mods("k_U = 3.0\n")

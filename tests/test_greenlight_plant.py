@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from ghcli.config import Config
+from ghcli.plants.factory import greenlight_params
 from ghcli.plants.greenlight import GreenLightPlant, export, plant_mods
 
 PYTHON = os.environ.get("GHCLI_GREENLIGHT_PYTHON", "")
@@ -32,7 +33,7 @@ def gl_cfg() -> Config:
 
 @pytest.fixture(scope="module")
 def exported(gl_cfg: Config, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    return export(gl_cfg.plant.greenlight_python, plant_mods(gl_cfg.model, gl_cfg.economics),
+    return export(gl_cfg.plant.greenlight_python, plant_mods(greenlight_params(gl_cfg), gl_cfg.economics),
                   tmp_path_factory.mktemp("greenlight"))
 
 

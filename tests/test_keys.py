@@ -226,7 +226,8 @@ def test_the_greenlight_plants_identity_is_pinned():
     (``ghcli.plants.greenlight.model_key``): every evaluation on GreenLight's greenhouse and the store's exports
     carry it, so it changes only on purpose (a reformatted exporter changed it once)."""
     from ghcli.plants import greenlight
+    from ghcli.plants.factory import greenlight_params
 
     cfg = Config()
-    key = greenlight.model_key(greenlight.plant_mods(cfg.model, cfg.economics))
+    key = greenlight.model_key(greenlight.plant_mods(greenlight_params(cfg), cfg.economics))
     assert key == "08a9b6db0d4b9f99257209e510a98cacdfede8abde9d30d5832eb01ea7276fd7"
