@@ -120,7 +120,7 @@ def short():
     (lambda df: df.assign(time=df["time"].iloc[::-1].to_numpy()), "column time is not increasing"),
     (lambda df: pd.concat([df.iloc[:10], df.iloc[9:]]), "column time is not increasing"),
     (lambda df: df.assign(T=df["T"].where(df.index != 5)), "column T has a missing or non-numeric value in row 6"),
-    (lambda df: df.assign(RH=df["RH"].where(df.index != 7, 104.0)), "column RH = 104"),
+    (lambda df: df.assign(RH=df["RH"].where(df.index != 7, 180.0)), "column RH = 180"),
     (lambda df: df.assign(C=df["C"].where(df.index != 3, -5.0)), "column C = -5"),
     (lambda df: df.assign(u_V=df["u_V"].where(df.index != 9, 1.5)), "column u_V = 1.5"),
     (lambda df: df.iloc[:50], "minutes of contiguous measurements"),

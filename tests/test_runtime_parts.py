@@ -37,6 +37,15 @@ def test_missing_b_and_c_out_are_marked_estimated():
     assert np.isnan(m.x[3]) and m.d[1] == 420.0 and m.estimated == ["B", "C_out"]
 
 
+def test_supersaturated_air_is_a_measurement_and_nonsense_is_not():
+    """The model has no condensation, so its plants (and a hygrometer near saturation) report RH above 100;
+    the controller takes it, and refuses what no air can be."""
+    m = parse_request({**REQ, "x": {**REQ["x"], "RH": 100.011}}, 415.0)
+    assert m.x[2] == 100.011
+    with pytest.raises(ProtocolError, match="x.RH = 180"):
+        parse_request({**REQ, "x": {**REQ["x"], "RH": 180.0}}, 415.0)
+
+
 def test_a_time_with_an_offset_is_refused():
     with pytest.raises(ProtocolError, match="UTC offset"):
         parse_request({**REQ, "time": "2001-06-15T00:01:00+02:00"}, 415.0)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ghcli.control.protocol import STATE_RANGE
 from ghcli.errors import GhcliError
 from ghcli.model.signals import INPUT_NAMES
 from ghcli.solvers.identify import Segment
@@ -24,7 +25,7 @@ from ghcli.weather.records import RANGES, WeatherRecord, h_from_rh, parse_times,
 
 CLIMATE = ("T", "C", "RH")
 EXPORT_COLUMNS = ("time", *CLIMATE, *INPUT_NAMES)  # and T_out, RH_out or H_out, Q_rad, optional C_out
-CLIMATE_RANGE = {"T": (-30.0, 70.0), "C": (0.0, 10000.0), "RH": (0.0, 100.0)}
+CLIMATE_RANGE = {c: STATE_RANGE[c] for c in CLIMATE}  # what the controller takes (RH above 100: supersaturated)
 
 
 def _frame(path: Path, store_root: Path | None) -> tuple[str, pd.DataFrame]:

@@ -36,7 +36,9 @@ PROTOCOL = 1
 SCHEMA = data_file("control_protocol_v1.schema.json")
 MAX_REQUEST_BYTES = 64 * 1024
 # Physically possible ranges of each measured value (a wider box than any climate's, narrower than nonsense).
-STATE_RANGE = {"T": (-30.0, 70.0), "C": (0.0, 10000.0), "RH": (0.0, 100.0), "B": (0.0, 100.0)}
+# Indoor RH up to 150 %: the model has no condensation, so its air and the simulated plants' (ghcli's and
+# GreenLight's) can be supersaturated, and a hygrometer near saturation reads a little above 100.
+STATE_RANGE = {"T": (-30.0, 70.0), "C": (0.0, 10000.0), "RH": (0.0, 150.0), "B": (0.0, 100.0)}
 WEATHER_RANGE = {"T_out": (-60.0, 60.0), "C_out": (0.0, 10000.0), "RH_out": (0.0, 100.0), "H_out": (0.0, 100.0),
                  "Q_rad": (-50.0, 1500.0)}
 
