@@ -342,6 +342,7 @@ def main() -> None:
     ap.add_argument("--greenlight", help="an evaluation on GreenLight's plant (with --own: the same on ghcli's)")
     ap.add_argument("--own")
     ap.add_argument("--cache-dir", default="cache")
+    ap.add_argument("--runs", help="an evaluation's runs.parquet (a committed result file): its main table")
     ap.add_argument("--tune", help="a tune artifact's key: its set-points per month")
     ap.add_argument("--headline", help="an evaluation's runs.parquet: the README's table and headline figures")
     args = ap.parse_args()
@@ -351,6 +352,12 @@ def main() -> None:
         print(main_table(df), "\n")
         for name, text in headline(df).items():
             print(f"{name}: {text}")
+        return
+    if args.runs:
+        df = pd.read_parquet(args.runs)
+        print(main_table(df), "\n")
+        if (df["controller"] == "rules").any():
+            print(vs_rules(df))
         return
     store = Store(args.cache_dir)
     if args.tune:

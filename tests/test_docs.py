@@ -260,6 +260,16 @@ def test_headline_figures_are_those_of_their_result_file() -> None:
     assert meta["command"] in readme and meta["machine"] and meta["version"]
 
 
+@pytest.mark.parametrize("record", ["greensboro", "bleiswijk"])
+def test_greenlight_tables_are_those_of_their_result_files(record: str) -> None:
+    runs = pd.read_parquet(HEADLINE_RUNS.parent / f"greenlight_tuned_{record}_runs.parquet")
+    page = (ROOT / "docs" / "greenlight.md").read_text(encoding="utf-8")
+    table = tables_module().main_table(runs)
+    assert table in page
+    s_nmpc = f"{runs[(runs['controller'] == 'nmpc') & np.isclose(runs['uncertainty'], 0.01)]['S_eur'].mean():.2f}"
+    assert table not in page.replace(s_nmpc, f"{float(s_nmpc) + 0.01:.2f}")  # one cent off is found
+
+
 def test_pages_name_only_the_current_version() -> None:
     import tomllib
 
