@@ -73,7 +73,8 @@ def _spread(days: list[dt.date], n: int) -> list[dt.date]:
 def key(ctx: RunContext, weather_key: str, days: dict[int, list[dt.date]]) -> str:
     """The tuning's key; ``weather_key``: the record's weather artifact at 300 s (``pipeline.record_key``)."""
     extra: dict[str, Any] = {"days": {str(m): [d.isoformat() for d in ds] for m, ds in sorted(days.items())}}
-    if ctx.config.plant.model == "greenlight":
+    if ctx.config.plant.model == "greenlight":  # priced on GreenLight's own figures, as evaluate prices it
+        extra["pricing"] = "greenlight-figures"
         extra["greenlight"] = greenlight.model_key(greenlight.plant_mods(greenlight_params(ctx.config),
                                                                          ctx.config.economics))
     return stage_key(STAGE, VERSION, ctx.config, READS, extra, {"weather": weather_key})

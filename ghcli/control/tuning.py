@@ -7,8 +7,8 @@ scaled to [0, 1], starting from the rules as written (``RuleSettings.inside_band
 first generation's first candidate, so the tuned rules are never worse than the untuned on the tuning days.
 A candidate's score is its mean S [EUR per day] over the month's tuning days and draws, each a closed-loop
 day of ``simulate_day`` on ``evaluation_plant``: the plant, weather and actuators' minimum every
-evaluation uses.  The months are searched side by side, one generation at a time, every (month, candidate)
-a task for a joblib or Dask worker (``run``'s ``par``).
+evaluation uses, priced as ``evaluate`` prices it.  The months are searched side by side, one generation
+at a time, every (month, candidate) a task for a joblib or Dask worker (``run``'s ``par``).
 """
 
 from __future__ import annotations
@@ -57,10 +57,11 @@ def to_unit(cfg: Config, s: RuleSettings) -> np.ndarray:
 
 
 def rules_day_s(cfg: Config, root: str, date: dt.date, settings: RuleSettings, level: float, draw: int) -> float:
-    """S [EUR per day] of one closed-loop day of the rules with ``settings`` on the evaluation's plant."""
+    """S [EUR per day] of one closed-loop day of the rules with ``settings`` on the evaluation's plant, as
+    ``evaluate`` reports it (``run_metrics``: on GreenLight's greenhouse its own heat, CO2 and cooling)."""
     from ghcli.control.assembly import rules_controller
     from ghcli.control.day import simulate_day
-    from ghcli.model.economics import score
+    from ghcli.evaluation.runs import run_metrics
     from ghcli.plants.factory import evaluation_plant
     from ghcli.store.artifacts import Store
     from ghcli.weather.records import cached_record
@@ -71,7 +72,7 @@ def rules_day_s(cfg: Config, root: str, date: dt.date, settings: RuleSettings, l
     flat_x, flat_u = np.tile(x0, (cfg.plan.n_steps + 1, 1)), np.zeros((cfg.plan.n_steps, 4))  # the rules use no plan
     day = simulate_day(cfg, rec, date, flat_x, flat_u, rules_controller(cfg, settings), level, draw,
                        cfg.dataset.steps_per_day, plant=sim, as_answered=True)
-    return float(score(day.result.x, day.result.u, cfg.nmpc.dt, cfg)["S_eur"])
+    return float(run_metrics(cfg, day, sim, 0.0)["S_eur"])
 
 
 def candidate_s(cfg: Config, root: str, month: int, index: int, dates: list[dt.date],
