@@ -118,3 +118,18 @@ def test_bad_controller_subsets_exit_2(runner, tmp_path, value, message):
     res = runner.invoke(app, ["evaluate", "--controllers", value, "--cache-dir", str(tmp_path)])
     assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output
     assert not tmp_path.exists() or not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_a_tuning_day_scores_as_evaluate_reports_it(small_ctx, small_policy):
+    """The rules as written, scored by the tuning on an evaluated day, give that day's rules_untuned S to the
+    bit: the search maximises the S the tables report."""
+    from ghcli.weather.records import with_absolute_source
+
+    ev = pipeline.evaluation(small_ctx, [0.01])
+    runs = pd.read_parquet(ev.artifacts[0])
+    row = runs[runs["controller"] == "rules_untuned"].iloc[0]
+    cfg = with_absolute_source(small_ctx.config)
+    s = tuning.rules_day_s(cfg, str(small_ctx.store.root.resolve()), dt.date.fromisoformat(row["date"]),
+                           RuleSettings.inside_band(cfg), 0.01, int(row["draw"]))
+    assert s == row["S_eur"]
