@@ -1,7 +1,7 @@
 """Plan every day of a record and report status counts and solve times (Must-show of the planner).
 
-Usage:  python benchmarks/bench_plan.py [greensboro|bleiswijk|all] [--jobs 2] [--start cold|coarse] [--labelling]
-        [--compare-cold] [--warm] [--in-process] [--out FILE]
+Usage:  python benchmarks/bench_plan.py [greensboro|bleiswijk|all] [--jobs 2] [--start cold|coarse]
+        [--labelling] [--every K] [--compare-cold] [--warm] [--in-process] [--out FILE]
 The planner is compiled once (in a temporary store) and loaded by every worker (``--in-process``: each
 worker builds the SX solver instead); each worker solves its share of days; times are IPOPT wall times.
 ``--start coarse`` solves each day from its own coarse solution (``plan.start``; the time includes the
@@ -95,6 +95,7 @@ def main() -> None:
     ap.add_argument("--mid-factor", type=int, default=Config().plan.mid_factor,
                     help="plan.mid_factor with --start coarse (1: coarse grid refined straight onto the full grid)")
     ap.add_argument("--compare-cold", action="store_true", help="with --start coarse, also solve every day cold")
+    ap.add_argument("--every", type=int, default=1, help="every k-th day only (a sample spread over the record)")
     ap.add_argument("--labelling", action="store_true",
                     help="only the days the default dataset labels (dataset.start, dataset.months: 244 in Greensboro)")
     args = ap.parse_args()
@@ -123,6 +124,7 @@ def main() -> None:
 
             ds = Config().dataset
             days = [d.isoformat() for d in season_days(rec, ds.start, ds.months)]
+        days = days[:: max(args.every, 1)]
         n_chunks = args.jobs * 4
         if args.warm:  # consecutive days per chunk, so that each day's neighbour is the day before
             size = -(-len(days) // n_chunks)
