@@ -259,6 +259,10 @@ def rules_tuning(ctx: RunContext, rec: WeatherRecord, train_art: Artifact | None
         val, test = tune_stage.split_of(ctx, season(ctx)[1])
     elif train_art.meta["payload"].get("weather_key") != record_key(ctx, rec):
         test = set()  # another record: only the evaluated days are kept out
+    else:  # the network's own record: its validation days first, if its split is the configured season's
+        season_val, season_test = tune_stage.split_of(ctx, season(ctx)[1])
+        if season_test == test:
+            val = season_val
     days = tune_stage.tuning_days(ctx, rec, val, test, dates)
     return days, tune_stage.key(ctx, record_key(ctx, rec), days)
 

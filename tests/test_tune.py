@@ -133,3 +133,14 @@ def test_a_tuning_day_scores_as_evaluate_reports_it(small_ctx, small_policy):
     s = tuning.rules_day_s(cfg, str(small_ctx.store.root.resolve()), dt.date.fromisoformat(row["date"]),
                            RuleSettings.inside_band(cfg), 0.01, int(row["draw"]))
     assert s == row["S_eur"]
+
+
+@pytest.mark.slow
+def test_naming_the_network_tunes_on_the_same_validation_days(small_ctx, small_policy):
+    """evaluate --model KEY on the network's own record tunes on its validation days, as evaluate without it."""
+    plain = pipeline.tuning(small_ctx)
+    named = pipeline.tuning(small_ctx, model=small_policy.key)
+    assert named.key == plain.key and named.metrics["days"] == plain.metrics["days"]
+    val, test = tune_stage.split_of(small_ctx, pipeline.season(small_ctx)[1])
+    tuned_on = {d for ds in named.metrics["days"].values() for d in ds}
+    assert tuned_on & val and not tuned_on & test
