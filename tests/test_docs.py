@@ -260,9 +260,9 @@ def test_headline_figures_are_those_of_their_result_file() -> None:
     assert meta["command"] in readme and meta["machine"] and meta["version"]
 
 
-@pytest.mark.parametrize("record", ["greensboro", "bleiswijk"])
-def test_greenlight_tables_are_those_of_their_result_files(record: str) -> None:
-    runs = pd.read_parquet(HEADLINE_RUNS.parent / f"greenlight_tuned_{record}_runs.parquet")
+@pytest.mark.parametrize("name", ["tuned_greensboro", "tuned_bleiswijk", "identified_greensboro"])
+def test_greenlight_tables_are_those_of_their_result_files(name: str) -> None:
+    runs = pd.read_parquet(HEADLINE_RUNS.parent / f"greenlight_{name}_runs.parquet")
     page = (ROOT / "docs" / "greenlight.md").read_text(encoding="utf-8")
     table = tables_module().main_table(runs)
     assert table in page
