@@ -97,7 +97,7 @@ def terminal(metrics: dict[str, Any], about: dict[str, Any], key: str, cached: b
             "S = V - L, L, V [EUR/day, mean ± 95 % CI]; soft, hard: minutes/day outside the bounds; "
             "step: time per control step [ms]; fb: fallbacks/day (network: safety/guard[/band]); net-NMPC: "
             "paired difference of S and the speed-up of the step; NMPC-rules, net-rules: paired S against the rules' "
-            "(tuned; rules untuned-rules: what the tuning gained, negated); "
+            "(tuned; untuned-rules: the rules as written less the tuned); "
             "re: re-planning every replan.every_s; re-st: paired "
             "re-planned - static (step column: re-planning solve time per day [s])"
         ),
@@ -121,7 +121,8 @@ def terminal(metrics: dict[str, Any], about: dict[str, Any], key: str, cached: b
         for name in ("rules_untuned", "nmpc", "network"):
             vs = entry.get("paired_vs_rules", {}).get(name)
             if vs is not None:
-                t.add_row("", f"{label[name]}-rules", f"{vs['mean']:.1f}±{vs['ci95']:.1f}", "", "", "", "", "", "")
+                short = "untuned" if name == "rules_untuned" else label[name]
+                t.add_row("", f"{short}-rules", f"{vs['mean']:.1f}±{vs['ci95']:.1f}", "", "", "", "", "", "")
         if "paired_S_diff_eur" in entry:
             t.add_row("", "net-NMPC", f"{entry['paired_S_diff_eur']:.1f}±{entry['paired_S_diff_ci95']:.1f}", "", "", "",
                       "", f"/{entry['speedup']:.0f}", "", end_section="replan_gain" not in entry)
