@@ -7,8 +7,8 @@ worker builds the SX solver instead); each worker solves its share of days; time
 ``--start coarse`` solves each day from its own coarse solution (``plan.start``; the time includes the
 coarse solve); ``--compare-cold`` then also solves it cold and reports how the two optima differ.
 ``--warm`` also solves each day from the previous day's cold solution and reports how the two optima differ.
-Every summary has a ``profile``: shares of the solve time in the coarser solves, in CasADi's function and
-derivative evaluations of the full-grid solve, and in the rest of it (IPOPT's linear algebra and bookkeeping).
+Every summary has a ``profile``: the share of the solve time in CasADi's function and derivative evaluations
+of the full-grid solve (the rest: the coarser solves, IPOPT's linear algebra and its bookkeeping).
 """
 
 from __future__ import annotations
@@ -29,15 +29,12 @@ FUNCS = ("nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_grad", "nlp_hess_l") 
 
 
 def _profile(planner, sol) -> dict[str, float]:
-    """Where the full-grid solve's wall time went: CasADi's function and derivative evaluations against the
-    rest (IPOPT's linear algebra, MUMPS, its own bookkeeping), and the coarser solves' total [s]."""
+    """CasADi's function and derivative evaluations in the day's full-grid solve [s] (IPOPT reports no wall
+    total per solve; the shares below divide by the day's solve time, which includes the coarser solves)."""
     final = planner._from_coarse if sol.start == "coarse" else planner.solver
     st = final.stats() if final is not None else {}
-    total = float(st.get("t_wall_total", float("nan")))
     evals = {f: float(st.get(f"t_wall_{f}", 0.0)) for f in FUNCS}
-    return {"full_total_s": total, "full_eval_s": sum(evals.values()), **{f"full_{f}_s": v for f, v in evals.items()},
-            "full_iterations": int(st.get("iter_count", 0)),
-            "coarse_s": float(sol.solve_s - total) if sol.start == "coarse" else 0.0}
+    return {"full_eval_s": sum(evals.values()), **{f"full_{f}_s": v for f, v in evals.items()}}
 
 
 def _solve(source: str, dates: list[str], library: dict[str, str | None], warm: bool, start: str = "cold",
@@ -148,14 +145,12 @@ def main() -> None:
                    "days_with_hard_slack": sum(r["max_slack"] > 1e-4 for r in rows), "wall_s": wall,
                    "compiled": library.get("plan") is not None, "start": args.start,
                    "starts": dict(collections.Counter(r["start"] for r in rows))}
-        tot = {k: float(np.nansum([r[k] for r in rows])) for k in rows[0] if k.startswith(("full_", "coarse_s"))}
+        total = float(s.sum())
         summary["profile"] = {  # shares of the summed solve time over the days
-            "coarse_share": tot["coarse_s"] / float(s.sum()),
-            "full_eval_share": tot["full_eval_s"] / float(s.sum()),
-            "full_other_share": (tot["full_total_s"] - tot["full_eval_s"]) / float(s.sum()),
-            **{f"{f}_share": tot[f"full_{f}_s"] / float(s.sum()) for f in FUNCS},
-            "full_ms_per_iteration_median": float(np.median([1e3 * r["full_total_s"] / max(r["full_iterations"], 1)
-                                                             for r in rows])),
+            "full_eval_share": float(sum(r["full_eval_s"] for r in rows)) / total,
+            **{f"{f}_share": float(sum(r[f"full_{f}_s"] for r in rows)) / total for f in FUNCS},
+            "ms_per_iteration_median": float(np.median([1e3 * r["solve_s"] / max(r["iterations"]
+                                                        + r["coarse_iterations"], 1) for r in rows])),
         }
         cold = [r for r in rows if "cold_status" in r]
         if cold:
