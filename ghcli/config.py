@@ -327,7 +327,7 @@ class IdentifyConfig:
 @dataclass(frozen=True)
 class TuneConfig:
     """The rules' set-points tuned per month by CMA-ES on days the evaluation does not use (``ghcli tune``,
-    ``ghcli.control.tuning``): the ``rules`` row of every evaluation; the set-points as written stay ``rules
+    ``ghcli.evaluation.tuning``): the ``rules`` row of every evaluation; the set-points as written stay ``rules
     (untuned)``."""
 
     rules: bool = par(True, "-", "tune the rules per month (the rules row); off: the rules as written, no untuned row",

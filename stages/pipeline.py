@@ -17,8 +17,8 @@ from typing import Any
 
 import pandas as pd
 
-from ghcli.control.tuning import NAMES as TUNED_NAMES
 from ghcli.errors import GhcliError
+from ghcli.evaluation.tuning import NAMES as TUNED_NAMES
 from ghcli.store.artifacts import Artifact
 from ghcli.store.context import RunContext, StageResult
 from ghcli.weather.records import WeatherRecord, parse_date, resolve_day

@@ -1,4 +1,4 @@
-"""Stage ``tune``: the grower's rules tuned per month on the plant at hand (``ghcli.control.tuning``).
+"""Stage ``tune``: the grower's rules tuned per month on the plant at hand (``ghcli.evaluation.tuning``).
 
 Keyed by what a rules day depends on (model, prices, bounds, plant, weather error, actuators' minimum, the
 ``[tune]`` settings), the weather record and the tuning days of every month.  The tuning days of a month are
@@ -18,8 +18,8 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from ghcli.control import tuning
 from ghcli.control.rules import RuleSettings
+from ghcli.evaluation import tuning
 from ghcli.learning.fit import split_days
 from ghcli.plants import greenlight
 from ghcli.plants.factory import greenlight_params

@@ -47,7 +47,8 @@ def _evaluated(cfg_path: Path, store_root: Path, controller: str) -> pd.DataFram
     ctx = RunContext(config=load_config(cfg_path), store=Store(store_root), quiet=True)
     res = pipeline.evaluation(ctx, [0.1], date=DATE, jobs=1)
     t = pd.read_parquet(res.artifacts[1])
-    return t[t["controller"] == controller].sort_values("step").reset_index(drop=True)
+    name = "rules_untuned" if controller == "rules" else controller  # control runs the rules as written
+    return t[t["controller"] == name].sort_values("step").reset_index(drop=True)
 
 
 @pytest.mark.parametrize("controller,replan,connect", [  # each controller, each protocol, static and re-planning

@@ -63,7 +63,9 @@ def test_a_drawn_plant_depends_on_seed_day_and_draw_alone(tmp_path):
 @pytest.mark.parametrize(
     "text,words",
     [("[plant]\nk_U = -1\n", "plant.k_U"), ("[plant]\nnot_a_parameter = 1\n", "plant.not_a_parameter"),
-     ("[plant]\nerror = 0.9\n", "plant.error"), ('[plant]\nmodel = "greenlight"\nk_U = 7.0\n', "plant.model = ghcli")],
+     ("[plant]\nerror = 0.9\n", "plant.error"),
+     ('[plant]\nmodel = "greenlight"\nk_U = 7.0\n', "name only its actuators"),
+     ('[plant]\nmodel = "greenlight"\nerror = 0.1\n', "plant.error applies to plant.model = ghcli")],
 )
 def test_bad_plant_settings_are_refused(tmp_path, text, words):
     from ghcli.errors import GhcliError

@@ -138,8 +138,8 @@ def test_evaluate_runs_static_and_replanned_side_by_side(small_ctx, small_policy
     assert a.key != b.key
     ra = evaluate_rows(a)
     rb = evaluate_rows(b)
-    assert set(rb["controller"]) == {"rules", "nmpc", "network", "nmpc_replan", "network_replan"}
-    static = rb[rb["controller"].isin(["rules", "nmpc", "network"])].reset_index(drop=True)
+    assert set(rb["controller"]) == {"rules", "rules_untuned", "nmpc", "network", "nmpc_replan", "network_replan"}
+    static = rb[rb["controller"].isin(["rules", "rules_untuned", "nmpc", "network"])].reset_index(drop=True)
     cols = ["controller", "S_eur", "L_eur", "V_eur", "soft_violation_min"]
     assert static[cols].equals(ra[cols].reset_index(drop=True))  # re-planning off: today's results
     assert (rb[rb["controller"] == "nmpc_replan"]["replans"] == 3).all()  # 60 steps, every 15 min

@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ghcli.control import tuning
 from ghcli.control.rules import RuleSettings
+from ghcli.evaluation import tuning
 from ghcli.store.artifacts import Store
 from stages import pipeline
 from stages import tune as tune_stage

@@ -9,9 +9,9 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from ghcli.control.tuning import lines as tuned_lines
 from ghcli.errors import GhcliError
 from ghcli.evaluation.table import terminal
+from ghcli.evaluation.tuning import lines as tuned_lines
 from stages import pipeline
 from stages.cli.common import (
     AddressOpt,

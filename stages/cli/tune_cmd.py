@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from ghcli.control.tuning import lines as tuned_lines
+from ghcli.evaluation.tuning import lines as tuned_lines
 from stages import pipeline
 from stages.cli.common import (
     AddressOpt,
