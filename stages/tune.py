@@ -94,7 +94,7 @@ def tune(ctx: RunContext, days: dict[int, list[dt.date]], k: str, record_key: st
     ctx.store.ensure_store()
     root = str(ctx.store.root.resolve())
     with (stage_progress(ctx.console, "tune", disable=ctx.quiet) as prog, workers(jobs, backend, address) as par):
-        task = prog.add_task(f"tuning the rules ({len(days)} months)", total=t.generations, unit="generations")
+        task = prog.add_task(f"tuning the rules ({len(days)} month(s))", total=t.generations, unit="generations")
         result = tuning.run(cfg, root, days, par, delayed, on_generation=lambda g: prog.update(task, completed=g))
     rows, hist = [], []
     for m, tm in sorted(result.items()):

@@ -68,7 +68,7 @@ def tune(
         return
     m = res.metrics
     cached = " (cached)" if res.cached else ""
-    echo(f"tune: {m['months']} months, {m['closed_loop_days']} closed-loop days; mean S on the tuning days "
+    echo(f"tune: {m['months']} month(s), {m['closed_loop_days']} closed-loop days; mean S on the tuning days "
          f"{m['S_untuned']:.2f} (as written) -> {m['S_tuned']:.2f} EUR a day (tuned){cached}")
     for line in tuned_lines(m["tuned_rules"]):
         echo(line)
