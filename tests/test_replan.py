@@ -169,6 +169,19 @@ def test_a_due_replan_is_skipped_while_the_forecast_holds(setup):
     assert np.array_equal(a.result.x, b.result.x) and np.array_equal(a.result.u, b.result.u)
 
 
+def test_the_tracking_error_trigger_replans_where_the_state_leaves_the_plan(setup):
+    cfg, rec, _, sol, R, C = setup
+    kept = replace(cfg, "replan", every_s=600.0, min_error=1.0, max_deviation=10.0)  # never 10 band widths off
+    a = simulate_day(kept, rec, DAY, sol.x, sol.u, C, 0.1, 0, 40, replanner=R)
+    assert a.replan["replans"] == 0 and a.replan["replans_tracking"] == 0 and a.replan["replans_skipped"] == 3
+    off = 0.5  # K, half a degree off the plan's temperature at each due step
+    kicks = {k: np.array([off, 0.0, 0.0, 0.0]) for k in (10, 20, 30)}  # at each due re-plan
+    tight = replace(cfg, "replan", every_s=600.0, min_error=1.0, max_deviation=0.2 / cfg.nmpc.x_scale[0])
+    b = simulate_day(tight, rec, DAY, sol.x, sol.u, C, 0.1, 0, 40, replanner=R, kicks=kicks)
+    assert b.replan["replans"] == 3 and b.replan["replans_tracking"] == 3 and b.replan["replans_skipped"] == 0
+    assert not np.array_equal(b.refs.x_ref, a.refs.x_ref)  # the re-plans start from the kicked states
+
+
 def test_nmpc_stage_replans_and_plots(runner, small_toml, shared_store, tmp_path):
     from tests.conftest import invoke_json
 

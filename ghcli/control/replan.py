@@ -85,6 +85,10 @@ class Replanner:
         self.warm: dict[str, np.ndarray] | None = None
         self.warm_at = 0  # plan step at which ``warm`` starts
         self.skipped = 0  # due re-plans skipped because the measured error was below replan.min_error
+        self.triggered = 0  # re-plans made by the tracking-error trigger alone (replan.max_deviation)
+        self.strayed_now = False
+        self.x_ref: np.ndarray | None = None  # the reference tracked now, from control step x_ref_at
+        self.x_ref_at = 0
 
     def base(self) -> dict[str, np.ndarray]:
         """The primal-dual solution of the whole day from the plan's x0 (the static plan), once per process."""
@@ -109,8 +113,10 @@ class Replanner:
         if j >= N:
             return None
         w = self.cfg.weather
-        if np.max(np.abs(measured_error(d_now, f_now, w.error_T_floor))) < self.cfg.replan.min_error:
-            self.skipped += 1  # the forecast holds: keep the plan
+        self.strayed_now = False
+        if (np.max(np.abs(measured_error(d_now, f_now, w.error_T_floor))) < self.cfg.replan.min_error
+                and not self.strayed(k, x)):
+            self.skipped += 1  # the forecast holds and the state follows the plan: keep it
             return None
         if self.warm is None:
             self.warm, self.warm_at = self.base(), 0
@@ -126,12 +132,29 @@ class Replanner:
             return None
         self.warm, self.warm_at = self.planner.last, j
         refs = references(sol.x, sol.u, d, self.cfg.plan.dt, self.cfg.nmpc.dt, self.n - k)
+        self.x_ref, self.x_ref_at = refs.x_ref, k
+        self.triggered += self.strayed_now
         return refs.x_ref, refs.u_ref
+
+    def strayed(self, k: int, x: np.ndarray) -> bool:
+        """The tracking-error trigger: is the measured T, C or RH at step ``k`` at least ``replan.max_deviation``
+        ``nmpc.x_scale`` widths from the reference tracked now (the newest plan's)?  Always False at 0 (off)."""
+        lim = self.cfg.replan.max_deviation
+        if lim <= 0:
+            return False
+        if self.x_ref is None:
+            self.x_ref = references(self.plan_x, self.plan_u, self.d_plan, self.cfg.plan.dt, self.cfg.nmpc.dt,
+                                    self.n).x_ref
+        ref = self.x_ref[min(k - self.x_ref_at, len(self.x_ref) - 1)]
+        dev = np.abs(np.asarray(x, float)[:3] - ref[:3]) / np.asarray(self.cfg.nmpc.x_scale[:3])
+        self.strayed_now = bool(np.max(dev) >= lim)
+        return self.strayed_now
 
     def summary(self) -> dict[str, float]:
         """Re-plans made, failed, IPOPT iterations and solve time [s] over the day."""
         r = self.records
-        return {"replans": len(r), "replans_skipped": self.skipped, "replan_failures": sum(not x.success for x in r),
+        return {"replans": len(r), "replans_skipped": self.skipped, "replans_tracking": self.triggered,
+                "replan_failures": sum(not x.success for x in r),
                 "replan_iterations": float(sum(x.iterations for x in r)),
                 "replan_s": float(sum(x.solve_s for x in r)),
                 "replan_s_max": float(max((x.solve_s for x in r), default=0.0))}
