@@ -19,7 +19,6 @@ A variant is ``NAME=KEY:VALUE[+KEY:VALUE...]``; a VALUE with ``/`` is a list of 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime as dt
 import json
 import time
@@ -138,7 +137,8 @@ def main() -> None:
         mine = [runs[(d, k, name)] for d, k in pairs]
         entry: dict[str, Any] = {c: float(np.mean([r[c] for r in mine])) for c in PARTS}
         if name != "nmpc":
-            entry["d_S_vs_nmpc"] = mean_ci(np.array([a["S_eur"] - b["S_eur"] for a, b in zip(mine, plain, strict=True)]))
+            diff = np.array([a["S_eur"] - b["S_eur"] for a, b in zip(mine, plain, strict=True)])
+            entry["d_S_vs_nmpc"] = mean_ci(diff)
         report["controllers"][name] = entry
     if args.out:
         with open(args.out, "w") as f:

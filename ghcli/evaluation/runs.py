@@ -23,7 +23,8 @@ from ghcli.solvers.factories import replanner, tracking_nmpc
 from ghcli.store.artifacts import Store
 from ghcli.weather.records import cached_record
 
-REPLAN_REPORT = ("replans", "replans_skipped", "replans_tracking", "replan_failures", "replan_iterations", "replan_s", "replan_s_max")
+REPLAN_REPORT = ("replans", "replans_skipped", "replans_tracking", "replan_failures", "replan_iterations", "replan_s",
+                 "replan_s_max")
 
 
 def greenlight_figures(totals: dict[str, float], cfg: Config) -> dict[str, float]:
