@@ -47,7 +47,7 @@ def test_the_bridge_is_the_evaluated_controller(small_toml, shared_store, tmp_pa
     root = shared_store.root
     rounded = tmp_path / "rounded.toml"  # answers to 1e-6, and evaluate applying them so
     rounded.write_text(small_toml.read_text() + "\n[control]\ncommand_decimals = 6\n")
-    want = _evaluated(rounded, root, "nmpc")
+    want, _ = _evaluated(rounded, root, "nmpc")
     assert np.array_equal(want[list(INPUT_NAMES)], np.round(want[list(INPUT_NAMES)], 6))
     port = free_port()
     bmap = tmp_path / "sim.toml"

@@ -37,8 +37,9 @@ def replan_toml(small_toml: Path, tmp_path_factory) -> Path:
     return p
 
 
-def _evaluated(cfg_path: Path, store_root: Path, controller: str) -> pd.DataFrame:
-    """The trajectory ``evaluate`` gives for ``controller`` on DATE at 10 % (draw 0)."""
+def _evaluated(cfg_path: Path, store_root: Path, controller: str) -> tuple[pd.DataFrame, str | None]:
+    """The trajectory ``evaluate`` gives for ``controller`` on DATE at 10 % (draw 0), and the key of the tuning
+    its ``rules`` row ran (``rules_tuned``: that row; ``rules``: the rules as written)."""
     from ghcli.config import load_config
     from ghcli.store.artifacts import Store
     from ghcli.store.context import RunContext
@@ -47,21 +48,24 @@ def _evaluated(cfg_path: Path, store_root: Path, controller: str) -> pd.DataFram
     ctx = RunContext(config=load_config(cfg_path), store=Store(store_root), quiet=True)
     res = pipeline.evaluation(ctx, [0.1], date=DATE, jobs=1)
     t = pd.read_parquet(res.artifacts[1])
-    name = "rules_untuned" if controller == "rules" else controller  # control runs the rules as written
-    return t[t["controller"] == name].sort_values("step").reset_index(drop=True)
+    # control runs the rules as written, and with --tuned KEY the tuned ones
+    name = {"rules": "rules_untuned", "rules_tuned": "rules"}.get(controller, controller)
+    tuned = [Path(a).parent.name for a in res.artifacts if Path(a).parent.parent.name == "tune"]
+    return t[t["controller"] == name].sort_values("step").reset_index(drop=True), (tuned or [None])[0]
 
 
 @pytest.mark.parametrize("controller,replan,connect", [  # each controller, each protocol, static and re-planning
     ("nmpc", False, "stdio"), ("network", True, "stdio"), ("network", False, "http"), ("nmpc", True, "http"),
-    ("rules", False, "stdio"),
+    ("rules", False, "stdio"), ("rules_tuned", False, "stdio"),
 ])
 def test_runtime_is_the_evaluated_controller(controller, replan, connect, small_toml, replan_toml, shared_store,
                                              small_policy, tmp_path):
     """plant-sim driving ghcli control reproduces evaluate's closed loop (states and commands)."""
     cfg = replan_toml if replan else small_toml
     root = shared_store.root
-    want = _evaluated(cfg, root, f"{controller}_replan" if replan else controller)
-    who = ["--model", small_policy.key] if controller == "network" else ["--controller", controller]
+    want, tune_key = _evaluated(cfg, root, f"{controller}_replan" if replan else controller)
+    who = {"network": ["--model", small_policy.key],
+           "rules_tuned": ["--controller", "rules", "--tuned", str(tune_key)]}.get(controller, ["--controller", controller])
     out = tmp_path / "traj.parquet"
     common = ["--config", str(cfg), "--cache-dir", str(root)]
     if connect == "stdio":
@@ -82,6 +86,9 @@ def test_runtime_is_the_evaluated_controller(controller, replan, connect, small_
             server.wait(timeout=60)
     got = pd.read_parquet(out)
     assert len(got) == len(want) == 60
+    if controller == "rules_tuned":  # the tuned set-points drive another day than the rules as written
+        written, _ = _evaluated(cfg, root, "rules")
+        assert not np.allclose(written[list(INPUT_NAMES)].to_numpy(), want[list(INPUT_NAMES)].to_numpy())
     if replan:
         assert got["plan"].str.contains("replan").any()  # the references did change during the day
     for col in (*STATE_NAMES, *INPUT_NAMES):

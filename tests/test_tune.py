@@ -144,3 +144,12 @@ def test_naming_the_network_tunes_on_the_same_validation_days(small_ctx, small_p
     val, test = tune_stage.split_of(small_ctx, pipeline.season(small_ctx)[1])
     tuned_on = {d for ds in named.metrics["days"].values() for d in ds}
     assert tuned_on & val and not tuned_on & test
+
+
+@pytest.mark.parametrize("who,message", [
+    (["--controller", "nmpc"], "only with --controller rules"),
+    (["--controller", "rules"], "no tune artifacts with that key"),
+])
+def test_control_refuses_a_bad_tuned_key(runner, tmp_path, who, message):
+    res = runner.invoke(app, ["control", *who, "--tuned", "abcdef12", "--cache-dir", str(tmp_path)])
+    assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output

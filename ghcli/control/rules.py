@@ -11,17 +11,22 @@ GreenLight's own climate controller (Katzin 2021 / Vanthoor 2011): every ramp is
 
 Two sets of set-points (``RuleSettings``):
 
-* ``inside_band`` (evaluate, ``ghcli control --controller rules``): a grower's, every ramp inside ghcli's
-  soft band (``bounds``): heating full at the soft minimum T (18 degC) and off 1 K above it, venting from
-  4 K below the soft maximum T (22 degC) to full at it (26 degC), for humidity from 10 % below the soft
-  maximum RH (80 %) to full at it, cooling from 1 K below the soft maximum T to full 1 K above it.
+* ``inside_band`` (evaluate's ``rules_untuned``, ``ghcli control --controller rules``): a grower's, every
+  ramp inside ghcli's soft band (``bounds``): heating full at the soft minimum T (18 degC) and off 1 K above
+  it, venting from 4 K below the soft maximum T (22 degC) to full at it (26 degC), for humidity from 10 %
+  below the soft maximum RH (80 %) to full at it, cooling from 1 K below the soft maximum T to full 1 K
+  above it.
 * ``greenlight`` (``benchmarks/compare_greenlight.py``): GreenLight's controller as the comparison runs it
   in GreenLight, its set-points on the band's edges (heating off at 18 degC, venting from 26 degC over 4
   K or from RH 90 % over GreenLight's 50 % band), without a cooler (GreenLight's mechAllowed = 0).
+
+``ghcli tune`` searches the set-points per month (``ghcli.evaluation.tuning``): evaluate's ``rules`` row, and
+``ghcli control --controller rules --tuned KEY`` (``RulesController.by_month``).
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import math
 import time
 from collections.abc import Callable
@@ -93,8 +98,16 @@ class RulesStep:
 class RulesController:
     """``rules`` as a session controller: it reads the measured state and weather, not the references."""
 
-    def __init__(self, cfg: Config, settings: RuleSettings | None = None) -> None:
-        self.settings = RuleSettings.inside_band(cfg) if settings is None else settings
+    def __init__(self, cfg: Config, settings: RuleSettings | None = None,
+                 by_month: dict[int, RuleSettings] | None = None) -> None:
+        self.base = RuleSettings.inside_band(cfg) if settings is None else settings
+        self.settings = self.base
+        self.by_month = by_month or {}  # tuned set-points per month (``ghcli tune``); other months: ``base``
+
+    def for_day(self, date: dt.date) -> bool:
+        """Use ``date``'s month's set-points; False if that month has none tuned (the base set-points then)."""
+        self.settings = self.by_month.get(date.month, self.base)
+        return date.month in self.by_month
 
     def reset(self) -> None:
         pass

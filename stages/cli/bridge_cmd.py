@@ -25,7 +25,14 @@ from stages.cli.common import (
     one_line_errors,
     warn,
 )
-from stages.cli.control_cmd import ControllerOpt, ForecastOpt, controller_kind, parse_start_time
+from stages.cli.control_cmd import (
+    ControllerOpt,
+    ForecastOpt,
+    TunedOpt,
+    controller_kind,
+    parse_start_time,
+    tuned_settings,
+)
 from stages.cli.output import print_json
 
 
@@ -38,7 +45,7 @@ def bridge_opcua(
     token_file: Annotated[str | None, typer.Option("--token-file", help="Bearer token file for --connect.")] = None,
     steps: Annotated[int | None, typer.Option("--steps", help="Stop after this many answered steps [default: run "
                                                               "until SIGINT or SIGTERM].", min=1)] = None,
-    model: ModelOpt = None, controller: ControllerOpt = None, forecast: ForecastOpt = None,
+    model: ModelOpt = None, controller: ControllerOpt = None, tuned: TunedOpt = None, forecast: ForecastOpt = None,
     date: Annotated[str | None, typer.Option("--date", help="First day the controller plans, YYYY-MM-DD "
                                                             "[default: today].")] = None,
     start_time: Annotated[str | None, typer.Option("--start-time", help="Time of the first measurement, HH:MM "
@@ -105,6 +112,7 @@ def _local(p: dict[str, Any]) -> tuple[Any, str]:
     ctx = context(bridge_opcua, p, quiet=True)
     kind = controller_kind(p["controller"], p["model"])
     start = parse_start_time(p["start_time"])
+    tuned_key, tuned = tuned_settings(ctx, p["tuned"], kind)
     weights, train_key = None, None
     if kind == "network":
         from stages import pipeline
@@ -112,12 +120,13 @@ def _local(p: dict[str, Any]) -> tuple[Any, str]:
 
         art = pipeline.trained(ctx, p["model"])
         weights, train_key = load_weights(art), art.key
-    log, first, _state, name = _open_log(ctx, q, kind, train_key, start)
+    log, first, _state, name = _open_log(ctx, q, kind, train_key, start, tuned_key)
     log.about["bridge"] = {"map": str(p["map_file"])}
     log.save_about()
     echo(f"ghcli: bridge: loading the solvers and planning {first}", err=True)
     import datetime as dt
 
-    rt = Runtime(ctx, kind, weights, train_key, first, log, wait_for_plans=p["wait_for_plans"], notice=warn)
+    rt = Runtime(ctx, kind, weights, train_key, first, log, wait_for_plans=p["wait_for_plans"], notice=warn,
+                 tuned=tuned)
     rt.not_before = dt.datetime.combine(first, start)
     return LocalController(rt), name

@@ -38,6 +38,9 @@ ControllerOpt = Annotated[str | None, typer.Option(
     "--controller", help="network (needs --model), nmpc, or rules (the grower's rule-based controller, as in "
                          "evaluate: no model) [default: network with --model, else an error].")]
 KINDS = ("network", "nmpc", "rules")
+TunedOpt = Annotated[str | None, typer.Option(
+    "--tuned", metavar="KEY", help="With --controller rules: the set-points ghcli tune chose per month (tune key or "
+                                   "unique prefix, from ghcli tune --json) [default: the rules as written].")]
 
 
 def control(
@@ -67,6 +70,7 @@ def control(
     html_file: Annotated[str | None, typer.Option("--html", metavar="FILE", help="With --report: write the run's "
                                                                                "last day as the grower's page (the "
                                                                                "page --http serves at /).")] = None,
+    tuned: TunedOpt = None,
     wait_for_plans: Annotated[bool, typer.Option("--wait-for-plans", help="An answer that is due a plan waits for it "
                                                                           "(the evaluated controller, for simulation); "
                                                                           "default: plans are solved in the background "
@@ -132,6 +136,7 @@ def _control(p: dict[str, Any]) -> int:
     kind = controller_kind(p["controller_kind"], p["model"])
     host, port, token = http_address(p["http"], p["token_file"])
     start = parse_start_time(p["start_time"])
+    tuned_key, tuned = tuned_settings(ctx, p["tuned"], kind)
     weights, train_key = None, None
     if kind == "network":
         from stages import pipeline
@@ -139,11 +144,27 @@ def _control(p: dict[str, Any]) -> int:
 
         art = pipeline.trained(ctx, p["model"])
         weights, train_key = load_weights(art), art.key
-    log, first, state, name = _open_log(ctx, p, kind, train_key, start)
-    return _serve(ctx, p, kind, weights, train_key, log, first, state, name, start, host, port, token)
+    log, first, state, name = _open_log(ctx, p, kind, train_key, start, tuned_key)
+    return _serve(ctx, p, kind, weights, train_key, log, first, state, name, start, host, port, token, tuned)
 
 
-def _open_log(ctx: Any, p: dict[str, Any], kind: str, train_key: str | None, start: dt.time) -> tuple:
+def tuned_settings(ctx: Any, text: str | None, kind: str) -> tuple[str | None, dict[int, Any] | None]:
+    """``--tuned KEY``: (the tune artifact's key, its set-points per month), or (None, None) without it."""
+    if text is None:
+        return None, None
+    if kind != "rules":
+        raise GhcliError(f"--tuned {text}: only with --controller rules (the tuned set-points are the rules')")
+    from stages import tune as tune_stage
+
+    key = ctx.store.resolve(tune_stage.STAGE, text, "--tuned")
+    art = ctx.store.get(tune_stage.STAGE, key)
+    if art is None:
+        raise GhcliError(f"--tuned {text}: the tune artifact {key} is incomplete; run ghcli tune again")
+    return key, tune_stage.settings_of(ctx.config, art)
+
+
+def _open_log(ctx: Any, p: dict[str, Any], kind: str, train_key: str | None, start: dt.time,
+              tuned_key: str | None = None) -> tuple:
     """The run's log, new or resumed: (log, first day, resumed state or None, run name)."""
     from ghcli import __version__
     from ghcli.control.runlog import RunLog, resume_state
@@ -155,26 +176,30 @@ def _open_log(ctx: Any, p: dict[str, Any], kind: str, train_key: str | None, sta
         state = resume_state(log)
         log.about["resumed"] = True
         first = state.get("day") or dt.date.fromisoformat(log.about["first_day"])
-        if log.about.get("controller") != kind or log.about.get("model") != train_key:
+        if (log.about.get("controller") != kind or log.about.get("model") != train_key
+                or log.about.get("tuned") != tuned_key):
             raise GhcliError(f"--resume {name}: the run was made with --controller {log.about.get('controller')} "
-                             f"--model {log.about.get('model')}; resume it with the same")
+                             f"--model {log.about.get('model')} --tuned {log.about.get('tuned')}; resume it with "
+                             "the same")
         return log, first, state, name
     first = parse_date(p["date"]) if p["date"] else dt.date.today()
     name = p["run"] or f"{first.isoformat()}-{kind}-{uuid.uuid4().hex[:6]}"
-    log = RunLog.create(store, name, {"controller": kind, "model": train_key, "first_day": first.isoformat(),
+    log = RunLog.create(store, name, {"controller": kind, "model": train_key, "tuned": tuned_key,
+                                      "first_day": first.isoformat(),
                                       "start_time": start.isoformat(), "version": __version__,
                                       "config": ctx.config.to_dict()})
     return log, first, None, name
 
 
 def _serve(ctx: Any, p: dict[str, Any], kind: str, weights: Any, train_key: str | None, log: Any, first: dt.date,
-           state: dict | None, name: str, start: dt.time, host: str | None, port: int | None, token: str | None) -> int:
+           state: dict | None, name: str, start: dt.time, host: str | None, port: int | None, token: str | None,
+           tuned: dict[int, Any] | None = None) -> int:
     from stages.control.runtime import Runtime
     from stages.control.serve import serve_http, serve_stdio
 
     echo(f"ghcli: control: loading the solvers (compiled once per store) and planning {first}", err=True)
     rt = Runtime(ctx, kind, weights, train_key, first, log, b_start=p["b_start"], wait_for_plans=p["wait_for_plans"],
-                 notice=warn)
+                 notice=warn, tuned=tuned)
     if state is None:
         rt.not_before = dt.datetime.combine(first, start)
     else:

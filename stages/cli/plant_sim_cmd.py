@@ -28,7 +28,7 @@ from stages.cli.common import (
     one_line_errors,
     settings_of,
 )
-from stages.cli.control_cmd import control
+from stages.cli.control_cmd import TunedOpt, control
 from stages.cli.output import print_json
 
 
@@ -65,6 +65,7 @@ def plant_sim(
     model: ModelOpt = None,
     controller_kind: Annotated[str | None, typer.Option("--controller", help="network (with --model), nmpc or rules, "
                                                                              "for --connect stdio.")] = None,
+    tuned: TunedOpt = None,
     replan_every: ReplanOpt = None, safety: SafetyOpt = None, seed: SeedOpt = None, weather: WeatherOpt = None,
     config: ConfigOpt = None, cache_dir: CacheOpt = None, as_json: JsonOpt = False,
 ) -> None:
@@ -96,7 +97,7 @@ def child_args(p: dict[str, Any]) -> list[str]:
             args.append(flags[s.key] if value else "--no-" + flags[s.key].removeprefix("--"))
         elif value is not None:
             args += [flags[s.key], str(value)]
-    for flag, value in (("--model", p["model"]), ("--controller", p["controller_kind"]),
+    for flag, value in (("--model", p["model"]), ("--controller", p["controller_kind"]), ("--tuned", p["tuned"]),
                         ("--cache-dir", p["cache_dir"])):
         if value is not None:
             args += [flag, str(value)]

@@ -64,7 +64,7 @@ class Runtime:
 
     def __init__(self, ctx: RunContext, kind: str, weights: Any, train_key: str | None, first_date: dt.date,
                  log: RunLog, b_start: float | None = None, wait_for_plans: bool = False,
-                 notice: Any = None) -> None:
+                 notice: Any = None, tuned: dict[int, Any] | None = None) -> None:
         self.ctx, self.cfg, self.kind, self.log = ctx, ctx.config, kind, log
         self.notice = notice or (lambda _m: None)
         self.wait = wait_for_plans
@@ -83,7 +83,7 @@ class Runtime:
         if kind == "rules":  # the grower's rules (ghcli.rules, as evaluate runs them): the plan is the reference shown
             from ghcli.control.rules import RulesController
 
-            self.controller = RulesController(cfg)
+            self.controller = RulesController(cfg, by_month=tuned)  # tuned: ghcli tune's set-points per month
         else:
             self.controller = net if kind == "network" else nmpc
         self.f = build_rhs(cfg.model)
@@ -152,6 +152,9 @@ class Runtime:
     def install(self, date: dt.date, wait: bool) -> None:
         """Make ``date`` the session's day: its plan if ready, else a held reference on its forecast."""
         plan = self.collect(date, wait)
+        if self.day != date and hasattr(self.controller, "for_day") and self.controller.by_month:
+            if not self.controller.for_day(date):
+                self.notice(f"ghcli: control: no tuned set-points for {date:%B}: the rules as written")
         self.day = date
         self.pending_replan = None
         self.log.about.setdefault("plans", {})
