@@ -310,9 +310,9 @@ class ReplanConfig:
                         "none", choices=("persist", "none"))
     min_error: float = par(0.05, "-", "re-plan at a due time only if the measured forecast error |d - f| / s (largest channel) is "
                            "at least this; 0 = always (docs/model.md, Re-planning)", "A", **NONNEG, hi=1.0)
-    max_deviation: float = par(0.0, "-", "tracking-error trigger: a due re-plan the forecast trigger would skip is made when the "
-                               "measured T, C or RH is this many nmpc.x_scale widths from the tracked reference; 0 = off "
-                               "(docs/model.md, Re-planning)", "A", **NONNEG, hi=10.0, legacy=0.0)
+    max_deviation: float = par(0.0, "-", "re-plan at a due time also if T, C or RH is this many nmpc.x_scale widths off "
+                               "the tracked reference; 0 = off (docs/model.md, Re-planning)", "A", **NONNEG, hi=10.0,
+                               legacy=0.0)
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ LINKED = [*PAGES, ROOT / "CHANGELOG.md", ROOT / "benchmarks" / "README.md"]
 PLACEHOLDERS = {"KEY": "0123456789ab", "KEY2": "0123456789ab", "D": "2001-06-15", "W": "greensboro",
                 "N": "5", "K": "2", "U": "0.05", "DIR": "out", "FILE": "{config}", "FILE.toml": "{config}",
                 "f.png": "f.png", "gl.toml": "{gl}",
-                "identified.toml": "{config}", "tcp://host:port": "tcp://127.0.0.1:8786", "tcp://h:p": "tcp://127.0.0.1:8786"}
+                "identified.toml": "{config}", "soft.toml": "benchmarks/results/greenlight_soft.toml", "tcp://host:port": "tcp://127.0.0.1:8786", "tcp://h:p": "tcp://127.0.0.1:8786"}
 
 
 
@@ -55,6 +55,7 @@ def check_command(line: str, config: Path) -> None:
 
     gl = config.with_name("gl.toml")  # the GreenLight plant's configuration of docs/greenlight.md
     words = [PLACEHOLDERS.get(w, w).replace("{config}", str(config)).replace("{gl}", str(gl))
+             .replace("benchmarks/results/", str(ROOT / "benchmarks" / "results") + "/")
              for w in shlex.split(line)][1:]
     if words and words[0].startswith("-"):  # options of ghcli itself (--version) run and exit at once
         from typer.testing import CliRunner
@@ -260,7 +261,8 @@ def test_headline_figures_are_those_of_their_result_file() -> None:
     assert meta["command"] in readme and meta["machine"] and meta["version"]
 
 
-@pytest.mark.parametrize("name", ["tuned_greensboro", "tuned_bleiswijk", "identified_greensboro"])
+@pytest.mark.parametrize("name", ["tuned_greensboro", "tuned_bleiswijk", "identified_greensboro", "soft_greensboro",
+                                  "soft_identified_greensboro"])
 def test_greenlight_tables_are_those_of_their_result_files(name: str) -> None:
     runs = pd.read_parquet(HEADLINE_RUNS.parent / f"greenlight_{name}_runs.parquet")
     page = (ROOT / "docs" / "greenlight.md").read_text(encoding="utf-8")
