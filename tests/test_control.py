@@ -65,7 +65,8 @@ def test_runtime_is_the_evaluated_controller(controller, replan, connect, small_
     root = shared_store.root
     want, tune_key = _evaluated(cfg, root, f"{controller}_replan" if replan else controller)
     who = {"network": ["--model", small_policy.key],
-           "rules_tuned": ["--controller", "rules", "--tuned", str(tune_key)]}.get(controller, ["--controller", controller])
+           "rules_tuned": ["--controller", "rules", "--tuned", str(tune_key)]}.get(controller,
+                                                                                   ["--controller", controller])
     out = tmp_path / "traj.parquet"
     common = ["--config", str(cfg), "--cache-dir", str(root)]
     if connect == "stdio":

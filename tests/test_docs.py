@@ -28,7 +28,8 @@ LINKED = [*PAGES, ROOT / "CHANGELOG.md", ROOT / "benchmarks" / "README.md"]
 PLACEHOLDERS = {"KEY": "0123456789ab", "KEY2": "0123456789ab", "D": "2001-06-15", "W": "greensboro",
                 "N": "5", "K": "2", "U": "0.05", "DIR": "out", "FILE": "{config}", "FILE.toml": "{config}",
                 "f.png": "f.png", "gl.toml": "{gl}",
-                "identified.toml": "{config}", "soft.toml": "benchmarks/results/greenlight_soft.toml", "tcp://host:port": "tcp://127.0.0.1:8786", "tcp://h:p": "tcp://127.0.0.1:8786"}
+                "identified.toml": "{config}", "soft.toml": "benchmarks/results/greenlight_soft.toml",
+                "tcp://host:port": "tcp://127.0.0.1:8786", "tcp://h:p": "tcp://127.0.0.1:8786"}
 
 
 
