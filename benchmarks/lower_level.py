@@ -10,7 +10,7 @@ and the paired difference to the plain NMPC (mean and 95 % CI)::
 
     python benchmarks/lower_level.py --cache-dir cache --config gl.toml --config identified.toml \\
         --variant 'soft=nmpc.c_soft:100/0/15' --variant 'replan=replan.every_s:3600+replan.min_error:0' \\
-        [--uncertainty 0.01] [--draws 1] [--days 20] [--jobs 2] [--out FILE]
+        [--uncertainty 0.01] [--draws 1] [--days 20] [--dates D,D,...] [--jobs 2] [--out FILE]
 
 A variant is ``NAME=KEY:VALUE[+KEY:VALUE...]``; a VALUE with ``/`` is a list of floats.  The plain NMPC
 (``nmpc``) and the rules as written (``rules_untuned``) always run.
@@ -103,6 +103,7 @@ def main() -> None:
     ap.add_argument("--uncertainty", type=float, default=0.01)
     ap.add_argument("--draws", type=int, default=1)
     ap.add_argument("--days", type=int, default=0, help="at most this many validation days, spread (0: all)")
+    ap.add_argument("--dates", help="these days instead (YYYY-MM-DD,...; e.g. a tune artifact's tuning days)")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out")
     args = ap.parse_args()
@@ -111,7 +112,7 @@ def main() -> None:
     ctx = RunContext(config=cfg, store=store, quiet=True)
     rec, season = pipeline.season(ctx)
     val, _test = split_of(ctx, season)
-    dates = sorted(dt.date.fromisoformat(d) for d in val)
+    dates = sorted(dt.date.fromisoformat(d) for d in (args.dates.split(",") if args.dates else val))
     if args.days and len(dates) > args.days:
         dates = [dates[i] for i in np.unique(np.linspace(0, len(dates) - 1, args.days).round().astype(int))]
     cfgs = {"nmpc": cfg}

@@ -262,10 +262,12 @@ def test_headline_figures_are_those_of_their_result_file() -> None:
     assert meta["command"] in readme and meta["machine"] and meta["version"]
 
 
-@pytest.mark.parametrize("name", ["tuned_greensboro", "tuned_bleiswijk", "identified_greensboro", "soft_greensboro",
-                                  "soft_identified_greensboro"])
+@pytest.mark.parametrize("name", ["greenlight_tuned_greensboro", "greenlight_tuned_bleiswijk",
+                                  "greenlight_identified_greensboro", "greenlight_soft_greensboro",
+                                  "greenlight_soft_identified_greensboro", "greenlight_soft_identified_bleiswijk",
+                                  "soft_home"])
 def test_greenlight_tables_are_those_of_their_result_files(name: str) -> None:
-    runs = pd.read_parquet(HEADLINE_RUNS.parent / f"greenlight_{name}_runs.parquet")
+    runs = pd.read_parquet(HEADLINE_RUNS.parent / f"{name}_runs.parquet")
     page = (ROOT / "docs" / "greenlight.md").read_text(encoding="utf-8")
     table = tables_module().main_table(runs)
     assert table in page
