@@ -263,7 +263,7 @@ def test_headline_figures_are_those_of_their_result_file() -> None:
 
 
 @pytest.mark.parametrize("name", ["greenlight_tuned_greensboro", "greenlight_tuned_bleiswijk",
-                                  "greenlight_identified_greensboro", "greenlight_soft_greensboro",
+                                  "greenlight_identified_greensboro", "greenlight_soft_network_greensboro",
                                   "greenlight_soft_identified_greensboro", "greenlight_soft_identified_bleiswijk",
                                   "soft_home"])
 def test_greenlight_tables_are_those_of_their_result_files(name: str) -> None:
