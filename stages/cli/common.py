@@ -143,8 +143,9 @@ def context(command: Callable[..., Any], params: dict[str, Any], quiet: bool | N
             options[s.key] = (s.flag, s.parse(value) if s.parse else value)
     options.update(extra or {})
     cfg = load_config(params.get("config"), options)
+    # progress and notices go to stderr with --json too: stdout holds only the JSON
     return RunContext(config=cfg, store=Store(params.get("cache_dir"), notice=warn), console=err_console,
-                      quiet=bool(params.get("as_json")) if quiet is None else quiet)
+                      quiet=bool(quiet))
 
 
 # ---------------------------------------------------------------- option types every command shares
