@@ -154,7 +154,7 @@ class Runtime:
         plan = self.collect(date, wait)
         if self.day != date and hasattr(self.controller, "for_day") and self.controller.by_month:
             if not self.controller.for_day(date):
-                self.notice(f"ghcli: control: no tuned set-points for {date:%B}: the rules as written")
+                self.notice(f"no tuned set-points for {date:%B}: the rules as written")
         self.day = date
         self.pending_replan = None
         self.log.about.setdefault("plans", {})
