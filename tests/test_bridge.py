@@ -234,3 +234,16 @@ def test_a_password_file_others_can_read_is_refused(tmp_path):
     p.write_text('user_file = "user.txt"\n' + good)
     res = CliRunner().invoke(app, ["bridge", "opcua", "--map", str(p), "--controller", "rules"])
     assert res.exit_code == 2 and "readable by others" in res.stderr, res.output
+
+
+def test_tuned_set_points_belong_to_the_controller_connect_reaches(tmp_path):
+    from typer.testing import CliRunner
+
+    from stages.cli import app
+
+    p = tmp_path / "map.toml"
+    p.write_text(plant_opcua.map_text("opc.tcp://127.0.0.1:4840/"))
+    res = CliRunner().invoke(app, ["bridge", "opcua", "--map", str(p), "--connect", "http://127.0.0.1:9",
+                                   "--tuned", "abcdef12"])
+    lines = res.stderr.strip().splitlines()
+    assert res.exit_code == 2 and len(lines) == 1 and "--connect reaches" in lines[0], res.output

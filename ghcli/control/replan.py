@@ -86,7 +86,6 @@ class Replanner:
         self.warm_at = 0  # plan step at which ``warm`` starts
         self.skipped = 0  # due re-plans skipped because the measured error was below replan.min_error
         self.triggered = 0  # re-plans made by the tracking-error trigger alone (replan.max_deviation)
-        self.strayed_now = False
         self.x_ref: np.ndarray | None = None  # the reference tracked now, from control step x_ref_at
         self.x_ref_at = 0
 
@@ -113,9 +112,9 @@ class Replanner:
         if j >= N:
             return None
         w = self.cfg.weather
-        self.strayed_now = False
-        if (np.max(np.abs(measured_error(d_now, f_now, w.error_T_floor))) < self.cfg.replan.min_error
-                and not self.strayed(k, x)):
+        holds = np.max(np.abs(measured_error(d_now, f_now, w.error_T_floor))) < self.cfg.replan.min_error
+        strayed = holds and self.strayed(k, x)  # only the tracking-error trigger makes this re-plan
+        if holds and not strayed:
             self.skipped += 1  # the forecast holds and the state follows the plan: keep it
             return None
         if self.warm is None:
@@ -133,7 +132,7 @@ class Replanner:
         self.warm, self.warm_at = self.planner.last, j
         refs = references(sol.x, sol.u, d, self.cfg.plan.dt, self.cfg.nmpc.dt, self.n - k)
         self.x_ref, self.x_ref_at = refs.x_ref, k
-        self.triggered += self.strayed_now
+        self.triggered += strayed
         return refs.x_ref, refs.u_ref
 
     def strayed(self, k: int, x: np.ndarray) -> bool:
@@ -147,8 +146,7 @@ class Replanner:
                                     self.n).x_ref
         ref = self.x_ref[min(k - self.x_ref_at, len(self.x_ref) - 1)]
         dev = np.abs(np.asarray(x, float)[:3] - ref[:3]) / np.asarray(self.cfg.nmpc.x_scale[:3])
-        self.strayed_now = bool(np.max(dev) >= lim)
-        return self.strayed_now
+        return bool(np.max(dev) >= lim)
 
     def summary(self) -> dict[str, float]:
         """Re-plans made, failed, IPOPT iterations and solve time [s] over the day."""

@@ -89,6 +89,8 @@ def _bridge(p: dict[str, Any]) -> dict[str, Any]:
 
         if not p["connect"].startswith(("http://", "https://")):
             raise GhcliError(f"--connect {p['connect']!r}: expected http://HOST:PORT of ghcli control --http")
+        if p["tuned"] is not None:
+            raise GhcliError(f"--tuned {p['tuned']}: give it to the ghcli control that --connect reaches")
         ctrl = RemoteController(HttpClient(p["connect"], read_token(p["token_file"]) if p["token_file"] else None))
         name = None
     else:

@@ -131,7 +131,7 @@ def settings_of(command: Callable[..., Any]) -> dict[str, Setting]:
     return out
 
 
-def context(command: Callable[..., Any], params: dict[str, Any], quiet: bool | None = None,
+def context(command: Callable[..., Any], params: dict[str, Any], quiet: bool = False,
             extra: dict[str, tuple[str, Any]] | None = None) -> RunContext:
     """The one effective configuration: defaults < TOML (``--config``) < the command's settings (its parameters
     annotated with a ``Setting``) and ``extra`` {key: (option, value)}, all validated alike; a ``None`` value
@@ -145,7 +145,7 @@ def context(command: Callable[..., Any], params: dict[str, Any], quiet: bool | N
     cfg = load_config(params.get("config"), options)
     # progress and notices go to stderr with --json too: stdout holds only the JSON
     return RunContext(config=cfg, store=Store(params.get("cache_dir"), notice=warn), console=err_console,
-                      quiet=bool(quiet))
+                      quiet=quiet)
 
 
 # ---------------------------------------------------------------- option types every command shares

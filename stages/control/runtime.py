@@ -152,7 +152,7 @@ class Runtime:
     def install(self, date: dt.date, wait: bool) -> None:
         """Make ``date`` the session's day: its plan if ready, else a held reference on its forecast."""
         plan = self.collect(date, wait)
-        if self.day != date and hasattr(self.controller, "for_day") and self.controller.by_month:
+        if self.kind == "rules" and self.day != date and self.controller.by_month:
             if not self.controller.for_day(date):
                 self.notice(f"no tuned set-points for {date:%B}: the rules as written")
         self.day = date
