@@ -13,7 +13,8 @@ and the paired difference to the plain NMPC (mean and 95 % CI)::
         [--uncertainty 0.01] [--draws 1] [--days 20] [--dates D,D,...] [--jobs 2] [--out FILE]
 
 A variant is ``NAME=KEY:VALUE[+KEY:VALUE...]``; a VALUE with ``/`` is a list of floats.  The plain NMPC
-(``nmpc``) and the rules as written (``rules_untuned``) always run.
+(``nmpc``) and the rules as written (``rules_untuned``) always run; with ``--tuned KEY`` the tuned rules too
+(``rules``).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from ghcli.bench import machine
 from ghcli.config import Config, apply_overrides, load_config
 from ghcli.control.assembly import rules_controller, with_minimum
 from ghcli.control.day import simulate_day
+from ghcli.control.rules import RulesController
 from ghcli.evaluation.runs import run_metrics
 from ghcli.evaluation.summary import mean_ci
 from ghcli.model.economics import soft_penalty
@@ -40,7 +42,8 @@ from ghcli.store.artifacts import Store
 from ghcli.store.context import RunContext
 from ghcli.weather.records import cached_record
 from stages import pipeline
-from stages.tune import split_of
+from stages import tune as tune_stage
+from stages.tune import settings_of, split_of
 
 PARTS = ("S_eur", "L_eur", "V_eur", "L_heat", "L_cool", "L_co2", "L_vent", "L_penalty", "pen_T", "pen_C", "pen_RH",
          "soft_violation_min", "hard_violation_min", "rmse_T", "rmse_RH", "failures", "replans", "replans_tracking")
@@ -73,7 +76,7 @@ def penalty_split(cfg: Config, x: np.ndarray, dt_s: float) -> dict[str, float]:
 
 
 def one_day(cfgs: dict[str, Config], root: str, date: dt.date, plan_x: np.ndarray, plan_u: np.ndarray, level: float,
-            draws: int) -> list[dict]:
+            draws: int, tuned: str | None = None) -> list[dict]:
     store = Store(root)
     base = cfgs["nmpc"]
     rec = cached_record(base.weather.source, base.weather.co2_out_ppm, base.weather.max_gap_s)
@@ -81,6 +84,10 @@ def one_day(cfgs: dict[str, Config], root: str, date: dt.date, plan_x: np.ndarra
     for draw in range(draws):
         sim = evaluation_plant(base, store, date, draw)
         todo = [("rules_untuned", base, rules_controller(base), None)]
+        if tuned:  # ghcli tune's set-points of the day's month
+            rules = RulesController(base, by_month=settings_of(base, store.get(tune_stage.STAGE, tuned)))
+            rules.for_day(date)
+            todo.append(("rules", base, with_minimum(base, rules), None))
         for name, c in cfgs.items():
             ctrl = with_minimum(c, tracking_nmpc(c, store))
             todo.append((name, c, ctrl, replanner(c, store) if c.replan.every_s > 0 else None))
@@ -105,6 +112,7 @@ def main() -> None:
     ap.add_argument("--days", type=int, default=0, help="at most this many validation days, spread (0: all)")
     ap.add_argument("--dates", help="these days instead (YYYY-MM-DD,...; e.g. a tune artifact's tuning days)")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--tuned", help="a tune key or prefix: the tuned rules run beside the variants (row rules)")
     ap.add_argument("--out")
     args = ap.parse_args()
     cfg = load_config(args.config)
@@ -115,6 +123,7 @@ def main() -> None:
     dates = sorted(dt.date.fromisoformat(d) for d in (args.dates.split(",") if args.dates else val))
     if args.days and len(dates) > args.days:
         dates = [dates[i] for i in np.unique(np.linspace(0, len(dates) - 1, args.days).round().astype(int))]
+    tuned = store.resolve(tune_stage.STAGE, args.tuned, "--tuned") if args.tuned else None
     cfgs = {"nmpc": cfg}
     for spec in args.variant:
         name, data = parse_variant(spec)
@@ -124,7 +133,8 @@ def main() -> None:
     plans = {d: pipeline.plan(ctx, rec, d)[0] for d in dates}
     t0 = time.perf_counter()
     out = Parallel(n_jobs=args.jobs)(
-        delayed(one_day)(cfgs, str(store.root.resolve()), d, plans[d].x, plans[d].u, args.uncertainty, args.draws)
+        delayed(one_day)(cfgs, str(store.root.resolve()), d, plans[d].x, plans[d].u, args.uncertainty, args.draws,
+                         tuned)
         for d in dates)
     rows = [r for day in out for r in day]
     runs = {(r["date"], r["draw"], r["controller"]): r for r in rows}
@@ -134,7 +144,7 @@ def main() -> None:
                               "days": [d.isoformat() for d in dates], "wall_s": time.perf_counter() - t0,
                               "controllers": {}, "runs": rows}
     plain = [runs[(d, k, "nmpc")] for d, k in pairs]
-    for name in ["rules_untuned", *cfgs]:
+    for name in ["rules_untuned", *(["rules"] if tuned else []), *cfgs]:
         mine = [runs[(d, k, name)] for d, k in pairs]
         entry: dict[str, Any] = {c: float(np.mean([r[c] for r in mine])) for c in PARTS}
         if name != "nmpc":

@@ -175,8 +175,14 @@ class NmpcConfig:
 
     dt: float = par(60.0, "s", "Delta t_c", **POS, hi=86400.0)
     n_horizon: int = par(5, "-", "N", lo=1, hi=100)
-    q: float = par(100.0, "-", "Q = q I on scaled states; P = Q", **NONNEG)
-    r: float = par(1.0, "-", "R = r I", **POS)
+    q: float = par(100.0, "-", "Q = q diag(q_states) on scaled states; P = Q", **NONNEG)
+    q_states: tuple[float, ...] = par((1.0, 1.0, 1.0, 1.0), "-", "multipliers of Q and P per state (T, C, RH, B); 0 on RH "
+                                      "with c_soft on RH tracks RH to the soft band, not to the plan's reference "
+                                      "(docs/model.md, Zone tracking)", **NONNEG, legacy=(1.0, 1.0, 1.0, 1.0))
+    r: float = par(1.0, "-", "R = r diag(r_inputs)", **POS)
+    r_inputs: tuple[float, ...] = par((1.0, 1.0, 1.0, 1.0), "-", "multipliers of R per input (u_V, u_C, u_Qh, u_Qc); a large "
+                                      "one on u_Qc keeps the cooler to the plan's use of it (docs/model.md, Zone tracking)",
+                                      **POS, legacy=(1.0, 1.0, 1.0, 1.0))
     x_scale: tuple[float, ...] = par((8.0, 400.0, 30.0, 1.0), "[K, ppm, %, kg m-2]", "state scaling: soft-band widths; B weakly weighted", **POS)
     solver: str = par("sqp", "-", "sqp (sqpmethod+qrqp) or ipopt", choices=("sqp", "ipopt"))
     max_iter: int = par(50, "-", "solver iterations", lo=1, hi=100000)

@@ -154,3 +154,30 @@ def test_soft_band_weight_drives_a_state_back_into_the_band(day):
         sizes.append(("Ss" in n.w_layout, "soft" in n.g_layout))
     assert sizes == [(False, False), (True, True), (True, True)]
     assert excess[0] > excess[1] > excess[2], excess
+
+
+def test_per_state_and_per_input_weights(day):
+    """``nmpc.q_states`` 0 on RH: the RH reference no longer moves the inputs (RH is left to the soft band),
+    while with Q = q I it does; ``nmpc.r_inputs`` large on u_Qc: the cooler stays nearer its reference."""
+    cfg, rec, sol = day
+    refs, d_fc, _ = day_inputs(cfg, rec, DATE, sol.x, sol.u, 0.0, 0, 700)
+    N, k = cfg.nmpc.n_horizon, 600
+    xref, uref, d = refs.x_ref[k : k + N + 1], refs.u_ref[k : k + N], d_fc[k : k + N]
+
+    def first_u(x: np.ndarray, xr: np.ndarray, **weights: tuple[float, ...]) -> np.ndarray:
+        n = TrackingNmpc(dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, **weights)))
+        step = n.step(x, xr, uref, d)
+        assert step.success
+        return step.u
+
+    x = xref[0].copy()
+    moved = xref.copy()
+    moved[:, 2] -= 8.0  # an RH reference 8 % lower, still inside the band
+    plain = [first_u(x, r) for r in (xref, moved)]
+    zone = [first_u(x, r, q_states=(1.0, 1.0, 0.0, 1.0), c_soft=(1e3, 0.0, 150.0)) for r in (xref, moved)]
+    assert np.abs(plain[0] - plain[1]).max() > 1e-3
+    assert np.abs(zone[0] - zone[1]).max() < 1e-6
+    hot = x.copy()
+    hot[0] += 0.5  # 0.5 K above the reference, inside the band: cooling more than planned helps
+    dev = [abs(first_u(hot, xref, r_inputs=r)[3] - uref[0, 3]) for r in ((1.0,) * 4, (1.0, 1.0, 1.0, 100.0))]
+    assert dev[0] > 1e-3 and dev[1] < dev[0] / 5, dev

@@ -1,6 +1,7 @@
 """Lower level: the tracking NMPC (paper Sec. III-B, eq. 10), built once per process.
 
 min  sum_{j<N} ||(x_j - xref_j)/s||^2_Q + ||u_j - uref_j||^2_R + ||(x_N - xref_N)/s||^2_P + c ||slack||_1
+     (Q = P = q diag(nmpc.q_states), R = r diag(nmpc.r_inputs))
      [+ sum_j c_soft . soft slack_j]
 s.t. x_0 = x,  x_{j+1} = F(x_j, u_j, d_j) (one RK4 step of 60 s, stable there, flag F7),
      0 <= u <= 1,  x_j in X relaxed by slacks (exact penalty) for j >= 1
@@ -79,6 +80,9 @@ class TrackingNmpc:
         self.offset_free = c.disturbance == "estimated"
         self.n_soft = self.N if any(v > 0 for v in c.c_soft) else 0  # soft-band slacks only where weighted
         self._sc = np.array(c.x_scale)
+        # per-state multipliers of Q (None: the paper's Q = q I, the same expression graph as before they existed)
+        self._q_states = None if tuple(c.q_states) == (1.0, 1.0, 1.0, 1.0) else np.array(c.q_states)
+        self._r_inputs = None if tuple(c.r_inputs) == (1.0, 1.0, 1.0, 1.0) else np.array(c.r_inputs)
         self.F = build_rk4(cfg.model, c.dt, 1)
         self._layouts()
         sym = self._symbols()
@@ -124,7 +128,10 @@ class TrackingNmpc:
         """Tracking in scaled states and inputs, exact penalties on the slacks."""
         c = self.cfg.nmpc
         E = sym["Xs"] - sym["Xref"] / ca.repmat(ca.DM(self._sc), 1, self.N + 1)
-        J = c.q * ca.sumsqr(E) + c.r * ca.sumsqr(sym["U"] - sym["Uref"]) + c.c_hard * ca.sum1(ca.sum2(sym["S"]))
+        Jx = ca.sumsqr(E) if self._q_states is None else ca.sum2(ca.DM(self._q_states).T @ (E * E))
+        dU = sym["U"] - sym["Uref"]
+        Ju = ca.sumsqr(dU) if self._r_inputs is None else ca.sum2(ca.DM(self._r_inputs).T @ (dU * dU))
+        J = c.q * Jx + c.r * Ju + c.c_hard * ca.sum1(ca.sum2(sym["S"]))
         if self.n_soft:
             J = J + ca.sum2(ca.DM(c.c_soft).T @ sym["Ss"])
         return J
@@ -161,7 +168,9 @@ class TrackingNmpc:
         # Gauss-Newton Hessian of the tracking cost (constant, positive definite): the QPs stay convex without
         # regularisation and the SQP converges like a tracking problem should.
         nw, ng, npar = self.nlp["x"].numel(), self.nlp["g"].numel(), self.nlp["p"].numel()
-        diag = self.w_layout.pack(X=2 * c.q, U=2 * c.r, S=1e-6, Ss=1e-6)
+        qx = 2 * c.q if self._q_states is None else 2 * c.q * np.maximum(self._q_states, 1e-6)  # per state, every node
+        ru = 2 * c.r if self._r_inputs is None else 2 * c.r * self._r_inputs
+        diag = self.w_layout.pack(X=qx, U=ru, S=1e-6, Ss=1e-6)
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", ng)
         wsym, psym = ca.SX.sym("x", nw), ca.SX.sym("p", npar)
         hess = ca.Function("nlp_hess_l", [wsym, psym, lam_f, lam_g], [ca.triu(lam_f * ca.diag(ca.DM(diag)))],
