@@ -186,6 +186,8 @@ class NmpcConfig:
     x_scale: tuple[float, ...] = par((8.0, 400.0, 30.0, 1.0), "[K, ppm, %, kg m-2]", "state scaling: soft-band widths; B weakly weighted", **POS)
     solver: str = par("sqp", "-", "sqp (sqpmethod+qrqp) or ipopt", choices=("sqp", "ipopt"))
     max_iter: int = par(50, "-", "solver iterations", lo=1, hi=100000)
+    accept_small_step: bool = par(False, "-", "take a solve that stopped on a vanishing SQP step at a primal-feasible iterate "
+                                  "as solved, not as failed (docs/model.md, Zone tracking)", legacy=False)
     c_hard: float = par(1e4, "-", "exact-penalty weight on scaled hard-bound slack", **NONNEG)
     c_soft: tuple[float, ...] = par((0.0, 0.0, 0.0), "-", "exact-penalty weights on scaled soft-band slack of T, C, RH "
                                     "(0: the paper's NMPC, none built; docs/model.md, The band check)", **NONNEG,

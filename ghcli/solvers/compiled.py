@@ -161,16 +161,21 @@ def _failed(kind: str, detail: str, notice: Callable[[str], None] | None) -> Non
 
 
 _CONVERGED = re.compile(r"if \(iter_count >= 0 && pr_inf < ([0-9.eE+-]+) && du_inf < ([0-9.eE+-]+)\) break;")
+SMALL_STEP_FEASIBLE = 2  # the entry point's return value for a vanishing step at a primal-feasible iterate
+_SMALL_STEP = re.compile(r"if \(iter_count >= 1 && iter_count >= 0 && dx_norminf <= ([0-9.eE+-]+)\) break;")
 
 
 def sqp_source_with_status(source: str, name: str) -> str:
     """CasADi's generated ``sqpmethod`` returns 0 whether or not it converged; make the entry point
     ``name`` return 0 only if the iterate met the convergence test (primal and dual infeasibility
-    below tolerance), 1 otherwise (iteration limit, search direction too small), as the in-process
-    solver's ``success``.  Raises if the generated code does not have the expected shape."""
+    below tolerance), as the in-process solver's ``success``; 2 if it stopped on a vanishing step at a
+    primal-feasible iterate (``SMALL_STEP_FEASIBLE``: the QP found nothing to improve there); 1
+    otherwise (iteration limit, a vanishing step at an infeasible iterate).  Raises if the generated
+    code does not have the expected shape."""
     start = source.find("static int casadi_f0(const casadi_real** arg")
-    if start < 0 or len(_CONVERGED.findall(source)) != 1:
+    if start < 0 or len(_CONVERGED.findall(source)) != 1 or len(_SMALL_STEP.findall(source)) != 1:
         raise RuntimeError("unexpected shape of the generated sqpmethod code")
+    tol_pr = _CONVERGED.search(source).group(1)
     body_start = source.index("{", start) + 1
     end = source.index("\n  return 0;\n}", start)
     head, body, tail = source[:body_start], source[body_start:end], source[end:]
@@ -180,7 +185,13 @@ def sqp_source_with_status(source: str, name: str) -> str:
         ),
         body,
     )
-    tail = tail.replace("\n  return 0;\n}", "\n  return ghcli_converged ? 0 : 1;\n}", 1)
+    body = _SMALL_STEP.sub(
+        lambda m: (
+            f"if (iter_count >= 1 && dx_norminf <= {m.group(1)}) {{ if (pr_inf < {tol_pr}) ghcli_converged = 2; break; }}"
+        ),
+        body,
+    )
+    tail = tail.replace("\n  return 0;\n}", "\n  return ghcli_converged == 1 ? 0 : (ghcli_converged == 2 ? 2 : 1);\n}", 1)
     out = head + body + tail
     if f"int {name}(" not in out:
         raise RuntimeError(f"generated code has no entry point {name}")

@@ -35,8 +35,16 @@ from ghcli.config import Config
 from ghcli.model.fastcall import BufferedCall
 from ghcli.model.greenhouse import build_rk4
 from ghcli.model.signals import ND, NU, NX
+from ghcli.solvers.compiled import SMALL_STEP_FEASIBLE
 from ghcli.solvers.layout import Layout
 from ghcli.solvers.offset_free import DisturbanceEstimator, InputTarget
+
+# sqpmethod's status when the QP step vanished before the dual test passed.  With nmpc.accept_small_step and a
+# primal-feasible iterate this is taken as solved: the QP found no step, so the iterate is stationary for the QP
+# model (the dual test had looked at the previous multipliers); measured on GreenLight's greenhouse with soft-band
+# slacks, where most failed solves end so (docs/model.md, Zone tracking).
+SMALL_STEP_STATUS = "Search_Direction_Becomes_Too_Small"
+SQP_TOL_PR = 1e-6  # sqpmethod's default primal tolerance, the compiled solver's too
 
 _IN_USE: dict[str, int] = {}  # live instances per compiled library in this process
 
@@ -261,10 +269,16 @@ class TrackingNmpc:
         wall_ms = (time.perf_counter() - t0) * 1e3
         wopt = self._call.res["x"].copy()
         if self.compiled:  # the generated code reports convergence in its return value (ghcli.solvers.compiled)
-            st = {"success": self._call.ret() == 0}
-            st["return_status"] = "Solve_Succeeded" if st["success"] else "Not_Converged"
+            ret = self._call.ret()
+            st = {"success": ret == 0, "return_status": "Solve_Succeeded" if ret == 0 else "Not_Converged"}
+            if ret == SMALL_STEP_FEASIBLE:
+                st["return_status"] = SMALL_STEP_STATUS
         else:
             st = self._call.stats()
+            if st.get("return_status") == SMALL_STEP_STATUS and self._infeasibility(wopt) >= SQP_TOL_PR:
+                st["return_status"] = "Not_Converged"  # a vanishing step away from feasibility
+        if self.cfg.nmpc.accept_small_step and st.get("return_status") == SMALL_STEP_STATUS:
+            st["success"] = True
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(wopt)))
         if ok:
             self._w, self._lam_x, self._lam_g = wopt, self._call.res["lam_x"].copy(), self._call.res["lam_g"].copy()
@@ -282,6 +296,12 @@ class TrackingNmpc:
         return NmpcStep(u=u, success=ok, status=str(st.get("return_status", "unknown")),
                         iterations=int(st.get("iter_count", -1)), solver_ms=solver_ms, wall_ms=wall_ms, fallback=not ok,
                         estimator_us=est_us)
+
+    def _infeasibility(self, w: np.ndarray) -> float:
+        """The largest bound or constraint violation of ``w`` (sqpmethod's pr_inf) at the latest call."""
+        g = self._call.res["g"]
+        return float(max(np.max(self._lbg - g, initial=0.0), np.max(g - self._ubg, initial=0.0),
+                         np.max(self._lbx - w, initial=0.0), np.max(w - self._ubx, initial=0.0)))
 
     def _fallback(self, uref: np.ndarray) -> np.ndarray:
         """The previous solution's second input (shifted), or u_ref without one; warm start dropped."""
