@@ -57,6 +57,7 @@ def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
         key, _, value = item.partition(":")
         section, _, field = key.rpartition(".")
         v: Any = [float(x) for x in value.split("/")] if "/" in value else value
+        v = {"true": True, "false": False}.get(v, v) if isinstance(v, str) else v
         if isinstance(v, str):
             try:
                 v = float(v)
