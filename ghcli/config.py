@@ -192,6 +192,9 @@ class NmpcConfig:
     c_soft: tuple[float, ...] = par((0.0, 0.0, 0.0), "-", "exact-penalty weights on scaled soft-band slack of T, C, RH "
                                     "(0: the paper's NMPC, none built; docs/model.md, The band check)", **NONNEG,
                                     legacy=(0.0, 0.0, 0.0))
+    soft_margin: tuple[float, ...] = par((0.0, 0.0, 0.0), "[K, ppm, %]", "the soft band narrowed by this on each side for "
+                                         "the NMPC's slacks (c_soft), a back-off for a plant that is not the model "
+                                         "(docs/model.md, Zone tracking)", **NONNEG, legacy=(0.0, 0.0, 0.0))
     disturbance: str = par("none", "-", "none, or estimated: an additive disturbance on dT/dt, dC/dt, dRH/dt estimated from the "
                            "one-step prediction error (docs/model.md, Offset-free NMPC)", choices=("none", "estimated"),
                            legacy="none")
@@ -526,6 +529,9 @@ def _validate(cfg: Config) -> None:
         (len(ds.uncertainty_levels) >= 1, "dataset.uncertainty_levels must list at least one level"),
         (len(cfg.train.hidden) >= 1, "train.hidden must list at least one width"),
         (len(nc.c_soft) == 3, f"nmpc.c_soft must list 3 weights (T, C, RH), got {len(nc.c_soft)}"),
+        (any(a >= c for a, c in zip(b.x_soft_min, b.x_soft_max, strict=True))  # that error is below
+         or all(2 * m < c - a for m, a, c in zip(nc.soft_margin, b.x_soft_min, b.x_soft_max, strict=False)),
+         "nmpc.soft_margin: each margin (T, C, RH) must be less than half the soft band's width"),
         (len(cfg.evaluate.band_c_soft) == 3, f"evaluate.band_c_soft must list 3 weights (T, C, RH), got {len(cfg.evaluate.band_c_soft)}"),
         (bool(cfg.weather.source.strip()), "weather.source must not be empty"),
         (not unknown,

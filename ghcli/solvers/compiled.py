@@ -187,11 +187,13 @@ def sqp_source_with_status(source: str, name: str) -> str:
     )
     body = _SMALL_STEP.sub(
         lambda m: (
-            f"if (iter_count >= 1 && dx_norminf <= {m.group(1)}) {{ if (pr_inf < {tol_pr}) ghcli_converged = 2; break; }}"
+            f"if (iter_count >= 1 && dx_norminf <= {m.group(1)}) "
+            f"{{ if (pr_inf < {tol_pr}) ghcli_converged = 2; break; }}"
         ),
         body,
     )
-    tail = tail.replace("\n  return 0;\n}", "\n  return ghcli_converged == 1 ? 0 : (ghcli_converged == 2 ? 2 : 1);\n}", 1)
+    codes = "ghcli_converged == 1 ? 0 : (ghcli_converged == 2 ? 2 : 1)"
+    tail = tail.replace("\n  return 0;\n}", f"\n  return {codes};\n}}", 1)
     out = head + body + tail
     if f"int {name}(" not in out:
         raise RuntimeError(f"generated code has no entry point {name}")

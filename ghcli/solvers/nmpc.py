@@ -162,7 +162,8 @@ class TrackingNmpc:
         return {"init": sym["Xs"][:, 0] - sym["x0"] / scm,
                 "dyn": ca.horzcat(*[step[j] / scm - sym["Xs"][:, j + 1] for j in range(N)]),
                 "hard": relaxed(b.x_hard_min, b.x_hard_max, sym["S"], N),
-                "soft": relaxed(b.x_soft_min, b.x_soft_max, sym["Ss"], self.n_soft)}
+                "soft": relaxed(tuple(np.add(b.x_soft_min[:3], c.soft_margin)),
+                                tuple(np.subtract(b.x_soft_max[:3], c.soft_margin)), sym["Ss"], self.n_soft)}
 
     def _solver(self, library: Path | str | None) -> tuple[ca.Function, ca.Function, bool]:
         """(the solver used, the in-process solver, whether the used one is the compiled library)."""
