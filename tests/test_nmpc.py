@@ -181,3 +181,21 @@ def test_per_state_and_per_input_weights(day):
     hot[0] += 0.5  # 0.5 K above the reference, inside the band: cooling more than planned helps
     dev = [abs(first_u(hot, xref, r_inputs=r)[3] - uref[0, 3]) for r in ((1.0,) * 4, (1.0, 1.0, 1.0, 100.0))]
     assert dev[0] > 1e-3 and dev[1] < dev[0] / 5, dev
+
+
+def test_soft_margin_backs_off_from_the_band_edge(day):
+    """``nmpc.soft_margin``: a state and reference 0.2 K inside the band's upper edge are left alone by the
+    soft slacks without a margin and pulled down with one of 0.5 K."""
+    cfg, rec, sol = day
+    refs, d_fc, _ = day_inputs(cfg, rec, DATE, sol.x, sol.u, 0.0, 0, 700)
+    N, k, hi = cfg.nmpc.n_horizon, 600, cfg.bounds.x_soft_max[0]
+    xref = refs.x_ref[k : k + N + 1].copy()
+    xref[:, 0] = hi - 0.2
+    x = xref[0].copy()
+    ends = []
+    for margin in ((0.0, 0.0, 0.0), (0.5, 0.0, 0.0)):
+        n = TrackingNmpc(dataclasses.replace(cfg, nmpc=dataclasses.replace(cfg.nmpc, c_soft=(1e3, 0.0, 0.0),
+                                                                          soft_margin=margin)))
+        assert n.step(x, xref, refs.u_ref[k : k + N], d_fc[k : k + N]).success
+        ends.append(float(n.w_layout.view(n._w, "X")[-1, 0] * cfg.nmpc.x_scale[0]))
+    assert ends[1] < ends[0] - 0.05, ends
