@@ -29,6 +29,7 @@ PLACEHOLDERS = {"KEY": "0123456789ab", "KEY2": "0123456789ab", "D": "2001-06-15"
                 "N": "5", "K": "2", "U": "0.05", "DIR": "out", "FILE": "{config}", "FILE.toml": "{config}",
                 "f.png": "f.png", "gl.toml": "{gl}",
                 "identified.toml": "{config}", "soft.toml": "benchmarks/results/greenlight_soft.toml",
+                "zone.toml": "benchmarks/results/greenlight_zone.toml",
                 "tcp://host:port": "tcp://127.0.0.1:8786", "tcp://h:p": "tcp://127.0.0.1:8786"}
 
 
@@ -265,7 +266,7 @@ def test_headline_figures_are_those_of_their_result_file() -> None:
 @pytest.mark.parametrize("name", ["greenlight_tuned_greensboro", "greenlight_tuned_bleiswijk",
                                   "greenlight_identified_greensboro", "greenlight_soft_network_greensboro",
                                   "greenlight_soft_identified_greensboro", "greenlight_soft_identified_bleiswijk",
-                                  "soft_home"])
+                                  "soft_home", "greenlight_zone_greensboro"])
 def test_greenlight_tables_are_those_of_their_result_files(name: str) -> None:
     runs = pd.read_parquet(HEADLINE_RUNS.parent / f"{name}_runs.parquet")
     page = (ROOT / "docs" / "greenlight.md").read_text(encoding="utf-8")
