@@ -199,3 +199,37 @@ def test_soft_margin_backs_off_from_the_band_edge(day):
         assert n.step(x, xref, refs.u_ref[k : k + N], d_fc[k : k + N]).success
         ends.append(float(n.w_layout.view(n._w, "X")[-1, 0] * cfg.nmpc.x_scale[0]))
     assert ends[1] < ends[0] - 0.05, ends
+
+
+def test_a_vanishing_step_at_a_feasible_point_is_taken_with_accept_small_step(day, compiled_nmpc):
+    """Zone-tracking NMPC on a plant with a cover 30 % more conductive and 50 % leakier, at 30 % forecast error:
+    a solve stops on a vanishing SQP step.  Without ``nmpc.accept_small_step`` it is a failure and the shifted
+    solution is applied; with it the solve counts and no fallback is taken there.  The compiled solver reports
+    the same steps (its return value 2) as the in-process one."""
+    from ghcli.solvers.factories import nmpc_library
+    from ghcli.solvers.nmpc import SMALL_STEP_STATUS
+    from ghcli.store.artifacts import Store
+
+    cfg, rec, sol = day
+    zone = dataclasses.replace(cfg.nmpc, c_soft=(1e3, 0.0, 150.0), q_states=(1.0, 1.0, 0.0, 1.0),
+                               r_inputs=(1.0, 1.0, 1.0, 100.0))
+    plant = dataclasses.replace(cfg.model, k_U=cfg.model.k_U * 1.3, k_leak=cfg.model.k_leak * 1.5)
+    n = 440
+    refs, d_fc, d_act = day_inputs(cfg, rec, DATE, sol.x, sol.u, 0.3, 0, n)
+    runs = {}
+    for accept in (False, True):
+        c = dataclasses.replace(cfg, nmpc=dataclasses.replace(zone, accept_small_step=accept))
+        runs[accept] = run_loop(c, CvodesPlant(plant, 60), TrackingNmpc(c), refs, d_fc, d_act, sol.x[0], n)
+    small = np.flatnonzero(runs[False].info["status"] == SMALL_STEP_STATUS)
+    assert small.size > 0
+    first = small[0]
+    assert runs[False].info["fallback"][small].all() and not runs[False].info["success"][small].any()
+    assert runs[True].info["status"][first] == SMALL_STEP_STATUS
+    assert runs[True].info["success"][first] and not runs[True].info["fallback"][first]
+    assert_allclose(runs[True].u[:first], runs[False].u[:first], rtol=0, atol=0)  # the same loop up to there
+    c = dataclasses.replace(cfg, nmpc=dataclasses.replace(zone, accept_small_step=True))
+    lib = nmpc_library(c, Store(compiled_nmpc.parents[2]))
+    assert lib is not None
+    comp = run_loop(c, CvodesPlant(plant, 60), TrackingNmpc(c, library=lib), refs, d_fc, d_act, sol.x[0], first + 1)
+    assert comp.info["status"][first] == SMALL_STEP_STATUS and comp.info["success"][first]
+    assert_allclose(comp.u, runs[True].u[: first + 1], rtol=0, atol=1e-8)
