@@ -266,7 +266,8 @@ def test_headline_figures_are_those_of_their_result_file() -> None:
 @pytest.mark.parametrize("name", ["greenlight_tuned_greensboro", "greenlight_tuned_bleiswijk",
                                   "greenlight_identified_greensboro", "greenlight_soft_network_greensboro",
                                   "greenlight_soft_identified_greensboro", "greenlight_soft_identified_bleiswijk",
-                                  "soft_home", "greenlight_zone_greensboro"])
+                                  "soft_home", "greenlight_zone_greensboro",
+                                  "greenlight_zone_bleiswijk", "zone_home"])
 def test_greenlight_tables_are_those_of_their_result_files(name: str) -> None:
     runs = pd.read_parquet(HEADLINE_RUNS.parent / f"{name}_runs.parquet")
     page = (ROOT / "docs" / "greenlight.md").read_text(encoding="utf-8")
