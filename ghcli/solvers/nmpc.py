@@ -41,8 +41,7 @@ from ghcli.solvers.offset_free import DisturbanceEstimator, InputTarget
 
 # sqpmethod's status when the QP step vanished before the dual test passed.  With nmpc.accept_small_step and a
 # primal-feasible iterate this is taken as solved: the QP found no step, so the iterate is stationary for the QP
-# model (the dual test had looked at the previous multipliers); measured on GreenLight's greenhouse with soft-band
-# slacks, where most failed solves end so (docs/model.md, Zone tracking).
+# model (the dual test had looked at the previous multipliers; docs/model.md, Zone tracking).
 SMALL_STEP_STATUS = "Search_Direction_Becomes_Too_Small"
 SQP_TOL_PR = 1e-6  # sqpmethod's default primal tolerance, the compiled solver's too
 
