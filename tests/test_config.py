@@ -31,6 +31,8 @@ def test_override_and_show(runner, tmp_path):
                                              ("[bounds]\nx_soft_min = [1, 2]\n", "must be a list of 3"),
                                              ("[bounds]\nx_soft_min = [30, 500, 60]\n", "x_soft_min must be below"),
                                              ("[plan]\nn_steps = 2.5\n", "must be an integer"),
+                                             ("[nmpc]\nsoft_margin = [5.0, 0, 0]\n", "less than half the soft band"),
+                                             ("[nmpc]\nq_states = [1, 1, -1, 1]\n", "nmpc.q_states must lie in"),
                                              ("seed = [", "not valid TOML")])
 def test_bad_config(tmp_path, runner, text, words):
     from stages.cli import app
