@@ -82,12 +82,14 @@ def one_day(cfgs: dict[str, Config], root: str, date: dt.date, plan_x: np.ndarra
     base = cfgs["nmpc"]
     rec = cached_record(base.weather.source, base.weather.co2_out_ppm, base.weather.max_gap_s)
     rows = []
+    rules = None
+    if tuned:  # ghcli tune's set-points of the day's month, read once per day
+        rules = RulesController(base, by_month=settings_of(base, store.get(tune_stage.STAGE, tuned)))
+        rules.for_day(date)
     for draw in range(draws):
         sim = evaluation_plant(base, store, date, draw)
         todo = [("rules_untuned", base, rules_controller(base), None)]
-        if tuned:  # ghcli tune's set-points of the day's month
-            rules = RulesController(base, by_month=settings_of(base, store.get(tune_stage.STAGE, tuned)))
-            rules.for_day(date)
+        if rules is not None:
             todo.append(("rules", base, with_minimum(base, rules), None))
         for name, c in cfgs.items():
             ctrl = with_minimum(c, tracking_nmpc(c, store))

@@ -90,6 +90,7 @@ class TrackingNmpc:
         # per-state multipliers of Q (None: the paper's Q = q I, the same expression graph as before they existed)
         self._q_states = None if tuple(c.q_states) == (1.0, 1.0, 1.0, 1.0) else np.array(c.q_states)
         self._r_inputs = None if tuple(c.r_inputs) == (1.0, 1.0, 1.0, 1.0) else np.array(c.r_inputs)
+        self._accept_small_step = c.accept_small_step
         self.F = build_rk4(cfg.model, c.dt, 1)
         self._layouts()
         sym = self._symbols()
@@ -277,7 +278,7 @@ class TrackingNmpc:
             st = self._call.stats()
             if st.get("return_status") == SMALL_STEP_STATUS and self._infeasibility(wopt) >= SQP_TOL_PR:
                 st["return_status"] = "Not_Converged"  # a vanishing step away from feasibility
-        if self.cfg.nmpc.accept_small_step and st.get("return_status") == SMALL_STEP_STATUS:
+        if self._accept_small_step and st.get("return_status") == SMALL_STEP_STATUS:
             st["success"] = True
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(wopt)))
         if ok:
